@@ -1,0 +1,250 @@
+"""Plain-text map files: the layout of a grid world.
+
+Format (one file, UTF-8)::
+
+    ; lines starting with ';' are comments, anywhere in the file
+    #############
+    #S....#.....#
+    #.....A..1..#
+    ...
+    #############
+
+    1 goal g1
+    A door H1
+
+* The **grid** is the first block of non-comment lines; it ends at the first blank line.
+  ``#`` is a wall, ``.`` a free cell, ``S`` the start (exactly one). Every other character is a
+  **marker**: a free cell that carries a label, declared in the legend. All rows have the same
+  length and the border is wall.
+* The **legend** follows the blank line, one marker per line: ``<char> <kind> <label>``, with
+  kind ``goal`` (a subgoal inside a room) or ``door`` (a doorway joining exactly two rooms).
+  Each marker appears exactly once in the grid; labels are unique.
+* **Rooms** are the 4-connected components of free cells once doorways are removed, numbered
+  1, 2, ... in row-major order of their first cell (so room 1 holds the top-left free cell).
+  Doorway cells belong to no room (room 0).
+* Every free cell, and so every subgoal, must be reachable from the start.
+
+A malformed file raises :class:`MapError` whose one-line message names the file, the line and
+the problem, e.g. ``household.txt:7: unknown character 'x' at column 12``.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+WALL, FLOOR, START = "#", ".", "S"
+COMMENT = ";"
+KINDS = ("goal", "door")
+BUILTIN_MAPS = ("household_10x10", "household_20x20", "fourrooms")
+
+
+class MapError(ValueError):
+    """A map file that cannot be used; the message is one line naming the line and problem."""
+
+
+@dataclass(frozen=True)
+class Label:
+    name: str
+    kind: str  # "goal" or "door"
+    row: int
+    col: int
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """A parsed, validated map. ``walls[r, c]`` is True on walls; labels are in legend order."""
+
+    name: str
+    walls: np.ndarray
+    start: tuple[int, int]
+    labels: tuple[Label, ...]
+    room_grid: np.ndarray  # [rows, cols] int: room number of each free cell, 0 on doors/walls
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.walls.shape
+
+    @property
+    def n_rooms(self) -> int:
+        return int(self.room_grid.max())
+
+
+def builtin_map_path(name: str) -> Path:
+    """The path of a map shipped with the package (one of :data:`BUILTIN_MAPS`)."""
+    if name not in BUILTIN_MAPS:
+        raise MapError(f"unknown built-in map {name!r}; choose one of {', '.join(BUILTIN_MAPS)}")
+    return Path(str(importlib.resources.files("hel_torch.envs") / "maps" / f"{name}.txt"))
+
+
+def load_map(source: str | Path) -> GridMap:
+    """Load a map by built-in name (``"household_10x10"``) or from a file path."""
+    if isinstance(source, str) and source in BUILTIN_MAPS:
+        path = builtin_map_path(source)
+    else:
+        path = Path(source)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise MapError(f"{path}: cannot read map file ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise MapError(f"{path}: map file is not UTF-8 text") from None
+    return parse_map(text, name=path.name)
+
+
+def parse_map(text: str, name: str = "<map>") -> GridMap:
+    """Parse and validate the text of a map file; see the module docstring for the format."""
+    lines = text.splitlines()
+    grid: list[tuple[int, str]] = []  # (1-based line number, row text)
+    legend: list[tuple[int, str]] = []
+    in_grid = True
+    for number, raw in enumerate(lines, start=1):
+        line = raw.rstrip("\r\n")
+        if line.startswith(COMMENT):
+            continue
+        if in_grid:
+            if line.strip() == "":
+                if grid:
+                    in_grid = False
+                continue
+            grid.append((number, line.rstrip()))
+        elif line.strip():
+            legend.append((number, line.strip()))
+
+    def fail(line: int, problem: str) -> MapError:
+        return MapError(f"{name}:{line}: {problem}")
+
+    if not grid:
+        raise fail(max(len(lines), 1), "the map has no grid")
+
+    width = len(grid[0][1])
+    for number, row in grid:
+        if len(row) != width:
+            raise fail(number, f"ragged grid: row has {len(row)} characters, expected {width}")
+    last_line = grid[-1][0]
+
+    markers: dict[str, tuple[str, str, int]] = {}  # char -> (kind, label, legend line)
+    label_lines: dict[str, int] = {}
+    for number, entry in legend:
+        parts = entry.split()
+        if len(parts) != 3:
+            raise fail(number, f"legend entry must be '<char> <kind> <label>', got {entry!r}")
+        char, kind, label = parts
+        if len(char) != 1:
+            raise fail(number, f"legend key must be one character, got {char!r}")
+        if char in (WALL, FLOOR, START, COMMENT):
+            raise fail(number, f"legend key {char!r} is reserved")
+        if kind not in KINDS:
+            raise fail(number, f"unknown kind {kind!r}; use one of {', '.join(KINDS)}")
+        if char in markers:
+            raise fail(number, f"duplicate legend key {char!r} (first on line {markers[char][2]})")
+        if label in label_lines:
+            raise fail(number, f"duplicate label {label!r} (first on line {label_lines[label]})")
+        markers[char] = (kind, label, number)
+        label_lines[label] = number
+
+    rows, cols = len(grid), width
+    walls = np.zeros((rows, cols), dtype=bool)
+    start: tuple[int, int] | None = None
+    found: dict[str, tuple[int, int, int]] = {}  # char -> (row, col, grid line)
+    for r, (number, row) in enumerate(grid):
+        for c, char in enumerate(row):
+            if char == WALL:
+                walls[r, c] = True
+                continue
+            if r in (0, rows - 1) or c in (0, cols - 1):
+                raise fail(number, f"the border must be wall '#', found {char!r} at column {c + 1}")
+            if char == START:
+                if start is not None:
+                    raise fail(number, f"second start 'S' at column {c + 1} (one start only)")
+                start = (r, c)
+            elif char in markers:
+                if char in found:
+                    first = found[char][2]
+                    raise fail(
+                        number,
+                        f"duplicate label {markers[char][1]!r}: marker {char!r} at column {c + 1}"
+                        f" also appears on line {first}",
+                    )
+                found[char] = (r, c, number)
+            elif char != FLOOR:
+                raise fail(number, f"unknown character {char!r} at column {c + 1}")
+    if start is None:
+        raise fail(last_line, "the map has no start 'S'")
+    for char, (_, label, number) in markers.items():
+        if char not in found:
+            raise fail(number, f"label {label!r}: marker {char!r} does not appear in the grid")
+
+    labels = tuple(Label(label, kind, found[char][0], found[char][1]) for char, (kind, label, _) in markers.items())
+    door_cells = {(lab.row, lab.col) for lab in labels if lab.kind == "door"}
+    room_grid = _rooms(walls, door_cells)
+
+    reachable = _reachable(walls, start)
+    for lab in labels:
+        if not reachable[lab.row, lab.col]:
+            raise fail(
+                grid[lab.row][0],
+                f"subgoal {lab.name!r} at (row {lab.row}, col {lab.col}) is not reachable from the start",
+            )
+    unreachable = np.argwhere(~walls & ~reachable)
+    if len(unreachable):
+        r, c = unreachable[0]
+        raise fail(grid[r][0], f"free cell at column {c + 1} is not reachable from the start")
+
+    for lab in labels:
+        neighbours = _neighbour_rooms(room_grid, lab.row, lab.col)
+        line = grid[lab.row][0]
+        if lab.kind == "door" and len(neighbours) != 2:
+            raise fail(line, f"door {lab.name!r} must join exactly two rooms, it touches {len(neighbours)}")
+        if lab.kind == "goal" and room_grid[lab.row, lab.col] == 0:
+            raise fail(line, f"goal {lab.name!r} is not inside a room")
+    return GridMap(name=name, walls=walls, start=start, labels=labels, room_grid=room_grid)
+
+
+_MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
+
+
+def _reachable(walls: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    seen = np.zeros_like(walls)
+    seen[start] = True
+    queue = deque([start])
+    while queue:
+        r, c = queue.popleft()
+        for dr, dc in _MOVES:
+            nr, nc = r + dr, c + dc
+            if not walls[nr, nc] and not seen[nr, nc]:
+                seen[nr, nc] = True
+                queue.append((nr, nc))
+    return seen
+
+
+def _rooms(walls: np.ndarray, door_cells: set[tuple[int, int]]) -> np.ndarray:
+    blocked = walls.copy()
+    for cell in door_cells:
+        blocked[cell] = True
+    rooms = np.zeros(walls.shape, dtype=np.int64)
+    count = 0
+    for r, c in zip(*np.nonzero(~blocked)):
+        if rooms[r, c]:
+            continue
+        count += 1
+        rooms[r, c] = count
+        queue = deque([(r, c)])
+        while queue:
+            cr, cc = queue.popleft()
+            for dr, dc in _MOVES:
+                nr, nc = cr + dr, cc + dc
+                if not blocked[nr, nc] and not rooms[nr, nc]:
+                    rooms[nr, nc] = count
+                    queue.append((nr, nc))
+    return rooms
+
+
+def _neighbour_rooms(room_grid: np.ndarray, row: int, col: int) -> set[int]:
+    rooms = {int(room_grid[row + dr, col + dc]) for dr, dc in _MOVES}
+    rooms.discard(0)
+    return rooms

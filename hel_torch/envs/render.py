@@ -1,0 +1,104 @@
+"""Pictures of a world: the map as an RGB array, optionally with a value per cell drawn on it.
+
+Used by the envs' ``rgb_array`` render mode and by TensorBoard images (visit counts, intrinsic
+reward, surprise). numpy only, so rendering never pulls in a plotting library.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hel_torch.envs.world import World
+
+WALL_RGB = (60, 60, 60)
+FLOOR_RGB = (245, 245, 245)
+DOOR_RGB = (230, 160, 60)
+GOAL_RGB = (90, 180, 90)
+ROBOT_RGB = (40, 90, 220)
+OBJECT_RGB = (200, 50, 50)
+DESTINATION_RGB = (150, 60, 180)
+
+# A few anchor colours of a perceptually ordered dark-to-bright ramp (viridis-like).
+_RAMP = np.array([(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)], dtype=np.float64)
+
+
+def default_cell_px(world: World, target: int = 256) -> int:
+    """Pixels per cell so that the picture is about ``target`` pixels wide (at least 2)."""
+    return max(2, target // max(world.map.shape))
+
+
+def _ramp(x: np.ndarray) -> np.ndarray:
+    """Map values in [0, 1] to RGB along the ramp."""
+    pos = np.clip(x, 0.0, 1.0) * (len(_RAMP) - 1)
+    lo = np.floor(pos).astype(np.int64).clip(0, len(_RAMP) - 2)
+    frac = (pos - lo)[..., None]
+    return (_RAMP[lo] * (1 - frac) + _RAMP[lo + 1] * frac).round().astype(np.uint8)
+
+
+def draw_world(
+    world: World,
+    cell_px: int | None = None,
+    cell_values: np.ndarray | None = None,
+    log_scale: bool = False,
+) -> np.ndarray:
+    """The map as ``uint8 [H, W, 3]``: walls, floor, doorways and goals.
+
+    With ``cell_values`` (one number per cell), free cells are coloured by value on a
+    dark-to-bright ramp normalised to the values' range (``log_scale`` uses log1p first, which
+    suits visit counts); doorways and goals are then outlined rather than filled.
+    """
+    px = cell_px or default_cell_px(world)
+    rows, cols = world.map.shape
+    grid = np.empty((rows, cols, 3), dtype=np.uint8)
+    grid[:] = WALL_RGB
+    cr, cc = world.cell_rc[:, 0], world.cell_rc[:, 1]
+    if cell_values is None:
+        grid[cr, cc] = FLOOR_RGB
+    else:
+        values = np.asarray(cell_values, dtype=np.float64).reshape(world.n_cells)
+        values = np.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
+        if log_scale:
+            values = np.log1p(np.maximum(values, 0.0))
+        span = values.max() - values.min()
+        grid[cr, cc] = _ramp((values - values.min()) / span if span > 0 else np.zeros_like(values))
+    image = grid.repeat(px, axis=0).repeat(px, axis=1)
+    for name, cell in world.subgoals.items():
+        colour = DOOR_RGB if name in world.doors else GOAL_RGB
+        if cell_values is None:
+            fill_cell(image, world, cell, colour, px)
+        else:
+            outline_cell(image, world, cell, colour, px)
+    return image
+
+
+def fill_cell(image: np.ndarray, world: World, cell: int, rgb: tuple, px: int, inset: int = 0) -> None:
+    """Paint one cell (shrunk by ``inset`` pixels on each side) in place."""
+    r, c = world.rc(cell)
+    inset = min(inset, (px - 1) // 2)
+    image[r * px + inset : (r + 1) * px - inset, c * px + inset : (c + 1) * px - inset] = rgb
+
+
+def outline_cell(image: np.ndarray, world: World, cell: int, rgb: tuple, px: int) -> None:
+    """Draw a one-pixel frame around one cell in place."""
+    r, c = world.rc(cell)
+    top, left = r * px, c * px
+    image[top, left : left + px] = rgb
+    image[top + px - 1, left : left + px] = rgb
+    image[top : top + px, left] = rgb
+    image[top : top + px, left + px - 1] = rgb
+
+
+def ansi_map(world: World, marks: dict[int, str]) -> str:
+    """The map as text: ``#`` wall, ``.`` free, ``D`` doorway, ``g`` goal, ``S`` start, then
+    ``marks`` (cell -> char, e.g. the robot) drawn on top."""
+    rows, cols = world.map.shape
+    chars = np.where(world.map.walls, "#", ".").astype("<U1")
+    for name, cell in world.subgoals.items():
+        r, c = world.rc(cell)
+        chars[r, c] = "D" if name in world.doors else "g"
+    r0, c0 = world.map.start
+    chars[r0, c0] = "S"
+    for cell, char in marks.items():
+        r, c = world.rc(cell)
+        chars[r, c] = char
+    return "\n".join("".join(row) for row in chars) + "\n"

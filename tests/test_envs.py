@@ -1,0 +1,145 @@
+"""The gymnasium environments: API conformance, determinism, rendering, task rules."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import hel_torch
+from hel_torch.envs import ENV_IDS
+
+ALL_IDS = sorted(ENV_IDS)
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_registered_and_checked_by_gymnasium(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_same_seed_same_rollout(env_id):
+    def rollout(seed):
+        env = gym.make(env_id)
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        trace = [obs]
+        for _ in range(300):
+            obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            trace.append((obs, reward, terminated, truncated))
+            if terminated or truncated:
+                obs, _ = env.reset()
+                trace.append(obs)
+        return trace
+
+    assert rollout(7) == rollout(7)
+    assert rollout(7) != rollout(8)
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_render_modes(env_id):
+    text_env = gym.make(env_id, render_mode="ansi")
+    text_env.reset(seed=0)
+    text = text_env.render()
+    world = text_env.unwrapped.world
+    rows, cols = world.map.shape
+    lines = text.splitlines()
+    assert len(lines) == rows and all(len(line) == cols for line in lines)
+    r, c = world.map.start
+    assert lines[r][c] == "R"
+
+    image_env = gym.make(env_id, render_mode="rgb_array")
+    image_env.reset(seed=0)
+    image = image_env.render()
+    px = image_env.unwrapped.cell_px
+    assert image.dtype == np.uint8 and image.shape == (rows * px, cols * px, 3)
+    robot = image[r * px + px // 2, c * px + px // 2]
+    assert tuple(robot) == hel_torch.envs.render.ROBOT_RGB
+    assert tuple(image[0, 0]) == hel_torch.envs.render.WALL_RGB
+    image_env.step(3)
+    assert not np.array_equal(image, image_env.render()) or image_env.unwrapped.cell == world.start_cell
+
+
+def test_bad_render_mode_is_refused():
+    with pytest.raises(ValueError, match="render_mode"):
+        hel_torch.envs.ExploreEnv("fourrooms", render_mode="svg")
+
+
+def test_explore_never_ends_and_pays_nothing():
+    env = gym.make("hel_torch/HouseholdExplore-10x10-v0")
+    env.reset(seed=0)
+    for action in np.random.default_rng(0).integers(0, 4, size=2000):
+        _, reward, terminated, truncated, _ = env.step(action)
+        assert reward == 0.0 and not terminated and not truncated
+
+
+def _walk_to(env, target_cell, rng_seed=0, limit=5000):
+    """Drive the robot to a cell along a shortest path, re-planning after every slip."""
+    world = env.unwrapped.world
+    n = world.n_cells
+    # Breadth-first distances to the target over deterministic moves.
+    dist = np.full(n, np.inf)
+    dist[target_cell] = 0
+    frontier = [target_cell]
+    while frontier:
+        nxt = []
+        for cell in frontier:
+            for s in np.flatnonzero((world.move == cell).any(axis=1)):
+                if dist[s] == np.inf:
+                    dist[s] = dist[cell] + 1
+                    nxt.append(s)
+        frontier = nxt
+    rewards = []
+    for _ in range(limit):
+        cell = env.unwrapped.cell
+        if cell == target_cell:
+            return rewards
+        action = int(np.argmin(dist[world.move[cell]]))
+        _, reward, terminated, truncated, _ = env.step(action)
+        rewards.append((reward, terminated, truncated))
+        if terminated or truncated:
+            return rewards
+    raise AssertionError("did not reach the target")
+
+
+def test_pickplace_rewards_and_termination():
+    env = gym.make("hel_torch/HouseholdPickPlace-10x10-v0", object_at="g5", destination="g9", slip=0.0)
+    obs, _ = env.reset(seed=0)
+    pp = env.unwrapped
+    g5, g9 = pp.goals.index("g5"), pp.goals.index("g9")
+    assert obs == (pp.world.start_cell, g5, g9)
+
+    to_object = _walk_to(env, pp.world.subgoals["g5"])
+    assert [r for r, _, _ in to_object[:-1]] == [-1.0] * (len(to_object) - 1)
+    assert to_object[-1] == (-1.0 + 10.0, False, False)
+    assert env.unwrapped.object_status == pp.held
+
+    to_destination = _walk_to(env, pp.world.subgoals["g9"])
+    assert all(r == -1.0 and not t for r, t, _ in to_destination[:-1])
+    assert to_destination[-1] == (-1.0 + 10.0, True, False)
+    total = sum(r for r, _, _ in to_object + to_destination)
+    steps = len(to_object) + len(to_destination)
+    assert total == -steps + 20
+
+
+def test_pickplace_truncates_at_400():
+    env = gym.make("hel_torch/HouseholdPickPlace-10x10-v0", object_at="g9", destination="g5")
+    env.reset(seed=0)
+    for t in range(1, 401):
+        _, reward, terminated, truncated, _ = env.step(0)  # bump into the top wall
+        assert reward == -1.0 and not terminated
+        assert truncated == (t == 400)
+
+
+def test_pickplace_draws_distinct_goals_and_takes_options():
+    env = gym.make("hel_torch/HouseholdPickPlace-20x20-v0")
+    pairs = {env.reset(seed=s)[0][1:] for s in range(200)}
+    assert all(obj != dest for obj, dest in pairs)
+    assert len(pairs) > 30
+    obs, _ = env.reset(seed=0, options={"object_at": "g1", "destination": "g10"})
+    assert obs[1:] == (0, 9)
+    with pytest.raises(ValueError, match="unknown goal 'g11'"):
+        env.reset(options={"object_at": "g11"})
+    with pytest.raises(ValueError, match="must differ"):
+        env.reset(options={"object_at": "g2", "destination": "g2"})
