@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 train: $(STAMP)
-	$(PY) -m hel_torch.demo
+	$(VENV)/bin/hel-train --config configs/household_10x10.yaml
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -1,0 +1,136 @@
+"""The exploring agent: model learning, surprise, intrinsic reward and exploration values.
+
+One :class:`ExplorationAgent` per run. What it learns from a step is the same for every
+explorer (Alg. 1 line 4: the transition model and the intrinsic reward learn every step); the
+explorer only decides what to do next:
+
+* ``surprise``: greedy over primitives under Q_int (Alg. 2 line 2), re-planned every K steps;
+* ``random``: uniform over primitives.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hel_torch.config import TrainConfig
+from hel_torch.envs.world import N_ACTIONS, World
+from hel_torch.features import make_features
+from hel_torch.intrinsic_reward import IntrinsicReward, log_mass_of_seen
+from hel_torch.replay import ReplayBuffer
+from hel_torch.transition_model import TransitionModel
+from hel_torch.value_iteration import LinearValues
+
+# Ties in Q (common early, when many pairs are unvisited) are broken by noise this small.
+TIE_BREAK_NOISE = 1e-9
+
+
+class ExplorationAgent:
+    def __init__(self, config: TrainConfig, world: World):
+        self.config = config
+        self.world = world
+        n = world.n_cells
+        self.features = make_features(config.model.features, world)
+        self.model = TransitionModel(self.features, n, N_ACTIONS, config.model.lr, config.model.prob_floor)
+        ic = config.intrinsic
+        self.intrinsic = IntrinsicReward(
+            self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor
+        )
+        p = config.planning
+        optimistic = ic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
+        self.values = LinearValues(self.features, initial_value=optimistic)
+        self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1)
+        self.rng = np.random.default_rng(config.seed + 2)
+        self.seen_next: dict[tuple[int, int], list[int]] = {}
+        self.visits = np.zeros(n, dtype=np.int64)
+        self.surprise_sum = np.zeros(n)
+        self.surprise_count = np.zeros(n, dtype=np.int64)
+        self.steps = 0
+
+    # -- acting --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def q_values(self, cells: torch.Tensor) -> torch.Tensor:
+        """Q_int(s, a) = r_int(s, a) + γ E_P[θᵀφ(s')|s, a] over primitives: ``[B, 4]``."""
+        next_features = self.config.planning.gamma * self.model.expected_next_features(cells)
+        return self.values.q_values(self.intrinsic(cells), next_features)
+
+    def act(self, cell: int) -> int:
+        if self.config.agent == "random":
+            return int(self.rng.integers(N_ACTIONS))
+        q = self.q_values(torch.tensor([cell]))[0].numpy()
+        return int(np.argmax(q + TIE_BREAK_NOISE * self.rng.random(N_ACTIONS)))
+
+    # -- learning ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def observe(self, cell: int, action: int, next_cell: int) -> float:
+        """Learn from one real transition; returns its surprise −log P(s'|s, a) under the model
+        before it learned from it (SPEC item 2)."""
+        s, a, s2 = torch.tensor([cell]), torch.tensor([action]), torch.tensor([next_cell])
+        surprise = -float(self.model.log_prob(s, a, s2)[0])
+        self.replay.add(cell, action, next_cell)
+        # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
+        cells, actions, next_cells = self.replay.sample(self.config.model.batch_size - 1)
+        self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
+        seen = self.seen_next.setdefault((cell, action), [])
+        if next_cell not in seen:
+            seen.append(next_cell)
+        log_m = log_mass_of_seen(self.model.log_probs(s, a)[0], seen)
+        self.intrinsic.update(cell, action, log_m)
+        self.visits[next_cell] += 1
+        self.surprise_sum[cell] += surprise
+        self.surprise_count[cell] += 1
+        self.steps += 1
+        if self.config.agent == "surprise" and self.steps % self.config.planning.every == 0:
+            self.plan()
+        return surprise
+
+    def start(self, cell: int) -> None:
+        """The robot is at ``cell`` before the first step."""
+        self.visits[cell] += 1
+
+    @torch.no_grad()
+    def plan(self) -> float:
+        """Update the exploration policy by gradient value iteration over replayed states."""
+        p = self.config.planning
+        states = self.replay.states()
+        next_features = p.gamma * self.model.expected_next_features(states)
+        return self.values.sweep(states, self.intrinsic(states), next_features, p.lr, p.iterations)
+
+    # -- what is logged ------------------------------------------------------------------------
+    def visited_states(self) -> int:
+        return int((self.visits > 0).sum())
+
+    @torch.no_grad()
+    def intrinsic_table(self) -> np.ndarray:
+        """r_int(s, a) for every pair: ``[n_cells, 4]``."""
+        return self.intrinsic(torch.arange(self.world.n_cells)).numpy()
+
+    def mean_surprise_by_cell(self) -> np.ndarray:
+        return self.surprise_sum / np.maximum(self.surprise_count, 1)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "intrinsic": self.intrinsic.state_dict(),
+            "values": self.values.state_dict(),
+            "replay": self.replay.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "seen_next": {f"{s},{a}": nxt for (s, a), nxt in self.seen_next.items()},
+            "visits": self.visits.copy(),
+            "surprise_sum": self.surprise_sum.copy(),
+            "surprise_count": self.surprise_count.copy(),
+            "steps": self.steps,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.intrinsic.load_state_dict(state["intrinsic"])
+        self.values.load_state_dict(state["values"])
+        self.replay.load_state_dict(state["replay"])
+        self.rng.bit_generator.state = state["rng"]
+        self.seen_next = {tuple(map(int, key.split(","))): list(v) for key, v in state["seen_next"].items()}
+        self.visits[:] = state["visits"]
+        self.surprise_sum[:] = state["surprise_sum"]
+        self.surprise_count[:] = state["surprise_count"]
+        self.steps = int(state["steps"])

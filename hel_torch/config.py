@@ -1,0 +1,87 @@
+"""The run configuration: every constant of the method, typed, with its default and range.
+
+Loaded once at the edge (``hel-train --config x.yaml key=value ...``) by
+:func:`hel_torch.configtools.load_config`; the rest of the code trusts it. Names follow the
+paper where it names the quantity (K, N, α, γ, η), with the equation or algorithm line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from hel_torch.configtools import field_range
+
+
+@dataclass
+class EnvConfig:
+    id: str = "hel_torch/HouseholdExplore-10x10-v0"
+    map_file: str | None = field_range(None, help="a map file to use instead of the id's built-in map")
+    slip: float = field_range(0.2, ge=0.0, le=1.0, help="probability of moving perpendicular to the intent")
+
+
+@dataclass
+class ModelConfig:
+    features: Literal["onehot", "compact"] = "onehot"
+    lr: float = field_range(1.0, gt=0.0, help="SGD step of the transition model's log-likelihood")
+    batch_size: int = field_range(32, ge=1, help="replayed transitions per model update (one update per step)")
+    prob_floor: float = field_range(1e-12, gt=0.0, lt=1.0, help="log-probabilities are floored at log(prob_floor)")
+
+
+@dataclass
+class IntrinsicConfig:
+    """r_int (Eqs. 9–11): start value and the α rule."""
+
+    initial: float = field_range(1.0, gt=0.0, le=1.0, help="r_int of an unvisited pair")
+    alpha: float = field_range(0.05, gt=0.0, lt=1.0, help="α of Eq. 11 while r_int > threshold")
+    threshold: float = field_range(0.1, gt=0.0, lt=1.0, help="r_int below which α shrinks (Eq. 11)")
+    shrink: float = field_range(0.5, gt=0.0, lt=1.0, help="largest fraction of r_int one update may remove")
+    floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read (compact features only reach it)")
+
+
+@dataclass
+class PlanningConfig:
+    """Exploration values θ_int by gradient value iteration (Alg. 2, lines 11–18)."""
+
+    gamma: float = field_range(0.95, gt=0.0, lt=1.0, help="discount γ")
+    every: int = field_range(100, ge=1, help="K: re-plan the exploration policy every K steps (Alg. 1 l. 12)")
+    iterations: int = field_range(30, ge=1, help="N: value-iteration sweeps per re-plan (Alg. 2 l. 12)")
+    lr: float = field_range(1.0, gt=0.0, le=1.0, help="step of the value update (Alg. 2 l. 14)")
+    optimistic: bool = field_range(
+        True, help="θ_int^0 gives every state the value of r_int = initial forever, initial/(1-γ)"
+    )
+
+
+@dataclass
+class ReplayConfig:
+    capacity: int = field_range(100_000, ge=1, help="transitions kept; the oldest are overwritten")
+
+
+@dataclass
+class EvalConfig:
+    every: int = field_range(1000, ge=1, help="M: evaluate and log every M steps")
+    samples_per_pair: int = field_range(4, ge=1, help="evaluation draws from Q per state-action pair")
+    seed: int = field_range(12345, ge=0, help="seed of the evaluation set (shared by all runs)")
+    images: bool = field_range(True, help="draw visit counts, r_int and surprise on the map")
+
+
+@dataclass
+class RunConfig:
+    total_steps: int = field_range(20_000, ge=1, help="environment steps of the run")
+    checkpoint_every: int = field_range(5_000, ge=1, help="C: write a checkpoint every C steps")
+    out_dir: str = "runs"
+    threads: int = field_range(1, ge=1, help="torch intra-op threads")
+    progress: bool = True
+
+
+@dataclass
+class TrainConfig:
+    agent: Literal["surprise", "random"] = "surprise"
+    seed: int = field_range(0, ge=0)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    intrinsic: IntrinsicConfig = field(default_factory=IntrinsicConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    run: RunConfig = field(default_factory=RunConfig)

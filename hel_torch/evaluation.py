@@ -1,0 +1,54 @@
+"""What is measured (paper §5.2; SPEC "What is measured").
+
+On a fixed evaluation set D of (s, a, s') drawn from the true dynamics, ``samples_per_pair``
+draws for every state–action pair with a fixed seed:
+
+* model loss ℓ(P; D) = −(1/|D|) Σ log P(s'|s, a),
+* model accuracy P̄(D) = (1/|D|) Σ P(s'|s, a),
+* exact mean KL(Q‖P) over all state–action pairs, from the world's true Q.
+
+The set depends only on the world and the seed, so every run and every explorer is measured on
+the same D.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hel_torch.envs.world import N_ACTIONS, World
+from hel_torch.transition_model import TransitionModel
+
+
+class ModelEvaluator:
+    def __init__(self, world: World, samples_per_pair: int = 4, seed: int = 12345, chunk: int = 256):
+        self.world = world
+        n = world.n_cells
+        rng = np.random.default_rng(seed)
+        cells = np.repeat(np.arange(n), N_ACTIONS * samples_per_pair)
+        actions = np.tile(np.repeat(np.arange(N_ACTIONS), samples_per_pair), n)
+        self.samples_per_pair = samples_per_pair
+        self.eval_next = torch.from_numpy(world.step_cells(cells, actions, rng).reshape(n, N_ACTIONS, -1))
+        next_cells, probs = world.true_transitions()
+        self.q_next = torch.from_numpy(next_cells)
+        self.q_probs = torch.from_numpy(probs)
+        self.q_log = torch.where(self.q_probs > 0, self.q_probs.log(), torch.zeros(()))
+        self.chunk = chunk
+
+    @torch.no_grad()
+    def __call__(self, model: TransitionModel) -> dict[str, float]:
+        n = self.world.n_cells
+        log_lik = 0.0
+        lik = 0.0
+        kl = 0.0
+        for start in range(0, n, self.chunk):
+            cells = torch.arange(start, min(start + self.chunk, n))
+            log_p = model.log_probs_all_actions(cells).double()  # [c, A, n]
+            at_eval = log_p.gather(2, self.eval_next[cells])
+            log_lik += float(at_eval.sum())
+            lik += float(at_eval.exp().sum())
+            at_q = log_p.gather(2, self.q_next[cells])
+            q = self.q_probs[cells]
+            kl += float((q * (self.q_log[cells] - at_q)).sum())
+        size = n * N_ACTIONS * self.samples_per_pair
+        return {"loss": -log_lik / size, "accuracy": lik / size, "kl": kl / (n * N_ACTIONS)}

@@ -1,0 +1,77 @@
+"""A bounded replay buffer of transitions (s, a, s') as cell indices, sampled uniformly.
+
+Storage is preallocated, so memory is fixed by ``capacity`` however long a run is; once full,
+the oldest transition is overwritten. Sampling uses the buffer's own generator, whose state is
+part of :meth:`state_dict` so that a resumed run draws the same minibatches.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, seed: int):
+        if capacity < 1:
+            raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+        self.capacity = capacity
+        self.cells = np.zeros(capacity, dtype=np.int64)
+        self.actions = np.zeros(capacity, dtype=np.int64)
+        self.next_cells = np.zeros(capacity, dtype=np.int64)
+        self.size = 0
+        self.cursor = 0
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, cell: int, action: int, next_cell: int) -> None:
+        i = self.cursor
+        self.cells[i], self.actions[i], self.next_cells[i] = cell, action, next_cell
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A uniform minibatch (with replacement) of (cells, actions, next_cells) tensors."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        index = self.rng.integers(0, self.size, size=batch_size)
+        return (
+            torch.from_numpy(self.cells[index]),
+            torch.from_numpy(self.actions[index]),
+            torch.from_numpy(self.next_cells[index]),
+        )
+
+    def transitions(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every stored transition (views, oldest first not guaranteed)."""
+        n = self.size
+        return (
+            torch.from_numpy(self.cells[:n]),
+            torch.from_numpy(self.actions[:n]),
+            torch.from_numpy(self.next_cells[:n]),
+        )
+
+    def states(self) -> torch.Tensor:
+        """The distinct cells the buffer mentions, as states or next states (sorted)."""
+        n = self.size
+        return torch.from_numpy(np.unique(np.concatenate([self.cells[:n], self.next_cells[:n]])))
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {
+            "capacity": self.capacity,
+            "cells": self.cells[:n].copy(),
+            "actions": self.actions[:n].copy(),
+            "next_cells": self.next_cells[:n].copy(),
+            "cursor": self.cursor,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["capacity"] != self.capacity:
+            raise ValueError(f"checkpoint replay capacity {state['capacity']} != configured {self.capacity}")
+        n = len(state["cells"])
+        self.cells[:n], self.actions[:n], self.next_cells[:n] = state["cells"], state["actions"], state["next_cells"]
+        self.size, self.cursor = n, state["cursor"]
+        self.rng.bit_generator.state = state["rng"]

@@ -1,0 +1,238 @@
+"""``hel-train``: one exploration run, logged to TensorBoard, checkpointed, resumable.
+
+    hel-train --config configs/household_10x10.yaml seed=3 model.features=compact
+    hel-train --resume runs/HouseholdExplore-10x10-v0__surprise__3__1765530000
+
+Writes ``runs/<env>__<agent>__<seed>__<time>/``: TensorBoard events, ``config.yaml`` (the
+resolved config), ``checkpoint.pt`` (written atomically every ``run.checkpoint_every`` steps) and,
+when the run ends, ``final_metrics.json``. A bad config, override or map is one line on stderr
+and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import yaml
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import hel_torch  # noqa: F401  (registers the environments)
+from hel_torch.agent import ExplorationAgent
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import ConfigError, load_config, to_dict
+from hel_torch.envs import MapError
+from hel_torch.envs.render import draw_world
+from hel_torch.evaluation import ModelEvaluator
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.yaml"
+FINAL_METRICS = "final_metrics.json"
+
+
+def make_env(config: TrainConfig) -> gym.Env:
+    kwargs = {"slip": config.env.slip}
+    if config.env.map_file is not None:
+        kwargs["map_file"] = config.env.map_file
+    return gym.make(config.env.id, **kwargs)
+
+
+def new_run_dir(config: TrainConfig) -> Path:
+    """A fresh directory ``<env>__<agent>__<seed>__<time>``; never one that exists already."""
+    env_name = config.env.id.split("/")[-1]
+    base = Path(config.run.out_dir) / f"{env_name}__{config.agent}__{config.seed}__{int(time.time())}"
+    base.parent.mkdir(parents=True, exist_ok=True)
+    for suffix in range(1000):
+        path = base.with_name(base.name + (f"_{suffix}" if suffix else ""))
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"could not create a fresh run directory next to {base}")
+
+
+def hparams_markdown(config: TrainConfig) -> str:
+    rows = []
+
+    def walk(prefix: str, tree: dict) -> None:
+        for key, value in tree.items():
+            if isinstance(value, dict):
+                walk(f"{prefix}{key}.", value)
+            else:
+                rows.append(f"|{prefix}{key}|{value}|")
+
+    walk("", to_dict(config))
+    return "|param|value|\n|-|-|\n" + "\n".join(rows)
+
+
+def atomic_save(obj: object, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """Runs the loop of Alg. 1 for the configured explorer, from scratch or from a checkpoint."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path | None = None):
+        self.config = config
+        self.run_dir = run_dir
+        torch.set_num_threads(config.run.threads)
+        torch.manual_seed(config.seed)
+        self.env = make_env(config)
+        self.world = self.env.unwrapped.world
+        self.agent = ExplorationAgent(config, self.world)
+        self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
+        self.cell, _ = self.env.reset(seed=config.seed)
+        self.agent.start(self.cell)
+        self.step = 0
+        self.window_surprise = 0.0
+        self.window_steps = 0
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "step": self.step,
+            "cell": self.cell,
+            "env_rng": self.env.unwrapped.np_random.bit_generator.state,
+            "agent": self.agent.state_dict(),
+            "window": (self.window_surprise, self.window_steps),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.step, self.cell = int(state["step"]), int(state["cell"])
+        self.env.unwrapped.cell = self.cell
+        self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
+        self.agent.load_state_dict(state["agent"])
+        self.window_surprise, self.window_steps = state["window"]
+
+    def checkpoint(self) -> None:
+        atomic_save(self.state_dict(), self.run_dir / CHECKPOINT)
+
+    # -- logging -------------------------------------------------------------------------------
+    def metrics(self) -> dict[str, float]:
+        model = self.evaluator(self.agent.model)
+        r_int = self.agent.intrinsic_table()
+        return {
+            "model/loss": model["loss"],
+            "model/accuracy": model["accuracy"],
+            "model/kl": model["kl"],
+            "explore/visited_states": float(self.agent.visited_states()),
+            "explore/visited_fraction": self.agent.visited_states() / self.world.n_cells,
+            "intrinsic/surprise": self.window_surprise / max(self.window_steps, 1),
+            "intrinsic/reward_mean": float(r_int.mean()),
+            "intrinsic/reward_min": float(r_int.min()),
+            "replay/size": float(len(self.agent.replay)),
+        }
+
+    def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
+        metrics = self.metrics()
+        for tag, value in metrics.items():
+            writer.add_scalar(tag, value, self.step)
+        writer.add_scalar("charts/SPS", sps, self.step)
+        if self.config.eval.images:
+            pictures = {
+                "maps/visits": (self.agent.visits, True),
+                "maps/intrinsic_reward": (self.agent.intrinsic_table().mean(1), False),
+                "maps/surprise": (self.agent.mean_surprise_by_cell(), False),
+            }
+            for tag, (values, log_scale) in pictures.items():
+                image = draw_world(self.world, cell_values=values, log_scale=log_scale)
+                writer.add_image(tag, image, self.step, dataformats="HWC")
+        self.window_surprise, self.window_steps = 0.0, 0
+        return metrics
+
+    # -- the loop ------------------------------------------------------------------------------
+    def train(self) -> dict[str, float]:
+        cfg = self.config.run
+        resumed = self.step > 0
+        writer = SummaryWriter(str(self.run_dir), purge_step=self.step if resumed else None)
+        if not resumed:
+            writer.add_text("hyperparameters", hparams_markdown(self.config))
+            self.log(writer, sps=0.0)
+        bar = tqdm(total=cfg.total_steps, initial=self.step, disable=not cfg.progress, unit="step",
+                   dynamic_ncols=True, mininterval=1.0)
+        clock, clock_step = time.perf_counter(), self.step
+        metrics: dict[str, float] = {}
+        while self.step < cfg.total_steps:
+            action = self.agent.act(self.cell)
+            next_cell, *_ = self.env.step(action)
+            self.window_surprise += self.agent.observe(self.cell, action, next_cell)
+            self.window_steps += 1
+            self.cell = next_cell
+            self.step += 1
+            bar.update(1)
+            if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
+                sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)
+                metrics = self.log(writer, sps)
+                bar.set_postfix(SPS=f"{sps:,.0f}", visited=int(metrics["explore/visited_states"]),
+                                acc=f"{metrics['model/accuracy']:.3f}")
+                clock, clock_step = time.perf_counter(), self.step
+            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.total_steps:
+                self.checkpoint()
+        bar.close()
+        writer.close()
+        if not metrics:
+            metrics = self.metrics()
+        metrics = {**metrics, "step": self.step}
+        (self.run_dir / FINAL_METRICS).write_text(json.dumps(metrics, indent=2) + "\n")
+        return metrics
+
+
+def start_run(config: TrainConfig) -> Trainer:
+    """A new run: a fresh directory with the resolved config in it."""
+    trainer = Trainer(config)  # builds the env first, so a bad map leaves no directory behind
+    trainer.run_dir = new_run_dir(config)
+    (trainer.run_dir / CONFIG).write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    return trainer
+
+
+def resume_run(run_dir: Path) -> Trainer:
+    """A killed run, continued from its last checkpoint (or from scratch if it never wrote one)."""
+    config = load_config(TrainConfig, run_dir / CONFIG)
+    trainer = Trainer(config, run_dir)
+    checkpoint = run_dir / CHECKPOINT
+    if checkpoint.exists():
+        trainer.load_state_dict(torch.load(checkpoint, weights_only=False))
+    return trainer
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hel-train", description="One Surprise-HEL exploration run.")
+    parser.add_argument("--config", type=Path, help="YAML run config (defaults for everything it omits)")
+    parser.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a killed run in RUN_DIR")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. seed=3 model.features=compact")
+    args = parser.parse_args(argv)
+    try:
+        if args.resume is not None:
+            if args.config is not None or args.overrides:
+                raise ConfigError("--resume takes the run's own config; drop --config and overrides")
+            if not (args.resume / CONFIG).is_file():
+                raise ConfigError(f"--resume {args.resume}: not a run directory (no {CONFIG})")
+            trainer = resume_run(args.resume)
+        else:
+            trainer = start_run(load_config(TrainConfig, args.config, args.overrides))
+    except (ConfigError, MapError) as err:
+        print(f"hel-train: {err}", file=sys.stderr)
+        return 2
+    except gym.error.Error as err:
+        print(f"hel-train: env.id: {err}", file=sys.stderr)
+        return 2
+    print(f"hel-train: writing {trainer.run_dir}", file=sys.stderr)
+    metrics = trainer.train()
+    summary = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k.startswith(("model/", "explore/visited_s")))
+    print(f"hel-train: done after {metrics['step']} steps: {summary}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
