@@ -70,7 +70,7 @@ class IntrinsicReward(nn.Module):
         if step:
             phi = self.features.encode(cells)[0]
             self.table.rows[:, action] += step * phi / phi.dot(phi)
-        return max(r + step, self.floor), a
+        return min(r, max(r + step, self.floor)), a
 
 
 def log_mass_of_seen(log_probs: torch.Tensor, seen_next: list[int]) -> float:

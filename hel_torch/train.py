@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
@@ -155,12 +154,20 @@ class Trainer:
     def train(self) -> dict[str, float]:
         cfg = self.config.run
         resumed = self.step > 0
-        writer = SummaryWriter(str(self.run_dir), purge_step=self.step if resumed else None)
+        # Events after the checkpoint's step were written by the killed process after it saved;
+        # TensorBoard drops them (purge_step) so that the resumed run writes each step once.
+        writer = SummaryWriter(str(self.run_dir), purge_step=self.step + 1 if resumed else None)
         if not resumed:
             writer.add_text("hyperparameters", hparams_markdown(self.config))
             self.log(writer, sps=0.0)
-        bar = tqdm(total=cfg.total_steps, initial=self.step, disable=not cfg.progress, unit="step",
-                   dynamic_ncols=True, mininterval=1.0)
+        bar = tqdm(
+            total=cfg.total_steps,
+            initial=self.step,
+            disable=not cfg.progress,
+            unit="step",
+            dynamic_ncols=True,
+            mininterval=1.0,
+        )
         clock, clock_step = time.perf_counter(), self.step
         metrics: dict[str, float] = {}
         while self.step < cfg.total_steps:
@@ -174,10 +181,14 @@ class Trainer:
             if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
                 sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)
                 metrics = self.log(writer, sps)
-                bar.set_postfix(SPS=f"{sps:,.0f}", visited=int(metrics["explore/visited_states"]),
-                                acc=f"{metrics['model/accuracy']:.3f}")
+                bar.set_postfix(
+                    SPS=f"{sps:,.0f}",
+                    visited=int(metrics["explore/visited_states"]),
+                    acc=f"{metrics['model/accuracy']:.3f}",
+                )
                 clock, clock_step = time.perf_counter(), self.step
             if self.step % cfg.checkpoint_every == 0 or self.step == cfg.total_steps:
+                writer.flush()  # what the checkpoint has seen logged is on disk before it is
                 self.checkpoint()
         bar.close()
         writer.close()

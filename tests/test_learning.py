@@ -1,0 +1,205 @@
+"""Features, the transition model, the intrinsic reward and value iteration, against numbers."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hel_torch.envs import World
+from hel_torch.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
+from hel_torch.intrinsic_reward import IntrinsicReward, alpha_rule, log_mass_of_seen
+from hel_torch.replay import ReplayBuffer
+from hel_torch.transition_model import TransitionModel
+from hel_torch.value_iteration import LinearValues
+
+
+class DenseOneHot(Features):
+    """One-hot features that models must multiply, not gather: the reference for the gather path."""
+
+    one_hot = False
+    active = 1
+
+    def __init__(self, n):
+        self.dim = n
+        self.table = torch.eye(n)
+
+    def encode(self, cells):
+        return self.table[cells]
+
+
+@pytest.fixture(scope="module")
+def fourrooms():
+    return World.from_map("fourrooms")
+
+
+def random_batch(world, size, seed):
+    rng = np.random.default_rng(seed)
+    cells = rng.integers(0, world.n_cells, size)
+    actions = rng.integers(0, 4, size)
+    next_cells = world.step_cells(cells, actions, rng)
+    return torch.from_numpy(cells), torch.from_numpy(actions), torch.from_numpy(next_cells)
+
+
+def test_compact_features(fourrooms):
+    phi = CompactFeatures(fourrooms)
+    assert phi.dim == 13 + 13 + 4 + 1
+    encoded = phi.encode(torch.arange(fourrooms.n_cells))
+    assert (encoded.sum(1) == 3).all()
+    r, c = fourrooms.rc(fourrooms.start_cell)
+    assert encoded[fourrooms.start_cell].nonzero().flatten().tolist() == [r, 13 + c, 26 + 1]
+    door = fourrooms.subgoals["H1"]
+    assert encoded[door, 26] == 1  # doorways use room slot 0
+
+
+def test_gather_path_equals_dense_path(fourrooms):
+    """One-hot models read and update by gathering; a dense matmul must give the same numbers."""
+    n = fourrooms.n_cells
+    gather, dense = OneHotFeatures(n), DenseOneHot(n)
+    models = [TransitionModel(f, n, 4, lr=0.7) for f in (gather, dense)]
+    lins = [FeatureLinear(f, 5, bias=True, init=0.3) for f in (gather, dense)]
+    for step in range(20):
+        cells, actions, next_cells = random_batch(fourrooms, 32, seed=step)
+        losses = [m.learn(cells, actions, next_cells) for m in models]
+        assert losses[0] == pytest.approx(losses[1], abs=1e-6)
+        grad = torch.randn(32, 5, generator=torch.Generator().manual_seed(step))
+        for lin in lins:
+            lin.sgd_step(cells, grad, lr=0.5)
+    probe = torch.arange(n)
+    torch.testing.assert_close(models[0].log_probs_all_actions(probe), models[1].log_probs_all_actions(probe))
+    torch.testing.assert_close(models[0].logits.rows, models[1].logits.rows)
+    torch.testing.assert_close(lins[0](probe), lins[1](probe))
+    torch.testing.assert_close(lins[0](probe), lins[0].dense(probe))
+    cells, actions, next_cells = random_batch(fourrooms, 64, seed=99)
+    torch.testing.assert_close(
+        models[0].log_prob(cells, actions, next_cells), models[1].log_prob(cells, actions, next_cells)
+    )
+    torch.testing.assert_close(models[0].expected_next_features(probe), models[1].expected_next_features(probe))
+
+
+def test_one_hot_sgd_step_is_the_tabular_update(fourrooms):
+    lin = FeatureLinear(OneHotFeatures(fourrooms.n_cells), 2)
+    cells = torch.tensor([3, 3, 7])
+    lin.sgd_step(cells, torch.tensor([[1.0, 0.0], [3.0, 2.0], [-1.0, 4.0]]), lr=1.0)
+    # cell 3 moves by minus the mean of its two errors, cell 7 by minus its own
+    torch.testing.assert_close(lin(torch.tensor([3, 7, 0])), torch.tensor([[-2.0, -1.0], [1.0, -4.0], [0.0, 0.0]]))
+
+
+def kl_true_vs_model(world, model):
+    next_cells, probs = world.true_transitions()
+    log_p = model.log_probs_all_actions(torch.arange(world.n_cells)).numpy()
+    at = np.take_along_axis(log_p, next_cells, axis=2)
+    q_log = np.where(probs > 0, np.log(np.where(probs > 0, probs, 1.0)), 0.0)
+    return float((probs * (q_log - at)).sum(-1).mean())
+
+
+@pytest.mark.parametrize("features", ["onehot", "compact"])
+def test_transition_model_learns_fourrooms(fourrooms, features):
+    """Replayed uniform transitions of FourRooms: the loss falls and KL(Q‖P) ends small.
+
+    One-hot can represent Q exactly; plain SGD on softmax logits removes the mass on impossible
+    next states only as 1/t, so after 3000 minibatches at lr 0.5 (≈230 updates per pair) we ask
+    mean KL below 0.2 nats (measured 0.146; 0.103 after 6000). Compact features cannot represent
+    Q exactly; they must still beat the uniform model (KL = log 104 − H(Q) ≈ 4.0): below 1.0.
+    """
+    n = fourrooms.n_cells
+    phi = OneHotFeatures(n) if features == "onehot" else CompactFeatures(fourrooms)
+    model = TransitionModel(phi, n, 4, lr=0.5)
+    replay = ReplayBuffer(50_000, seed=0)
+    for c, a, s2 in zip(*(t.tolist() for t in random_batch(fourrooms, 20_000, seed=1))):
+        replay.add(c, a, s2)
+    kl_start = kl_true_vs_model(fourrooms, model)
+    losses = [model.learn(*replay.sample(32)) for _ in range(3000)]
+    kl_end = kl_true_vs_model(fourrooms, model)
+    assert kl_start == pytest.approx(math.log(n) - 0.5, abs=0.3)
+    assert losses[0] == pytest.approx(math.log(n), abs=1e-5)
+    # Q's entropy is 0.64 nats per pair at slip 0.2: the floor the loss can reach.
+    assert np.mean(losses[-200:]) < (0.85 if features == "onehot" else 1.3)
+    assert kl_end < (0.2 if features == "onehot" else 1.0)
+    assert torch.isfinite(model.log_probs_all_actions(torch.arange(n))).all()
+    assert model.probs_all_actions(torch.arange(n)).min() > 0
+
+
+# -- intrinsic reward: Eq. 11 branches by hand (alpha 0.05, threshold 0.1, shrink 0.5) --------------
+@pytest.mark.parametrize(
+    "r_int, m, expected_alpha, expected_r",
+    [
+        (0.8, 0.5, 0.05, 0.8 + 0.05 * math.log(0.5)),  # r > 0.1: α = 0.05
+        (0.2, 1e-3, (0.2 - 0.05) / -math.log(1e-3), 0.05),  # r > 0.1, step capped at 0.5·threshold
+        (0.08, 0.9, 0.05, 0.08 + 0.05 * math.log(0.9)),  # r ≤ 0.1, small step: α = 0.05
+        (0.08, 0.01, 0.5 * 0.08 / -math.log(0.01), 0.04),  # r ≤ 0.1: at most half of r removed
+        (0.3, 1.0, 0.05, 0.3),  # m = 1: the model knows the pair, no change
+    ],
+)
+def test_alpha_rule_branches(r_int, m, expected_alpha, expected_r):
+    alpha = alpha_rule(r_int, math.log(m), alpha=0.05, threshold=0.1, shrink=0.5)
+    assert alpha == pytest.approx(expected_alpha, rel=1e-12)
+    assert r_int + alpha * math.log(m) == pytest.approx(expected_r, rel=1e-9)
+
+
+def test_intrinsic_update_applies_the_rule(fourrooms):
+    reward = IntrinsicReward(OneHotFeatures(fourrooms.n_cells), 4)
+    assert (reward(torch.arange(fourrooms.n_cells)) == 1.0).all()
+    new, alpha = reward.update(5, 2, math.log(0.25))
+    assert alpha == 0.05 and new == pytest.approx(1 + 0.05 * math.log(0.25), abs=1e-6)
+    row = reward(torch.tensor([5, 6]))
+    assert row[0, 2] == pytest.approx(new, abs=1e-6)
+    assert row[0, [0, 1, 3]].tolist() == [1.0, 1.0, 1.0] and (row[1] == 1.0).all()
+
+
+@pytest.mark.parametrize("features", ["onehot", "compact"])
+def test_intrinsic_reward_monotone_and_in_unit_interval(fourrooms, features):
+    phi = OneHotFeatures(fourrooms.n_cells) if features == "onehot" else CompactFeatures(fourrooms)
+    reward = IntrinsicReward(phi, 4)
+    rng = np.random.default_rng(0)
+    all_cells = torch.arange(fourrooms.n_cells)
+    before = reward(all_cells)
+    for _ in range(5000):
+        cell, action = int(rng.integers(fourrooms.n_cells)), int(rng.integers(4))
+        log_m = float(np.log(rng.uniform(1e-6, 1.0)))
+        old = float(reward(torch.tensor([cell]))[0, action])
+        new, _ = reward.update(cell, action, log_m)
+        assert 0.0 < new <= old <= 1.0, (new, old)
+        if features == "onehot":
+            assert new < old and float(reward(torch.tensor([cell]))[0, action]) == pytest.approx(new, abs=1e-6)
+    after = reward(all_cells)
+    assert (after <= before + 1e-7).all() and (after > 0).all() and (after <= 1).all()
+
+
+def test_log_mass_of_seen():
+    log_p = torch.log(torch.tensor([0.5, 0.2, 0.2, 0.1]))
+    assert log_mass_of_seen(log_p, [0, 3]) == pytest.approx(math.log(0.6), abs=1e-6)
+
+
+# -- gradient value iteration against exact dynamic programming -------------------------------------
+def exact_values(q_matrix, rewards, gamma, sweeps=2000):
+    v = np.zeros(q_matrix.shape[0])
+    for _ in range(sweeps):
+        v = (rewards + gamma * q_matrix @ v).max(1)
+    return v
+
+
+def test_value_iteration_matches_dynamic_programming(fourrooms):
+    """Known reward on FourRooms (1 for every action in the hallway H4, 0 elsewhere, plus a small
+    action-dependent term), true Q as the model: one-hot gradient VI with η = 1 is exact VI."""
+    n, gamma = fourrooms.n_cells, 0.9
+    q = fourrooms.transition_matrix(np.float64)
+    rewards = np.zeros((n, 4))
+    rewards[fourrooms.subgoals["H4"]] = 1.0
+    rewards += 0.01 * np.arange(4)
+    v_exact = exact_values(q, rewards, gamma)
+    values = LinearValues(OneHotFeatures(n))
+    cells = torch.arange(n)
+    next_features = gamma * torch.from_numpy(q).float()
+    residual = values.sweep(cells, torch.from_numpy(rewards).float(), next_features, lr=1.0, iterations=300)
+    assert residual < 1e-4
+    np.testing.assert_allclose(values(cells).numpy(), v_exact, atol=1e-3)
+    greedy = values.q_values(torch.from_numpy(rewards).float(), next_features).argmax(1).numpy()
+    exact_greedy = (rewards + gamma * q @ v_exact).argmax(1)
+    assert (greedy == exact_greedy).mean() > 0.98  # ties aside, the same policy
+
+
+def test_optimistic_initial_values(fourrooms):
+    for phi in (OneHotFeatures(fourrooms.n_cells), CompactFeatures(fourrooms)):
+        values = LinearValues(phi, initial_value=20.0)
+        torch.testing.assert_close(values(torch.arange(fourrooms.n_cells)), torch.full((fourrooms.n_cells,), 20.0))

@@ -1,0 +1,194 @@
+"""hel-train end to end: event files, determinism, kill and resume, bad input, m(s, a) -> 1."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import load_config
+from hel_torch.intrinsic_reward import log_mass_of_seen
+from hel_torch.train import Trainer, new_run_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+SCALAR_TAGS = {
+    "model/loss",
+    "model/accuracy",
+    "model/kl",
+    "explore/visited_states",
+    "intrinsic/surprise",
+    "intrinsic/reward_mean",
+    "charts/SPS",
+}
+
+
+def hel_train(*args, check=True):
+    cmd = [sys.executable, "-m", "hel_torch.train", *map(str, args)]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    if check:
+        assert out.returncode == 0, out.stderr
+    return out
+
+
+def only_run(out_dir: Path) -> Path:
+    runs = [p for p in out_dir.iterdir() if p.is_dir()]
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    hel_train("--config", SMOKE, f"run.out_dir={out}", "run.progress=false")
+    return only_run(out)
+
+
+def test_smoke_run_writes_events_config_checkpoint(smoke_run):
+    assert smoke_run.name.startswith("FourRooms-v0__surprise__0__")
+    assert {"config.yaml", "checkpoint.pt", "final_metrics.json"} <= {p.name for p in smoke_run.iterdir()}
+    acc = EventAccumulator(str(smoke_run), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    acc.Reload()
+    tags = acc.Tags()
+    assert SCALAR_TAGS <= set(tags["scalars"])
+    assert {"maps/visits", "maps/intrinsic_reward", "maps/surprise"} <= set(tags["images"])
+    steps = [e.step for e in acc.Scalars("model/accuracy")]
+    assert steps == [0, 200, 400, 600]
+    image = acc.Images("maps/visits")[-1]
+    assert image.width == 13 * 19 and image.height == 13 * 19  # 256 // 13 = 19 px per cell
+    text = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert "|model.lr|1.0|" in text and "|env.id|hel_torch/FourRooms-v0|" in text
+    accuracy = [v for _, v in sorted((e.step, e.value) for e in acc.Scalars("model/accuracy"))]
+    visited = [e.value for e in acc.Scalars("explore/visited_states")]
+    assert accuracy[-1] > accuracy[0] and visited == sorted(visited) and visited[-1] > 40
+    final = json.loads((smoke_run / "final_metrics.json").read_text())
+    assert final["step"] == 600 and final["model/accuracy"] == pytest.approx(accuracy[-1], rel=1e-6)
+
+
+def test_same_seed_same_scalars(smoke_run, tmp_path):
+    hel_train("--config", SMOKE, f"run.out_dir={tmp_path}", "run.progress=false")
+    first, second = scalars(smoke_run), scalars(only_run(tmp_path))
+    first.pop("charts/SPS"), second.pop("charts/SPS")
+    assert first == second
+    hel_train("--config", SMOKE, f"run.out_dir={tmp_path / 'other'}", "run.progress=false", "seed=1")
+    assert scalars(only_run(tmp_path / "other"))["model/loss"] != first["model/loss"]
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    args = [
+        "--config",
+        SMOKE,
+        "run.total_steps=4000",
+        "run.checkpoint_every=500",
+        "eval.every=500",
+        "run.progress=false",
+    ]
+    hel_train(*args, f"run.out_dir={tmp_path / 'whole'}")
+    whole = only_run(tmp_path / "whole")
+
+    cmd = [sys.executable, "-m", "hel_torch.train", *map(str, args), f"run.out_dir={tmp_path / 'killed'}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    checkpoint = None
+    while time.time() < deadline and proc.poll() is None:
+        runs = list((tmp_path / "killed").glob("*/checkpoint.pt")) if (tmp_path / "killed").exists() else []
+        if runs and torch.load(runs[0], weights_only=False)["step"] >= 1000:
+            checkpoint = runs[0]
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed = checkpoint.parent
+    assert not (killed / "final_metrics.json").exists()
+
+    hel_train("--resume", killed)
+    final_whole = json.loads((whole / "final_metrics.json").read_text())
+    final_resumed = json.loads((killed / "final_metrics.json").read_text())
+    assert final_resumed == final_whole
+    resumed_scalars, whole_scalars = scalars(killed), scalars(whole)
+    for tag in ("model/loss", "explore/visited_states"):
+        assert dict(resumed_scalars[tag]) == dict(whole_scalars[tag])
+
+
+BAD = {
+    "unknown key": (["model.lrr=0.5"], "hel-train: override: unknown key 'model.lrr' (did you mean 'model.lr'?)"),
+    "wrong type": (["model.lr=fast"], "hel-train: override: model.lr must be a number, got 'fast'"),
+    "out of range": (["env.slip=1.5"], "hel-train: override: env.slip must be <= 1.0, got 1.5"),
+    "bad choice": (["agent=greedy"], "hel-train: override: agent must be one of 'surprise', 'random', got 'greedy'"),
+    "syntax": (["model.lr"], "hel-train: override 'model.lr': expected KEY=VALUE"),
+    "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: Environment `Nope` doesn't exist in namespace"),
+    "missing map": (["env.map_file=/no/such/map.txt"], "hel-train: /no/such/map.txt: cannot read map file"),
+    "missing config": (["--config", "/no/such.yaml"], "hel-train: cannot read config '/no/such.yaml'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_one_line_and_exit_2(case, tmp_path):
+    args, message = BAD[case]
+    if "--config" not in args:
+        args = ["--config", SMOKE, *args]
+    out = hel_train(*args, f"run.out_dir={tmp_path}", check=False)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message), lines
+    assert not list(tmp_path.iterdir()), "a refused run must not leave a directory"
+
+
+def test_bad_yaml_file_names_the_line(tmp_path):
+    config = tmp_path / "bad.yaml"
+    config.write_text("model:\n  lr: 0.5\n  batch_size: [\n")
+    out = hel_train("--config", config, check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().startswith(f"hel-train: {config}:")
+
+
+def test_resume_refuses_a_non_run(tmp_path):
+    out = hel_train("--resume", tmp_path, check=False)
+    assert (
+        out.returncode == 2
+        and out.stderr.strip() == f"hel-train: --resume {tmp_path}: not a run directory (no config.yaml)"
+    )
+
+
+def test_runs_never_share_a_directory(tmp_path):
+    config = load_config(TrainConfig, SMOKE, [f"run.out_dir={tmp_path}"])
+    dirs = {new_run_dir(config) for _ in range(5)}
+    assert len(dirs) == 5 and all(d.is_dir() for d in dirs)
+
+
+def test_seen_mass_tends_to_one_as_the_model_learns():
+    """m(s, a) = Σ_{s' seen} P(s'|s, a) → 1 for pairs the agent has visited often."""
+    config = load_config(TrainConfig, SMOKE, ["run.progress=false"])
+    trainer = Trainer(config)
+    agent, cell = trainer.agent, trainer.cell
+    for _ in range(6000):
+        action = agent.act(cell)
+        next_cell, *_ = trainer.env.step(action)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+    visits = {}
+    for c, a in zip(agent.replay.cells[: len(agent.replay)], agent.replay.actions[: len(agent.replay)]):
+        visits[(int(c), int(a))] = visits.get((int(c), int(a)), 0) + 1
+    often = [pair for pair, count in visits.items() if count >= 30]
+    assert len(often) > 20
+    masses = []
+    for c, a in often:
+        log_p = agent.model.log_probs(torch.tensor([c]), torch.tensor([a]))[0]
+        masses.append(math.exp(log_mass_of_seen(log_p, agent.seen_next[(c, a)])))
+    assert min(masses) > 0.8 and sum(masses) / len(masses) > 0.95
