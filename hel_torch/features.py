@@ -31,10 +31,6 @@ class Features:
         """φ(s) for a batch of cells: ``[B] -> [B, dim]`` float32."""
         raise NotImplementedError
 
-    def counts(self, cells: torch.Tensor) -> torch.Tensor:
-        """Σ_b φ(s_b), how much each feature is active in a batch: ``[dim]``."""
-        return self.encode(cells).sum(0)
-
 
 class OneHotFeatures(Features):
     one_hot = True
@@ -47,6 +43,7 @@ class OneHotFeatures(Features):
         return nn.functional.one_hot(cells, self.dim).to(torch.float32)
 
     def counts(self, cells: torch.Tensor) -> torch.Tensor:
+        """How often each cell occurs in a batch: ``[dim]``."""
         return torch.bincount(cells, minlength=self.dim).to(torch.float32)
 
 

@@ -208,39 +208,30 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
 _MOVES = ((-1, 0), (1, 0), (0, -1), (0, 1))
 
 
-def _reachable(walls: np.ndarray, start: tuple[int, int]) -> np.ndarray:
-    seen = np.zeros_like(walls)
+def _reachable(blocked: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """The free squares 4-connected to ``start`` (the border is wall, so no bounds checks)."""
+    seen = np.zeros_like(blocked)
     seen[start] = True
     queue = deque([start])
     while queue:
         r, c = queue.popleft()
         for dr, dc in _MOVES:
             nr, nc = r + dr, c + dc
-            if not walls[nr, nc] and not seen[nr, nc]:
+            if not blocked[nr, nc] and not seen[nr, nc]:
                 seen[nr, nc] = True
                 queue.append((nr, nc))
     return seen
 
 
 def _rooms(walls: np.ndarray, door_cells: set[tuple[int, int]]) -> np.ndarray:
+    """Room number of every free square once doors are removed, in row-major order of first square."""
     blocked = walls.copy()
     for cell in door_cells:
         blocked[cell] = True
     rooms = np.zeros(walls.shape, dtype=np.int64)
-    count = 0
     for r, c in zip(*np.nonzero(~blocked)):
-        if rooms[r, c]:
-            continue
-        count += 1
-        rooms[r, c] = count
-        queue = deque([(r, c)])
-        while queue:
-            cr, cc = queue.popleft()
-            for dr, dc in _MOVES:
-                nr, nc = cr + dr, cc + dc
-                if not blocked[nr, nc] and not rooms[nr, nc]:
-                    rooms[nr, nc] = count
-                    queue.append((nr, nc))
+        if not rooms[r, c]:
+            rooms[_reachable(blocked, (r, c))] = rooms.max() + 1
     return rooms
 
 
