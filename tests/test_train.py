@@ -92,8 +92,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = [
         "--config",
         SMOKE,
-        "run.total_steps=4000",
-        "run.checkpoint_every=500",
+        "run.total_steps=8000",
+        "run.checkpoint_every=1000",
         "eval.every=500",
         "run.progress=false",
     ]
@@ -106,7 +106,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     checkpoint = None
     while time.time() < deadline and proc.poll() is None:
         runs = list((tmp_path / "killed").glob("*/checkpoint.pt")) if (tmp_path / "killed").exists() else []
-        if runs and torch.load(runs[0], weights_only=False)["step"] >= 1000:
+        if runs and torch.load(runs[0], weights_only=False)["step"] >= 2000:
             checkpoint = runs[0]
             break
         time.sleep(0.05)
