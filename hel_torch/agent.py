@@ -2,7 +2,7 @@
 
 One :class:`ExplorationAgent` per run. What it learns from a step is the same for every
 explorer (Alg. 1 line 4: the transition model and the intrinsic reward learn every step); the
-explorer only decides what to do next:
+explorer only decides what to do next (``EXPLORERS``):
 
 * ``surprise``: greedy over primitives under Q_int (Alg. 2 line 2), re-planned every K steps;
 * ``random``: uniform over primitives.
@@ -23,6 +23,31 @@ from hel_torch.value_iteration import LinearValues
 
 # Ties in Q (common early, when many pairs are unvisited) are broken by noise this small.
 TIE_BREAK_NOISE = 1e-9
+
+
+class RandomExplorer:
+    """Uniform over primitives; never plans."""
+
+    def act(self, agent: ExplorationAgent, cell: int) -> int:
+        return int(agent.rng.integers(N_ACTIONS))
+
+    def after_step(self, agent: ExplorationAgent) -> None:
+        pass
+
+
+class SurpriseExplorer:
+    """Greedy under Q_int (Alg. 2 line 2); the policy is re-planned every K steps (Alg. 1 l. 12)."""
+
+    def act(self, agent: ExplorationAgent, cell: int) -> int:
+        q = agent.q_values(torch.tensor([cell]))[0].numpy()
+        return int(np.argmax(q + TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)))
+
+    def after_step(self, agent: ExplorationAgent) -> None:
+        if agent.steps % agent.config.planning.every == 0:
+            agent.plan()
+
+
+EXPLORERS = {"surprise": SurpriseExplorer, "random": RandomExplorer}
 
 
 class ExplorationAgent:
@@ -46,6 +71,8 @@ class ExplorationAgent:
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
+        self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
+        self.explorer = EXPLORERS[config.agent]()
 
     # -- acting --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -55,10 +82,7 @@ class ExplorationAgent:
         return self.values.q_values(self.intrinsic(cells), next_features)
 
     def act(self, cell: int) -> int:
-        if self.config.agent == "random":
-            return int(self.rng.integers(N_ACTIONS))
-        q = self.q_values(torch.tensor([cell]))[0].numpy()
-        return int(np.argmax(q + TIE_BREAK_NOISE * self.rng.random(N_ACTIONS)))
+        return self.explorer.act(self, cell)
 
     # -- learning ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -80,8 +104,7 @@ class ExplorationAgent:
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
         self.steps += 1
-        if self.config.agent == "surprise" and self.steps % self.config.planning.every == 0:
-            self.plan()
+        self.explorer.after_step(self)
         return surprise
 
     def start(self, cell: int) -> None:
@@ -89,12 +112,12 @@ class ExplorationAgent:
         self.visits[cell] += 1
 
     @torch.no_grad()
-    def plan(self) -> float:
+    def plan(self) -> None:
         """Update the exploration policy by gradient value iteration over replayed states."""
         p = self.config.planning
         states = self.replay.states()
         next_features = p.gamma * self.model.expected_next_features(states)
-        return self.values.sweep(states, self.intrinsic(states), next_features, p.lr, p.iterations)
+        self.planning_residual = self.values.sweep(states, self.intrinsic(states), next_features, p.lr, p.iterations)
 
     # -- what is logged ------------------------------------------------------------------------
     def visited_states(self) -> int:
@@ -121,6 +144,7 @@ class ExplorationAgent:
             "surprise_sum": self.surprise_sum.copy(),
             "surprise_count": self.surprise_count.copy(),
             "steps": self.steps,
+            "planning_residual": self.planning_residual,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -134,3 +158,4 @@ class ExplorationAgent:
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])
+        self.planning_residual = float(state["planning_residual"])

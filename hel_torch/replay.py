@@ -43,15 +43,6 @@ class ReplayBuffer:
             torch.from_numpy(self.next_cells[index]),
         )
 
-    def transitions(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Every stored transition (views, oldest first not guaranteed)."""
-        n = self.size
-        return (
-            torch.from_numpy(self.cells[:n]),
-            torch.from_numpy(self.actions[:n]),
-            torch.from_numpy(self.next_cells[:n]),
-        )
-
     def states(self) -> torch.Tensor:
         """The distinct cells the buffer mentions, as states or next states (sorted)."""
         n = self.size

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
@@ -93,14 +95,17 @@ class Trainer:
         self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
         self.cell, _ = self.env.reset(seed=config.seed)
         self.agent.start(self.cell)
-        self.step = 0
         self.window_surprise = 0.0
         self.window_steps = 0
+
+    @property
+    def step(self) -> int:
+        """Environment steps taken so far (the agent counts them: it learns from each)."""
+        return self.agent.steps
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
-            "step": self.step,
             "cell": self.cell,
             "env_rng": self.env.unwrapped.np_random.bit_generator.state,
             "agent": self.agent.state_dict(),
@@ -108,7 +113,7 @@ class Trainer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.step, self.cell = int(state["step"]), int(state["cell"])
+        self.cell = int(state["cell"])
         self.env.unwrapped.cell = self.cell
         self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
         self.agent.load_state_dict(state["agent"])
@@ -118,30 +123,35 @@ class Trainer:
         atomic_save(self.state_dict(), self.run_dir / CHECKPOINT)
 
     # -- logging -------------------------------------------------------------------------------
-    def metrics(self) -> dict[str, float]:
+    def metrics(self, r_int: np.ndarray | None = None) -> dict[str, float]:
         model = self.evaluator(self.agent.model)
-        r_int = self.agent.intrinsic_table()
-        return {
+        r_int = self.agent.intrinsic_table() if r_int is None else r_int
+        visited = self.agent.visited_states()
+        metrics = {
             "model/loss": model["loss"],
             "model/accuracy": model["accuracy"],
             "model/kl": model["kl"],
-            "explore/visited_states": float(self.agent.visited_states()),
-            "explore/visited_fraction": self.agent.visited_states() / self.world.n_cells,
+            "explore/visited_states": float(visited),
+            "explore/visited_fraction": visited / self.world.n_cells,
             "intrinsic/surprise": self.window_surprise / max(self.window_steps, 1),
             "intrinsic/reward_mean": float(r_int.mean()),
             "intrinsic/reward_min": float(r_int.min()),
             "replay/size": float(len(self.agent.replay)),
         }
+        if not math.isnan(self.agent.planning_residual):  # NaN until the first re-plan
+            metrics["planning/residual"] = self.agent.planning_residual
+        return metrics
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
-        metrics = self.metrics()
+        r_int = self.agent.intrinsic_table()
+        metrics = self.metrics(r_int)
         for tag, value in metrics.items():
             writer.add_scalar(tag, value, self.step)
         writer.add_scalar("charts/SPS", sps, self.step)
         if self.config.eval.images:
             pictures = {
                 "maps/visits": (self.agent.visits, True),
-                "maps/intrinsic_reward": (self.agent.intrinsic_table().mean(1), False),
+                "maps/intrinsic_reward": (r_int.mean(1), False),
                 "maps/surprise": (self.agent.mean_surprise_by_cell(), False),
             }
             for tag, (values, log_scale) in pictures.items():
@@ -176,7 +186,6 @@ class Trainer:
             self.window_surprise += self.agent.observe(self.cell, action, next_cell)
             self.window_steps += 1
             self.cell = next_cell
-            self.step += 1
             bar.update(1)
             if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
                 sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)

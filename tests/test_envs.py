@@ -57,8 +57,15 @@ def test_render_modes(env_id):
     robot = image[r * px + px // 2, c * px + px // 2]
     assert tuple(robot) == hel_torch.envs.render.ROBOT_RGB
     assert tuple(image[0, 0]) == hel_torch.envs.render.WALL_RGB
-    image_env.step(3)
-    assert not np.array_equal(image, image_env.render()) or image_env.unwrapped.cell == world.start_cell
+
+    moving = gym.make(env_id, render_mode="rgb_array", slip=0.0)
+    moving.reset(seed=0)
+    before = moving.render()
+    moving.step(1)  # down, no slip: the start's lower neighbour is free on every map
+    after = moving.render()
+    centre = lambda img, row, col: tuple(img[row * px + px // 2, col * px + px // 2])  # noqa: E731
+    assert centre(before, r, c) == hel_torch.envs.render.ROBOT_RGB != centre(after, r, c)
+    assert centre(after, r + 1, c) == hel_torch.envs.render.ROBOT_RGB
 
 
 def test_bad_render_mode_is_refused():

@@ -28,6 +28,7 @@ SCALAR_TAGS = {
     "intrinsic/surprise",
     "intrinsic/reward_mean",
     "charts/SPS",
+    "planning/residual",
 }
 
 
@@ -106,7 +107,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     checkpoint = None
     while time.time() < deadline and proc.poll() is None:
         runs = list((tmp_path / "killed").glob("*/checkpoint.pt")) if (tmp_path / "killed").exists() else []
-        if runs and torch.load(runs[0], weights_only=False)["step"] >= 2000:
+        if runs and torch.load(runs[0], weights_only=False)["agent"]["steps"] >= 2000:
             checkpoint = runs[0]
             break
         time.sleep(0.05)
