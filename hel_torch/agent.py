@@ -77,9 +77,12 @@ class ExplorationAgent:
     # -- acting --------------------------------------------------------------------------------
     @torch.no_grad()
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
-        """Q_int(s, a) = r_int(s, a) + γ E_P[θᵀφ(s')|s, a] over primitives: ``[B, 4]``."""
-        next_features = self.config.planning.gamma * self.model.expected_next_features(cells)
-        return self.values.q_values(self.intrinsic(cells), next_features)
+        """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]``."""
+        return self._primitive_q(self.intrinsic(cells), self.model.probs_all_actions(cells))(self.values.all_values())
+
+    def _primitive_q(self, rewards: torch.Tensor, probs: torch.Tensor):
+        gamma = self.config.planning.gamma
+        return lambda v_all: rewards + gamma * probs @ v_all
 
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
@@ -116,8 +119,8 @@ class ExplorationAgent:
         """Update the exploration policy by gradient value iteration over replayed states."""
         p = self.config.planning
         states = self.replay.states()
-        next_features = p.gamma * self.model.expected_next_features(states)
-        self.planning_residual = self.values.sweep(states, self.intrinsic(states), next_features, p.lr, p.iterations)
+        q_of_values = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
+        self.planning_residual = self.values.sweep(states, q_of_values, p.lr, p.iterations)
 
     # -- what is logged ------------------------------------------------------------------------
     def visited_states(self) -> int:

@@ -1,21 +1,25 @@
-"""Gradient value iteration with linear values (Alg. 2, lines 11–18; SPEC item 5).
+"""Gradient value iteration with linear values (Alg. 2, lines 11–18 and 20–29; SPEC item 5).
 
-V(s) = θᵀφ(s) with θ an ``nn.Linear(dim, 1)``. For a set of choices c (primitives now, options
-later) with reward r_c(s) and discounted next-feature vector P^c φ(s),
+V(s) = θᵀφ(s) with θ an ``nn.Linear(dim, 1)``. For a set of choices c (primitives and options)
+with reward r_c(s) and discounted next-feature vector P^c φ(s),
 
-    Q(s, c) = r_c(s) + (P^c φ(s))ᵀ θ,
+    Q(s, c) = r_cᵀ U^c φ(s) + (P^c φ(s))ᵀ θ,
 
-and each sweep moves θ toward max_c Q(s, c) at every replayed state (Alg. 2, line 14):
+and each sweep moves θ toward max_c Q(s, c) at every state of the sweep (Alg. 2, line 14):
 
     θ ← θ + η [max_c Q(s, c) − θᵀφ(s)] φ(s).
 
-The sweep is batched over states (a Jacobi sweep) with the per-feature normalised step of
-:class:`~hel_torch.features.FeatureLinear`; with one-hot features and η = 1 it is exact value
-iteration on the learned model. For a primitive a, P^a φ(s) = γ E_P[φ(s')|s, a] (γ is folded in
-here once; SPEC item 5 says not to discount twice).
+Because (P^c φ(s))ᵀθ = Σ_{s'} [P^c]_{s'} V(s'), callers give Q as a function of the values of
+all cells (:meth:`LinearValues.all_values`), which works the same for every feature map and
+never builds next-feature tensors. The sweep is batched over states (a Jacobi sweep) with the
+per-feature normalised step of :class:`~hel_torch.features.FeatureLinear`; with one-hot
+features and η = 1 it is exact value iteration on the model. For a primitive a, U^a φ(s) = φ(s)
+and P^a φ(s) = γ E_P[φ(s')|s, a]: γ is folded into P once (SPEC item 5).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -28,6 +32,7 @@ class LinearValues(nn.Module):
 
     def __init__(self, features: Features, initial_value: float = 0.0):
         super().__init__()
+        self.features = features
         self.theta = FeatureLinear(features, 1)
         with torch.no_grad():
             self.theta.rows.fill_(initial_value / features.active)  # V(s) = initial_value everywhere
@@ -41,24 +46,26 @@ class LinearValues(nn.Module):
         """V(s) = θᵀφ(s): ``[B]``."""
         return self.theta(cells)[:, 0]
 
-    def q_values(self, rewards: torch.Tensor, discounted_next_features: torch.Tensor) -> torch.Tensor:
-        """Q(s, c) = r_c(s) + (P^c φ(s))ᵀθ for ``rewards [B, C]`` and ``P^c φ(s) [B, C, dim]``."""
-        return rewards + discounted_next_features @ self.vector
+    def all_values(self) -> torch.Tensor:
+        """V of every cell, ``[n_cells]`` (θ itself for one-hot features)."""
+        if self.features.one_hot:
+            return self.vector
+        return self.features.table @ self.vector
 
     @torch.no_grad()
     def sweep(
         self,
         cells: torch.Tensor,
-        rewards: torch.Tensor,
-        discounted_next_features: torch.Tensor,
+        q_of_values: Callable[[torch.Tensor], torch.Tensor],
         lr: float,
         iterations: int,
     ) -> float:
-        """``iterations`` sweeps of gradient value iteration over ``cells``; returns the last
-        sweep's largest |TD error| (0 when converged)."""
-        delta = torch.zeros(())
+        """``iterations`` sweeps over ``cells``; ``q_of_values(V_all) -> [B, C]`` gives Q(s, c)
+        for the batch (−inf for a choice not available at s). Returns the last sweep's largest
+        |TD error| (0 when converged)."""
+        delta = torch.zeros(0)
         for _ in range(iterations):
-            target = self.q_values(rewards, discounted_next_features).max(1).values
+            target = q_of_values(self.all_values()).max(1).values
             delta = target - self(cells)
             self.theta.sgd_step(cells, -delta[:, None], lr)
         return float(delta.abs().max()) if delta.numel() else 0.0

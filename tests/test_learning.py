@@ -190,13 +190,25 @@ def test_value_iteration_matches_dynamic_programming(fourrooms):
     v_exact = exact_values(q, rewards, gamma)
     values = LinearValues(OneHotFeatures(n))
     cells = torch.arange(n)
-    next_features = gamma * torch.from_numpy(q).float()
-    residual = values.sweep(cells, torch.from_numpy(rewards).float(), next_features, lr=1.0, iterations=300)
+    r, q_t = torch.from_numpy(rewards).float(), torch.from_numpy(q).float()
+
+    def q_of_values(v_all):
+        return r + gamma * q_t @ v_all
+
+    residual = values.sweep(cells, q_of_values, lr=1.0, iterations=300)
     assert residual < 1e-4
     np.testing.assert_allclose(values(cells).numpy(), v_exact, atol=1e-3)
-    greedy = values.q_values(torch.from_numpy(rewards).float(), next_features).argmax(1).numpy()
+    greedy = q_of_values(values.all_values()).argmax(1).numpy()
     exact_greedy = (rewards + gamma * q @ v_exact).argmax(1)
     assert (greedy == exact_greedy).mean() > 0.98  # ties aside, the same policy
+
+
+def test_compact_values_of_all_cells_match_per_cell_values(fourrooms):
+    values = LinearValues(CompactFeatures(fourrooms), initial_value=3.0)
+    with torch.no_grad():
+        values.theta.rows.normal_(generator=torch.Generator().manual_seed(0))
+    cells = torch.arange(fourrooms.n_cells)
+    torch.testing.assert_close(values.all_values(), values(cells))
 
 
 def test_optimistic_initial_values(fourrooms):
