@@ -4,11 +4,19 @@ One :class:`ExplorationAgent` per run. What it learns from a step is the same fo
 explorer (Alg. 1 line 4: the transition model and the intrinsic reward learn every step); the
 explorer only decides what to do next (``EXPLORERS``):
 
-* ``surprise``: greedy over primitives under Q_int (Alg. 2 line 2), re-planned every K steps;
+* ``surprise_hel``: Surprise-HEL (Alg. 2 lines 1–9): greedy over primitives and options under
+  Q_int, overridden by the available option whose goal area the model knows worst; options run
+  to termination (call-and-return, with an execution stack of nested options);
+* ``surprise``: the same without options (greedy over primitives), re-planned every K steps;
 * ``random``: uniform over primitives.
+
+Options are discovered and learned only by agents that use them (``surprise_hel``).
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -17,6 +25,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import make_features
 from hel_torch.intrinsic_reward import IntrinsicReward, log_mass_of_seen
+from hel_torch.options import Option, OptionSet
 from hel_torch.replay import ReplayBuffer
 from hel_torch.transition_model import TransitionModel
 from hel_torch.value_iteration import LinearValues
@@ -31,23 +40,84 @@ class RandomExplorer:
     def act(self, agent: ExplorationAgent, cell: int) -> int:
         return int(agent.rng.integers(N_ACTIONS))
 
-    def after_step(self, agent: ExplorationAgent) -> None:
+    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict, options: OptionSet) -> None:
         pass
 
 
-class SurpriseExplorer:
+class SurpriseExplorer(RandomExplorer):
     """Greedy under Q_int (Alg. 2 line 2); the policy is re-planned every K steps (Alg. 1 l. 12)."""
 
     def act(self, agent: ExplorationAgent, cell: int) -> int:
         q = agent.q_values(torch.tensor([cell]))[0].numpy()
         return int(np.argmax(q + TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)))
 
-    def after_step(self, agent: ExplorationAgent) -> None:
+    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         if agent.steps % agent.config.planning.every == 0:
             agent.plan()
 
 
-EXPLORERS = {"surprise": SurpriseExplorer, "random": RandomExplorer}
+@dataclass
+class Frame:
+    """One running option on the execution stack and the primitive steps it has taken."""
+
+    option: Option
+    steps: int = 0
+
+
+class HierarchicalExplorer(SurpriseExplorer):
+    """Surprise-HEL's choice (Alg. 2 lines 1–9) and the execution of options.
+
+    At a decision (no option running) the default is the greedy choice under Q_int over
+    primitives and available options; every available option o_i then replaces it when the mean
+    surprise of replayed transitions around o_i's goal exceeds that around the current choice
+    (around the robot for a primitive, around the goal for an option). A chosen option runs to
+    termination: its policy may call an inner option, which runs to its own termination before
+    the caller chooses again (call-and-return); an option stops at its goal, outside its
+    initiation set, or after ``options.max_steps`` steps.
+    """
+
+    def __init__(self) -> None:
+        self.stack: list[Frame] = []
+
+    def act(self, agent: ExplorationAgent, cell: int) -> int:
+        if not self.stack:
+            choice = agent.decide(cell)
+            if isinstance(choice, int):
+                return choice
+            self.stack.append(Frame(choice))
+        while True:
+            top = self.stack[-1].option
+            choice = top.choice(cell)
+            if choice < N_ACTIONS:
+                return choice
+            self.stack.append(Frame(agent.options.options[top.inner[choice - N_ACTIONS]]))
+
+    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        for frame in self.stack:
+            frame.steps += 1
+        limit = agent.config.options.max_steps
+        while self.stack and (self.stack[-1].option.terminates(next_cell) or self.stack[-1].steps >= limit):
+            frame = self.stack.pop()
+            stats = frame.option.stats
+            stats.executions += 1
+            stats.steps += frame.steps
+            stats.successes += int(next_cell == frame.option.goal)
+        super().after_step(agent, next_cell)
+
+    def state_dict(self) -> dict:
+        return {"stack": [(frame.option.name, frame.steps) for frame in self.stack]}
+
+    def load_state_dict(self, state: dict, options: OptionSet) -> None:
+        self.stack = [Frame(options.options[name], steps) for name, steps in state["stack"]]
+
+
+EXPLORERS = {"surprise_hel": HierarchicalExplorer, "surprise": SurpriseExplorer, "random": RandomExplorer}
 
 
 class ExplorationAgent:
@@ -73,6 +143,14 @@ class ExplorationAgent:
         self.steps = 0
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         self.explorer = EXPLORERS[config.agent]()
+        oc = config.options
+        self.uses_options = config.agent == "surprise_hel"
+        self.options = OptionSet(world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.lr)
+        # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
+        # what "the area the model knows worst" is measured on (Alg. 2 line 4).
+        self.area_surprise_sum = np.zeros(n)
+        self.area_surprise_count = np.zeros(n)
+        self.unknown_surprise = math.log(n)  # an area with no replayed transition: the untrained model's
 
     # -- acting --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -83,6 +161,50 @@ class ExplorationAgent:
     def _primitive_q(self, rewards: torch.Tensor, probs: torch.Tensor):
         gamma = self.config.planning.gamma
         return lambda v_all: rewards + gamma * probs @ v_all
+
+    def _option_q(self, option: Option, cells: torch.Tensor):
+        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
+        r_o(s) is the intrinsic reward of s averaged over actions."""
+        local = torch.from_numpy(option.local[cells.numpy()])
+        around = torch.from_numpy(option.cells)
+        reward = option.u.rows[local] @ self.intrinsic(around).mean(1)
+        p_rows = option.p.rows[local]
+        return lambda v_all: reward + p_rows @ v_all[around]
+
+    def available_options(self, cell: int) -> list[Option]:
+        return [o for o in self.options if o.available(cell)] if self.uses_options else []
+
+    def area_surprise(self, cell: int) -> float:
+        """Mean surprise of the replay sample's transitions from cells near ``cell`` (Alg. 2 l. 4).
+
+        A cell never visited has no transition to measure; the model knows it least of all, so it
+        counts as one transition with the surprise of the untrained model, log n_cells.
+        """
+        near = np.abs(self.world.cell_rc - self.world.cell_rc[cell]).sum(1) <= self.config.options.area_radius
+        unvisited = int((self.visits[near] == 0).sum())
+        count = self.area_surprise_count[near].sum() + unvisited
+        total = self.area_surprise_sum[near].sum() + unvisited * self.unknown_surprise
+        return float(total / count) if count else self.unknown_surprise
+
+    @torch.no_grad()
+    def decide(self, cell: int) -> int | Option:
+        """Alg. 2 lines 1–9: the greedy choice under Q_int, replaced by a more surprising option."""
+        options = self.available_options(cell)
+        cells = torch.tensor([cell])
+        v_all = self.values.all_values()
+        q = self.q_values(cells)[0].tolist() + [float(self._option_q(o, cells)(v_all)[0]) for o in options]
+        noise = TIE_BREAK_NOISE * self.rng.random(len(q))
+        best = int(np.argmax(np.array(q) + noise))
+        choice: int | Option = best if best < N_ACTIONS else options[best - N_ACTIONS]
+        surprise = self.area_surprise(cell if best < N_ACTIONS else choice.goal)
+        here = self.world.cell_rc[cell]
+        for option in options:
+            if np.abs(self.world.cell_rc[option.goal] - here).sum() <= self.config.options.area_radius:
+                continue  # its goal area is where the robot already is: nothing to go and see
+            option_surprise = self.area_surprise(option.goal)
+            if option_surprise > surprise:
+                choice, surprise = option, option_surprise
+        return choice
 
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
@@ -107,7 +229,11 @@ class ExplorationAgent:
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
         self.steps += 1
-        self.explorer.after_step(self)
+        if self.uses_options:
+            self.options.discover(next_cell)
+            if self.steps % self.config.options.every == 0:
+                self.options.update(self.model)
+        self.explorer.after_step(self, next_cell)
         return surprise
 
     def start(self, cell: int) -> None:
@@ -116,11 +242,37 @@ class ExplorationAgent:
 
     @torch.no_grad()
     def plan(self) -> None:
-        """Update the exploration policy by gradient value iteration over replayed states."""
+        """Update the exploration policy by gradient value iteration over replayed states, over
+        primitives and (for Surprise-HEL) the learned options available at each state."""
         p = self.config.planning
         states = self.replay.states()
-        q_of_values = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
+        primitive = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
+        with_options = []
+        for option in self.options if self.uses_options else []:
+            at = torch.tensor([option.available(int(s)) for s in states], dtype=torch.bool)
+            if at.any():
+                with_options.append((at, self._option_q(option, states[at])))
+
+        def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
+            q = primitive(v_all)
+            if not with_options:
+                return q
+            extra = torch.full((len(states), len(with_options)), -torch.inf)
+            for j, (at, option_q) in enumerate(with_options):
+                extra[at, j] = option_q(v_all)
+            return torch.cat([q, extra], 1)
+
         self.planning_residual = self.values.sweep(states, q_of_values, p.lr, p.iterations)
+        if self.uses_options:
+            self.refresh_area_surprise()
+
+    @torch.no_grad()
+    def refresh_area_surprise(self) -> None:
+        cells, actions, next_cells = self.replay.sample(self.config.options.area_samples)
+        surprise = -self.model.log_prob(cells, actions, next_cells).double().numpy()
+        n = self.world.n_cells
+        self.area_surprise_sum = np.bincount(cells.numpy(), weights=surprise, minlength=n)
+        self.area_surprise_count = np.bincount(cells.numpy(), minlength=n).astype(np.float64)
 
     # -- what is logged ------------------------------------------------------------------------
     def visited_states(self) -> int:
@@ -148,6 +300,9 @@ class ExplorationAgent:
             "surprise_count": self.surprise_count.copy(),
             "steps": self.steps,
             "planning_residual": self.planning_residual,
+            "options": self.options.state_dict(),
+            "explorer": self.explorer.state_dict(),
+            "area_surprise": (self.area_surprise_sum.copy(), self.area_surprise_count.copy()),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -162,3 +317,6 @@ class ExplorationAgent:
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])
         self.planning_residual = float(state["planning_residual"])
+        self.options.load_state_dict(state["options"])
+        self.explorer.load_state_dict(state["explorer"], self.options)
+        self.area_surprise_sum, self.area_surprise_count = (a.copy() for a in state["area_surprise"])

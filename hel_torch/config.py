@@ -53,6 +53,20 @@ class PlanningConfig:
 
 
 @dataclass
+class OptionsConfig:
+    """Options of Surprise-HEL (SPEC items 4, 6–8); used by agent ``surprise_hel``."""
+
+    every: int = field_range(500, ge=1, help="T: update intra-option policies and option models every T steps")
+    iterations: int = field_range(30, ge=1, help="value-iteration sweeps and TD sweeps per option update")
+    lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
+    successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
+    radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
+    area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
+    area_samples: int = field_range(4096, ge=1, help="replayed transitions that measure each area's surprise")
+    max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")
+
+
+@dataclass
 class ReplayConfig:
     capacity: int = field_range(100_000, ge=1, help="transitions kept; the oldest are overwritten")
 
@@ -76,12 +90,13 @@ class RunConfig:
 
 @dataclass
 class TrainConfig:
-    agent: Literal["surprise", "random"] = "surprise"
+    agent: Literal["surprise_hel", "surprise", "random"] = "surprise"
     seed: int = field_range(0, ge=0)
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     intrinsic: IntrinsicConfig = field(default_factory=IntrinsicConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
+    options: OptionsConfig = field(default_factory=OptionsConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     run: RunConfig = field(default_factory=RunConfig)

@@ -130,7 +130,7 @@ BAD = {
     "unknown key": (["model.lrr=0.5"], "hel-train: override: unknown key 'model.lrr' (did you mean 'model.lr'?)"),
     "wrong type": (["model.lr=fast"], "hel-train: override: model.lr must be a number, got 'fast'"),
     "out of range": (["env.slip=1.5"], "hel-train: override: env.slip must be <= 1.0, got 1.5"),
-    "bad choice": (["agent=greedy"], "hel-train: override: agent must be one of 'surprise', 'random', got 'greedy'"),
+    "bad choice": (["agent=greedy"], "hel-train: override: agent must be one of 'surprise_hel', 'surprise', 'random', got 'greedy'"),
     "syntax": (["model.lr"], "hel-train: override 'model.lr': expected KEY=VALUE"),
     "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: Environment `Nope` doesn't exist in namespace"),
     "missing map": (["env.map_file=/no/such/map.txt"], "hel-train: /no/such/map.txt: cannot read map file"),

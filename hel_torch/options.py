@@ -1,0 +1,283 @@
+"""Options: discovered skills with universal option models and intra-option policies.
+
+An option o (paper §3.2; Alg. 1 lines 5–8; SPEC item 6) is created on the first visit of a
+subgoal (a map label: g1..g10 and D1..D10 on Household, the hallways on FourRooms). Its goal is
+that cell; pseudo-reward and termination are the indicator of the goal, and it also terminates
+outside its initiation set I^o:
+
+* a doorway option from either room it joins ("o_D1: from room 4 to room 1");
+* a goal option from its own room, the rooms one doorway away and those doorways, so that its
+  policy can call doorway options (hierarchy, §4.4 step 5);
+* on a map without rooms (one room), the cells within ``radius`` steps (Manhattan) of the goal.
+
+**Local tables.** Everything an option learns lives on its local cells L^o = I^o plus the
+cells one move outside it (where it terminates). Its models U^o, P^o are
+``nn.Linear(|L|, |L|, bias=False)`` on local one-hot features, whatever features the explorer
+uses: memory is bounded by the initiation set, not by the world (SPEC: "an option's model only
+needs its initiation set"), and the termination values of the intra-option policy can be held
+fixed exactly.
+
+**Learning, with simulation** (§4.4 step 4, "with simulation"). Every T steps, in order of
+increasing initiation set (so inner options are current when outer ones use them):
+
+1. *Intra-option policy* (Alg. 2 lines 20–29): gradient value iteration on the pseudo-reward
+   over primitives and the options usable inside (those whose initiation set is strictly inside
+   I^o). The option ends at its goal with value 1 and outside I^o with value 0; the value of a
+   choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a) for a primitive a,
+   [P^c φ(s)]_{s'} for an inner option c, executed call-and-return).
+2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets, with the successors of
+   each state under the option's policy taken from the learned transition model — expected
+   backups over its ``successors`` most likely next states, renormalised. We simulate rather
+   than replay real transitions because the explorer rarely follows the option's policy: real
+   transitions consistent with π_o cover I^o too thinly and change whenever π_o does, while the
+   model gives every state of I^o a backup at every update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from hel_torch.envs.world import N_ACTIONS, World
+from hel_torch.features import FeatureLinear, OneHotFeatures
+from hel_torch.option_model import uom_targets
+from hel_torch.transition_model import TransitionModel
+
+# States per batch in an option's backups: bounds the transient memory on large initiation sets.
+_CHUNK = 512
+
+
+def initiation_set(world: World, name: str, radius: int) -> np.ndarray:
+    """I^o as a boolean mask over cells, for the option whose goal is subgoal ``name``."""
+    goal = world.subgoals[name]
+    if world.n_rooms <= 1:
+        distance = np.abs(world.cell_rc - world.cell_rc[goal]).sum(1)
+        mask = distance <= radius
+    elif name in world.doors:
+        mask = np.isin(world.cell_room, world.doors[name])
+    else:
+        home = world.room(goal)
+        links = [d for d, rooms in world.doors.items() if home in rooms]
+        rooms = {home} | {r for d in links for r in world.doors[d]}
+        mask = np.isin(world.cell_room, sorted(rooms))
+        mask[[world.subgoals[d] for d in links]] = True
+    return mask
+
+
+@dataclass
+class OptionStats:
+    executions: int = 0
+    steps: int = 0
+    successes: int = 0
+
+
+@dataclass
+class Successors:
+    """What one choice does from each state the option acts in (``S`` of them): the ``K`` most
+    likely successor cells (local) with their weights, where the choice is available, and for an
+    inner option its discounted occupancy U^c φ(s) in local cells (φ(s) for a primitive)."""
+
+    cells: torch.Tensor  # [S, K]
+    weights: torch.Tensor  # [S, K]
+    available: torch.Tensor  # [S] bool
+    occupancy: torch.Tensor | None = None  # [S, |L|]
+
+
+class Option:
+    def __init__(self, world: World, name: str, radius: int):
+        self.name = name
+        self.goal = world.subgoals[name]
+        self.initiation = initiation_set(world, name, radius)
+        inside = np.flatnonzero(self.initiation)
+        outside = np.setdiff1d(np.unique(world.move[inside]), inside)
+        self.cells = np.union1d(np.union1d(inside, outside), [self.goal])  # L^o, global ids
+        self.size = len(self.cells)
+        self.local = np.full(world.n_cells, -1, dtype=np.int64)
+        self.local[self.cells] = np.arange(self.size)
+        terminal = ~self.initiation[self.cells]
+        terminal[self.local[self.goal]] = True
+        self.beta = torch.from_numpy(terminal.astype(np.float32))  # β^o over L^o
+        self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells where o acts
+        features = OneHotFeatures(self.size)
+        self.u = FeatureLinear(features, self.size)  # U^o, Eq. 19
+        self.p = FeatureLinear(features, self.size)  # P^o, Eq. 20
+        self.values = FeatureLinear(features, 1)  # θ_o: V = 1 at the goal, 0 outside I^o
+        with torch.no_grad():
+            self.values.rows[self.local[self.goal], 0] = 1.0
+        self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
+        self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
+        self.learned = False
+        self.stats = OptionStats()
+
+    def available(self, cell: int) -> bool:
+        """May the option start at ``cell``? (learned, inside I^o, not at its goal)."""
+        return self.learned and bool(self.initiation[cell]) and cell != self.goal
+
+    def terminates(self, cell: int) -> bool:
+        return cell == self.goal or not self.initiation[cell]
+
+    def choice(self, cell: int) -> int:
+        return int(self.policy[self.local[cell]])
+
+    def state_dict(self) -> dict:
+        return {
+            "u": self.u.state_dict(),
+            "p": self.p.state_dict(),
+            "values": self.values.state_dict(),
+            "policy": self.policy.copy(),
+            "inner": list(self.inner),
+            "learned": self.learned,
+            "stats": vars(self.stats).copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.u.load_state_dict(state["u"])
+        self.p.load_state_dict(state["p"])
+        self.values.load_state_dict(state["values"])
+        self.policy[:] = state["policy"]
+        self.inner = list(state["inner"])
+        self.learned = bool(state["learned"])
+        self.stats = OptionStats(**state["stats"])
+
+
+def _top_successors(weights: torch.Tensor, k: int, renormalise: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    top = weights.topk(min(k, weights.shape[-1]), dim=-1)
+    values = top.values.clamp(min=0.0)
+    if renormalise:
+        values = values / values.sum(-1, keepdim=True).clamp(min=1e-12)
+    return top.indices, values
+
+
+class OptionSet:
+    """The discovered options, in order of discovery, and how they learn (see module doc)."""
+
+    def __init__(self, world: World, radius: int, gamma: float, successors: int, iterations: int, lr: float):
+        self.world = world
+        self.radius = radius
+        self.gamma = gamma
+        self.k = successors
+        self.iterations = iterations
+        self.lr = lr
+        self.options: dict[str, Option] = {}
+
+    def __len__(self) -> int:
+        return len(self.options)
+
+    def __iter__(self):
+        return iter(self.options.values())
+
+    def discover(self, cell: int) -> Option | None:
+        """Create the option of the subgoal at ``cell`` on its first visit (Alg. 1 lines 5–8)."""
+        for name, goal in self.world.subgoals.items():
+            if goal == cell and name not in self.options:
+                self.options[name] = Option(self.world, name, self.radius)
+                return self.options[name]
+        return None
+
+    def usable_inside(self, outer: Option) -> list[Option]:
+        """Options outer's policy may call: learned, with initiation set strictly inside I^outer."""
+        return [
+            c
+            for c in self.options.values()
+            if c is not outer
+            and c.learned
+            and c.initiation.sum() < outer.initiation.sum()
+            and not (c.initiation & ~outer.initiation).any()
+        ]
+
+    # -- learning ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def update(self, model: TransitionModel) -> None:
+        """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16)."""
+        for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
+            inner = self.usable_inside(option)
+            choices = self._primitive_successors(option, model) + [self._inner_successors(option, c) for c in inner]
+            self._plan(option, choices)
+            option.inner = [c.name for c in inner]
+            self._learn_model(option, choices)
+            option.learned = True
+
+    def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
+        """γ·P(s'|s, a) over the option's local cells, for each primitive a (top-k, renormalised)."""
+        global_states = torch.from_numpy(option.cells[option.states.numpy()])
+        cells_l = torch.from_numpy(option.cells)
+        per_action = [[] for _ in range(N_ACTIONS)]
+        for start in range(0, len(global_states), _CHUNK):
+            probs = model.probs_all_actions(global_states[start : start + _CHUNK])[:, :, cells_l]  # [c, A, |L|]
+            idx, w = _top_successors(probs, self.k, renormalise=True)
+            for a in range(N_ACTIONS):
+                per_action[a].append((idx[:, a], w[:, a]))
+        everywhere = torch.ones(len(global_states), dtype=torch.bool)
+        return [
+            Successors(torch.cat([i for i, _ in parts]), self.gamma * torch.cat([w for _, w in parts]), everywhere)
+            for parts in per_action
+        ]
+
+    def _inner_successors(self, outer: Option, inner: Option) -> Successors:
+        """P^c φ(s) and U^c φ(s) of an inner option c, in the outer option's local cells."""
+        into_outer = torch.from_numpy(outer.local[inner.cells])
+        states_global = outer.cells[outer.states.numpy()]
+        usable = torch.tensor([inner.available(s) for s in states_global], dtype=torch.bool)
+        rows = torch.from_numpy(inner.local[states_global[usable.numpy()]])
+        at = torch.nonzero(usable)[:, 0]
+        p_rows = torch.zeros(len(states_global), outer.size)
+        u_rows = torch.zeros(len(states_global), outer.size)
+        p_rows[at[:, None], into_outer[None, :]] = inner.p.rows[rows]
+        u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
+        idx, w = _top_successors(p_rows, self.k, renormalise=False)
+        return Successors(idx, w, usable, occupancy=u_rows)
+
+    def _plan(self, option: Option, choices: list[Successors]) -> None:
+        """Gradient value iteration over I^o (minus the goal) with the termination values fixed."""
+        states = option.states
+        for _ in range(self.iterations):
+            delta = self._choice_values(option, choices).max(1).values - option.values.rows[states, 0]
+            option.values.sgd_step(states, -delta[:, None], self.lr)
+        option.policy[states.numpy()] = self._choice_values(option, choices).argmax(1).numpy()
+
+    @staticmethod
+    def _choice_values(option: Option, choices: list[Successors]) -> torch.Tensor:
+        """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice: ``[S, C]``."""
+        v = option.values.rows[:, 0]
+        columns = []
+        for succ in choices:
+            q = (succ.weights * v[succ.cells]).sum(1)
+            columns.append(q.masked_fill(~succ.available, -torch.inf))
+        return torch.stack(columns, 1)
+
+    def _learn_model(self, option: Option, choices: list[Successors]) -> None:
+        """TD on U^o and P^o (Eqs. 19–20) under the option's policy, expected over successors."""
+        states = option.states
+        chosen = torch.from_numpy(option.policy[states.numpy()])
+        eye = torch.eye(option.size)
+        rows = torch.arange(len(states))
+        cells = torch.stack([succ.cells for succ in choices], 1)[rows, chosen]  # [S, K]
+        weights = torch.stack([succ.weights for succ in choices], 1)[rows, chosen]
+        occupancy = eye[states].clone()
+        for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
+            calls = chosen == j
+            occupancy[calls] = succ.occupancy[calls]
+        beta = option.beta[cells]
+        for _ in range(self.iterations):
+            for start in range(0, len(states), _CHUNK):
+                part = slice(start, start + _CHUNK)
+                nxt = cells[part]
+                u_target, p_target = uom_targets(
+                    occupancy[part], weights[part], beta[part], option.u.rows[nxt], option.p.rows[nxt], eye[nxt]
+                )
+                s = states[part]
+                option.u.sgd_step(s, option.u.rows[s] - u_target, self.lr)
+                option.p.sgd_step(s, option.p.rows[s] - p_target, self.lr)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {name: option.state_dict() for name, option in self.options.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.options = {}
+        for name, option_state in state.items():
+            option = Option(self.world, name, self.radius)
+            option.load_state_dict(option_state)
+            self.options[name] = option
