@@ -16,7 +16,6 @@ Options are discovered and learned only by agents that use them (``surprise_hel`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -25,7 +24,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import make_features
 from hel_torch.intrinsic_reward import IntrinsicReward, log_mass_of_seen
-from hel_torch.options import Option, OptionSet
+from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
 from hel_torch.replay import ReplayBuffer
 from hel_torch.transition_model import TransitionModel
 from hel_torch.value_iteration import LinearValues
@@ -62,14 +61,6 @@ class SurpriseExplorer(RandomExplorer):
             agent.plan()
 
 
-@dataclass
-class Frame:
-    """One running option on the execution stack and the primitive steps it has taken."""
-
-    option: Option
-    steps: int = 0
-
-
 class HierarchicalExplorer(SurpriseExplorer):
     """Surprise-HEL's choice (Alg. 2 lines 1–9) and the execution of options.
 
@@ -91,19 +82,10 @@ class HierarchicalExplorer(SurpriseExplorer):
             if isinstance(choice, int):
                 return choice
             self.stack.append(Frame(choice))
-        while True:
-            top = self.stack[-1].option
-            choice = top.choice(cell)
-            if choice < N_ACTIONS:
-                return choice
-            self.stack.append(Frame(agent.options.options[top.inner[choice - N_ACTIONS]]))
+        return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
-        for frame in self.stack:
-            frame.steps += 1
-        limit = agent.config.options.max_steps
-        while self.stack and (self.stack[-1].option.terminates(next_cell) or self.stack[-1].steps >= limit):
-            frame = self.stack.pop()
+        for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
             stats = frame.option.stats
             stats.executions += 1
             stats.steps += frame.steps
@@ -145,7 +127,9 @@ class ExplorationAgent:
         self.explorer = EXPLORERS[config.agent]()
         oc = config.options
         self.uses_options = config.agent == "surprise_hel"
-        self.options = OptionSet(world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.lr)
+        self.options = OptionSet(
+            world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.model_iterations, oc.lr, oc.min_value
+        )
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
         self.area_surprise_sum = np.zeros(n)
@@ -162,14 +146,18 @@ class ExplorationAgent:
         gamma = self.config.planning.gamma
         return lambda v_all: rewards + gamma * probs @ v_all
 
-    def _option_q(self, option: Option, cells: torch.Tensor):
+    def _option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
-        r_o(s) is the intrinsic reward of s averaged over actions."""
+        ``state_reward`` is r_o for every cell: the intrinsic reward averaged over actions."""
         local = torch.from_numpy(option.local[cells.numpy()])
         around = torch.from_numpy(option.cells)
-        reward = option.u.rows[local] @ self.intrinsic(around).mean(1)
+        reward = option.u.rows[local] @ state_reward[around]
         p_rows = option.p.rows[local]
         return lambda v_all: reward + p_rows @ v_all[around]
+
+    def state_rewards(self) -> torch.Tensor:
+        """r_o(s) for every cell: r_int(s, ·) averaged over actions, ``[n_cells]``."""
+        return self.intrinsic(torch.arange(self.world.n_cells)).mean(1)
 
     def available_options(self, cell: int) -> list[Option]:
         return [o for o in self.options if o.available(cell)] if self.uses_options else []
@@ -192,7 +180,10 @@ class ExplorationAgent:
         options = self.available_options(cell)
         cells = torch.tensor([cell])
         v_all = self.values.all_values()
-        q = self.q_values(cells)[0].tolist() + [float(self._option_q(o, cells)(v_all)[0]) for o in options]
+        state_reward = self.state_rewards() if options else None
+        q = self.q_values(cells)[0].tolist() + [
+            float(self._option_q(o, cells, state_reward)(v_all)[0]) for o in options
+        ]
         noise = TIE_BREAK_NOISE * self.rng.random(len(q))
         best = int(np.argmax(np.array(q) + noise))
         choice: int | Option = best if best < N_ACTIONS else options[best - N_ACTIONS]
@@ -248,10 +239,11 @@ class ExplorationAgent:
         states = self.replay.states()
         primitive = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
         with_options = []
+        state_reward = self.state_rewards()
         for option in self.options if self.uses_options else []:
-            at = torch.tensor([option.available(int(s)) for s in states], dtype=torch.bool)
+            at = torch.from_numpy(option.available_at(states.numpy()))
             if at.any():
-                with_options.append((at, self._option_q(option, states[at])))
+                with_options.append((at, self._option_q(option, states[at], state_reward)))
 
         def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
             q = primitive(v_all)

@@ -57,8 +57,14 @@ class OptionsConfig:
     """Options of Surprise-HEL (SPEC items 4, 6–8); used by agent ``surprise_hel``."""
 
     every: int = field_range(500, ge=1, help="T: update intra-option policies and option models every T steps")
-    iterations: int = field_range(30, ge=1, help="value-iteration sweeps and TD sweeps per option update")
+    iterations: int = field_range(30, ge=1, help="value-iteration sweeps of an intra-option policy per update")
+    model_iterations: int = field_range(
+        10, ge=1, help="TD sweeps of an option's model per update (warm-started from the last update)"
+    )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
+    min_value: float = field_range(
+        0.05, ge=0.0, lt=1.0, help="an option acts only where its value V_o (discounted success) is at least this"
+    )
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")

@@ -27,7 +27,7 @@ increasing initiation set (so inner options are current when outer ones use them
    [P^c φ(s)]_{s'} for an inner option c, executed call-and-return).
 2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets, with the successors of
    each state under the option's policy taken from the learned transition model — expected
-   backups over its ``successors`` most likely next states, renormalised. We simulate rather
+   backups over its ``successors`` most likely next states (the rest of its mass is dropped). We simulate rather
    than replay real transitions because the explorer rarely follows the option's policy: real
    transitions consistent with π_o cover I^o too thinly and change whenever π_o does, while the
    model gives every state of I^o a backup at every update.
@@ -98,8 +98,11 @@ class Option:
         self.local[self.cells] = np.arange(self.size)
         terminal = ~self.initiation[self.cells]
         terminal[self.local[self.goal]] = True
-        self.beta = torch.from_numpy(terminal.astype(np.float32))  # β^o over L^o
-        self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells where o acts
+        self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells of I^o minus the goal
+        # Where the learned policy acts: the states of I^o from which its value says the goal can
+        # be reached (V_o >= min_value); elsewhere the option terminates (β^o = 1), see _plan.
+        self.acting = np.zeros(self.size, dtype=bool)
+        self.beta = torch.ones(self.size)  # β^o over L^o
         features = OneHotFeatures(self.size)
         self.u = FeatureLinear(features, self.size)  # U^o, Eq. 19
         self.p = FeatureLinear(features, self.size)  # P^o, Eq. 20
@@ -112,14 +115,27 @@ class Option:
         self.stats = OptionStats()
 
     def available(self, cell: int) -> bool:
-        """May the option start at ``cell``? (learned, inside I^o, not at its goal)."""
-        return self.learned and bool(self.initiation[cell]) and cell != self.goal
+        """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
+        policy knows a way to the goal from there)."""
+        local = self.local[cell]
+        return bool(local >= 0 and self.acting[local])
+
+    def available_at(self, cells: np.ndarray) -> np.ndarray:
+        """:meth:`available` for many cells: a boolean mask."""
+        local = self.local[cells]
+        return (local >= 0) & self.acting[local.clip(min=0)]
 
     def terminates(self, cell: int) -> bool:
-        return cell == self.goal or not self.initiation[cell]
+        """β^o(cell) = 1: at the goal, outside I^o, or where the policy knows no way on."""
+        return not self.available(cell)
 
     def choice(self, cell: int) -> int:
+        """π_o(cell): 0..3 a primitive, N_ACTIONS + j the inner option ``inner[j]``."""
         return int(self.policy[self.local[cell]])
+
+    def policy_by_cell(self) -> dict[int, int]:
+        """π_o at every cell where the option acts (global cell -> choice)."""
+        return {int(self.cells[s]): int(self.policy[s]) for s in np.flatnonzero(self.acting)}
 
     def state_dict(self) -> dict:
         return {
@@ -127,6 +143,7 @@ class Option:
             "p": self.p.state_dict(),
             "values": self.values.state_dict(),
             "policy": self.policy.copy(),
+            "acting": self.acting.copy(),
             "inner": list(self.inner),
             "learned": self.learned,
             "stats": vars(self.stats).copy(),
@@ -137,29 +154,80 @@ class Option:
         self.p.load_state_dict(state["p"])
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
+        self.acting[:] = state["acting"]
+        self.beta = torch.from_numpy((~self.acting).astype(np.float32))
         self.inner = list(state["inner"])
         self.learned = bool(state["learned"])
         self.stats = OptionStats(**state["stats"])
 
 
-def _top_successors(weights: torch.Tensor, k: int, renormalise: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    top = weights.topk(min(k, weights.shape[-1]), dim=-1)
-    values = top.values.clamp(min=0.0)
-    if renormalise:
-        values = values / values.sum(-1, keepdim=True).clamp(min=1e-12)
-    return top.indices, values
+@dataclass
+class Frame:
+    """One running option on an execution stack and the primitive steps it has taken."""
+
+    option: Option
+    steps: int = 0
+
+
+def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) -> int:
+    """The primitive the running options take at ``cell``: the innermost option's choice, after
+    pushing any inner option it calls (call-and-return). ``stack`` must not be empty."""
+    while True:
+        top = stack[-1].option
+        choice = top.choice(cell)
+        if choice < N_ACTIONS:
+            return choice
+        stack.append(Frame(options[top.inner[choice - N_ACTIONS]]))
+
+
+def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]:
+    """After a primitive step to ``cell``: count it for every running option, then end options
+    innermost first while they terminate (at their goal, outside I^o, or after ``max_steps``);
+    an option whose inner option ended only then checks its own termination. Returns the ended
+    frames, innermost first."""
+    for frame in stack:
+        frame.steps += 1
+    ended = []
+    while stack and (stack[-1].option.terminates(cell) or stack[-1].steps >= max_steps):
+        ended.append(stack.pop())
+    return ended
+
+
+def simulate_option(
+    option: Option, cell: int, options: dict[str, Option], world: World, rng: np.random.Generator, max_steps: int
+) -> tuple[int, int]:
+    """Run ``option`` from ``cell`` in the true dynamics to its termination, nested options
+    included; returns (final cell, primitive steps)."""
+    stack = [Frame(option)]
+    while stack:
+        cell = world.step_cell(cell, next_primitive(stack, cell, options), rng)
+        steps = stack[0].steps + 1
+        pop_terminated(stack, cell, max_steps)
+    return cell, steps
 
 
 class OptionSet:
     """The discovered options, in order of discovery, and how they learn (see module doc)."""
 
-    def __init__(self, world: World, radius: int, gamma: float, successors: int, iterations: int, lr: float):
+    def __init__(
+        self,
+        world: World,
+        radius: int,
+        gamma: float,
+        successors: int,
+        iterations: int,
+        model_iterations: int,
+        lr: float,
+        min_value: float,
+    ):
         self.world = world
         self.radius = radius
         self.gamma = gamma
         self.k = successors
         self.iterations = iterations
+        self.model_iterations = model_iterations
         self.lr = lr
+        self.min_value = min_value
         self.options: dict[str, Option] = {}
 
     def __len__(self) -> int:
@@ -200,15 +268,21 @@ class OptionSet:
             option.learned = True
 
     def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
-        """γ·P(s'|s, a) over the option's local cells, for each primitive a (top-k, renormalised)."""
+        """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells.
+
+        Not renormalised: what the model puts elsewhere, or outside L^o, is mass the option
+        cannot count on, so an untrained pair (P near uniform) is worth almost nothing to it.
+        """
         global_states = torch.from_numpy(option.cells[option.states.numpy()])
-        cells_l = torch.from_numpy(option.cells)
+        local = torch.from_numpy(option.local)
         per_action = [[] for _ in range(N_ACTIONS)]
         for start in range(0, len(global_states), _CHUNK):
-            probs = model.probs_all_actions(global_states[start : start + _CHUNK])[:, :, cells_l]  # [c, A, |L|]
-            idx, w = _top_successors(probs, self.k, renormalise=True)
+            probs = model.probs_all_actions(global_states[start : start + _CHUNK])  # [c, A, n]
+            top = probs.topk(min(self.k, probs.shape[-1]), dim=-1)
+            idx = local[top.indices]
+            w = top.values.masked_fill(idx < 0, 0.0)
             for a in range(N_ACTIONS):
-                per_action[a].append((idx[:, a], w[:, a]))
+                per_action[a].append((idx[:, a].clamp(min=0), w[:, a]))
         everywhere = torch.ones(len(global_states), dtype=torch.bool)
         return [
             Successors(torch.cat([i for i, _ in parts]), self.gamma * torch.cat([w for _, w in parts]), everywhere)
@@ -219,23 +293,30 @@ class OptionSet:
         """P^c φ(s) and U^c φ(s) of an inner option c, in the outer option's local cells."""
         into_outer = torch.from_numpy(outer.local[inner.cells])
         states_global = outer.cells[outer.states.numpy()]
-        usable = torch.tensor([inner.available(s) for s in states_global], dtype=torch.bool)
+        usable = torch.from_numpy(inner.available_at(states_global))
         rows = torch.from_numpy(inner.local[states_global[usable.numpy()]])
         at = torch.nonzero(usable)[:, 0]
         p_rows = torch.zeros(len(states_global), outer.size)
         u_rows = torch.zeros(len(states_global), outer.size)
         p_rows[at[:, None], into_outer[None, :]] = inner.p.rows[rows]
         u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
-        idx, w = _top_successors(p_rows, self.k, renormalise=False)
-        return Successors(idx, w, usable, occupancy=u_rows)
+        top = p_rows.topk(min(self.k, outer.size), dim=-1)
+        return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
 
     def _plan(self, option: Option, choices: list[Successors]) -> None:
-        """Gradient value iteration over I^o (minus the goal) with the termination values fixed."""
+        """Gradient value iteration over I^o (minus the goal) with the termination values fixed;
+        then the policy acts where V_o ≥ ``min_value`` (a route to the goal is known) and the
+        option terminates elsewhere, so it is never run into states its model cannot navigate."""
         states = option.states
         for _ in range(self.iterations):
             delta = self._choice_values(option, choices).max(1).values - option.values.rows[states, 0]
             option.values.sgd_step(states, -delta[:, None], self.lr)
-        option.policy[states.numpy()] = self._choice_values(option, choices).argmax(1).numpy()
+        knows_a_way = (option.values.rows[states, 0] >= self.min_value).numpy()
+        option.acting[:] = False
+        option.acting[states.numpy()[knows_a_way]] = True
+        option.beta = torch.from_numpy((~option.acting).astype(np.float32))
+        option.policy[:] = -1
+        option.policy[states.numpy()[knows_a_way]] = self._choice_values(option, choices).argmax(1).numpy()[knows_a_way]
 
     @staticmethod
     def _choice_values(option: Option, choices: list[Successors]) -> torch.Tensor:
@@ -249,18 +330,19 @@ class OptionSet:
 
     def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy, expected over successors."""
-        states = option.states
+        acting = torch.from_numpy(option.acting[option.states.numpy()])
+        states = option.states[acting]
         chosen = torch.from_numpy(option.policy[states.numpy()])
         eye = torch.eye(option.size)
         rows = torch.arange(len(states))
-        cells = torch.stack([succ.cells for succ in choices], 1)[rows, chosen]  # [S, K]
-        weights = torch.stack([succ.weights for succ in choices], 1)[rows, chosen]
+        cells = torch.stack([succ.cells[acting] for succ in choices], 1)[rows, chosen]  # [S, K]
+        weights = torch.stack([succ.weights[acting] for succ in choices], 1)[rows, chosen]
         occupancy = eye[states].clone()
         for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
             calls = chosen == j
-            occupancy[calls] = succ.occupancy[calls]
+            occupancy[calls] = succ.occupancy[acting][calls]
         beta = option.beta[cells]
-        for _ in range(self.iterations):
+        for _ in range(self.model_iterations):
             for start in range(0, len(states), _CHUNK):
                 part = slice(start, start + _CHUNK)
                 nxt = cells[part]

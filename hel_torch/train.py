@@ -31,7 +31,7 @@ from hel_torch.agent import ExplorationAgent
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
 from hel_torch.envs import MapError
-from hel_torch.envs.render import draw_world
+from hel_torch.envs.render import draw_policy, draw_world
 from hel_torch.evaluation import ModelEvaluator
 
 CHECKPOINT = "checkpoint.pt"
@@ -140,6 +140,14 @@ class Trainer:
         }
         if not math.isnan(self.agent.planning_residual):  # NaN until the first re-plan
             metrics["planning/residual"] = self.agent.planning_residual
+        if self.agent.uses_options:
+            metrics["options/count"] = float(len(self.agent.options))
+            for option in self.agent.options:
+                stats = option.stats
+                metrics[f"options/{option.name}/executions"] = float(stats.executions)
+                if stats.executions:
+                    metrics[f"options/{option.name}/mean_length"] = stats.steps / stats.executions
+                    metrics[f"options/{option.name}/success_rate"] = stats.successes / stats.executions
         return metrics
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
@@ -157,6 +165,10 @@ class Trainer:
             for tag, (values, log_scale) in pictures.items():
                 image = draw_world(self.world, cell_values=values, log_scale=log_scale)
                 writer.add_image(tag, image, self.step, dataformats="HWC")
+            for option in self.agent.options if self.agent.uses_options else []:
+                if option.learned:
+                    image = draw_policy(self.world, option.initiation, option.goal, option.policy_by_cell())
+                    writer.add_image(f"options/{option.name}/policy", image, self.step, dataformats="HWC")
         self.window_surprise, self.window_steps = 0.0, 0
         return metrics
 

@@ -102,3 +102,37 @@ def ansi_map(world: World, marks: dict[int, str]) -> str:
         r, c = world.rc(cell)
         chars[r, c] = char
     return "\n".join("".join(row) for row in chars) + "\n"
+
+
+ARROW_RGB = (20, 20, 20)
+OUTSIDE_RGB = (200, 200, 200)
+CALL_RGB = DOOR_RGB
+
+
+def draw_policy(
+    world: World,
+    initiation: np.ndarray,
+    goal: int,
+    choices: dict[int, int],
+    cell_px: int | None = None,
+) -> np.ndarray:
+    """An option's policy on the map: an arrow per primitive choice, a filled square where it
+    calls an inner option (``choices[cell] >= 4``); cells outside ``initiation`` are greyed and
+    the goal is outlined."""
+    px = cell_px or default_cell_px(world)
+    image = draw_world(world, px)
+    for cell in np.flatnonzero(~initiation):
+        fill_cell(image, world, int(cell), OUTSIDE_RGB, px)
+    half = px // 2
+    for cell, choice in choices.items():
+        r, c = world.rc(cell)
+        top, left = r * px, c * px
+        if choice >= 4:
+            fill_cell(image, world, cell, CALL_RGB, px, inset=px // 4)
+            continue
+        dr, dc = ((-1, 0), (1, 0), (0, -1), (0, 1))[choice]
+        for t in range(half):  # a line from the centre toward the move, and a dot at its tip
+            image[top + half + dr * t, left + half + dc * t] = ARROW_RGB
+        image[top + half, left + half] = ARROW_RGB
+    outline_cell(image, world, goal, (220, 30, 30), px)
+    return image
