@@ -8,9 +8,9 @@ model:
   lr: 1.0
   batch_size: 32
 planning:
-  gamma: 0.95
+  gamma: 0.99
   every: 200
-  iterations: 30
+  iterations: 15
 replay:
   capacity: 200000
 eval:

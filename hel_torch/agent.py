@@ -118,7 +118,9 @@ class ExplorationAgent:
         self.values = LinearValues(self.features, initial_value=optimistic)
         self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1)
         self.rng = np.random.default_rng(config.seed + 2)
-        self.seen_next: dict[tuple[int, int], list[int]] = {}
+        # How often each next state followed each pair: its keys are the "seen" states of Eq. 10's
+        # m(s, a); its frequencies are the empirical Q̂ that the area KL of Alg. 2 line 4 uses.
+        self.seen_next: dict[tuple[int, int], dict[int, int]] = {}
         self.visits = np.zeros(n, dtype=np.int64)
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
@@ -211,10 +213,9 @@ class ExplorationAgent:
         # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
         cells, actions, next_cells = self.replay.sample(self.config.model.batch_size - 1)
         self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
-        seen = self.seen_next.setdefault((cell, action), [])
-        if next_cell not in seen:
-            seen.append(next_cell)
-        log_m = log_mass_of_seen(self.model.log_probs(s, a)[0], seen)
+        seen = self.seen_next.setdefault((cell, action), {})
+        seen[next_cell] = seen.get(next_cell, 0) + 1
+        log_m = log_mass_of_seen(self.model.log_probs(s, a)[0], list(seen))
         self.intrinsic.update(cell, action, log_m)
         self.visits[next_cell] += 1
         self.surprise_sum[cell] += surprise
@@ -260,8 +261,23 @@ class ExplorationAgent:
 
     @torch.no_grad()
     def refresh_area_surprise(self) -> None:
+        """Per-cell sums of the surprise of a replay sample (``options.area_measure``):
+
+        * ``surprise``: −log P(s'|s, a), Alg. 2 line 4 to the letter. In a slippery world it
+          never falls below the entropy of Q, so once areas are learned their comparison is
+          decided by how slippery they are, not by what the model knows;
+        * ``kl`` (default): log Q̂(s'|s, a) − log P(s'|s, a) with Q̂ the empirical frequencies of
+          the agent's experience: a sample of the surprise of Eq. 5, KL(Q‖P), which goes to 0
+          where the model is right.
+        """
         cells, actions, next_cells = self.replay.sample(self.config.options.area_samples)
         surprise = -self.model.log_prob(cells, actions, next_cells).double().numpy()
+        if self.config.options.area_measure == "kl":
+            empirical = []
+            for c, a, s2 in zip(cells.tolist(), actions.tolist(), next_cells.tolist()):
+                counts = self.seen_next[(c, a)]
+                empirical.append(counts[s2] / sum(counts.values()))
+            surprise += np.log(empirical)
         n = self.world.n_cells
         self.area_surprise_sum = np.bincount(cells.numpy(), weights=surprise, minlength=n)
         self.area_surprise_count = np.bincount(cells.numpy(), minlength=n).astype(np.float64)
@@ -286,7 +302,7 @@ class ExplorationAgent:
             "values": self.values.state_dict(),
             "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "seen_next": {f"{s},{a}": nxt for (s, a), nxt in self.seen_next.items()},
+            "seen_next": {f"{s},{a}": dict(nxt) for (s, a), nxt in self.seen_next.items()},
             "visits": self.visits.copy(),
             "surprise_sum": self.surprise_sum.copy(),
             "surprise_count": self.surprise_count.copy(),
@@ -303,7 +319,7 @@ class ExplorationAgent:
         self.values.load_state_dict(state["values"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
-        self.seen_next = {tuple(map(int, key.split(","))): list(v) for key, v in state["seen_next"].items()}
+        self.seen_next = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
         self.visits[:] = state["visits"]
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]

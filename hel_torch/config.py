@@ -43,9 +43,11 @@ class IntrinsicConfig:
 class PlanningConfig:
     """Exploration values θ_int by gradient value iteration (Alg. 2, lines 11–18)."""
 
-    gamma: float = field_range(0.95, gt=0.0, lt=1.0, help="discount γ")
+    gamma: float = field_range(0.99, gt=0.0, lt=1.0, help="discount γ")
     every: int = field_range(100, ge=1, help="K: re-plan the exploration policy every K steps (Alg. 1 l. 12)")
-    iterations: int = field_range(30, ge=1, help="N: value-iteration sweeps per re-plan (Alg. 2 l. 12)")
+    iterations: int = field_range(
+        15, ge=1, help="N: value-iteration sweeps per re-plan (Alg. 2 l. 12), warm-started from the last plan"
+    )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="step of the value update (Alg. 2 l. 14)")
     optimistic: bool = field_range(
         True, help="θ_int^0 gives every state the value of r_int = initial forever, initial/(1-γ)"
@@ -59,7 +61,7 @@ class OptionsConfig:
     every: int = field_range(500, ge=1, help="T: update intra-option policies and option models every T steps")
     iterations: int = field_range(30, ge=1, help="value-iteration sweeps of an intra-option policy per update")
     model_iterations: int = field_range(
-        10, ge=1, help="TD sweeps of an option's model per update (warm-started from the last update)"
+        5, ge=1, help="TD sweeps of an option's model per update (warm-started from the last update)"
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(
@@ -68,7 +70,10 @@ class OptionsConfig:
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
-    area_samples: int = field_range(4096, ge=1, help="replayed transitions that measure each area's surprise")
+    area_measure: Literal["kl", "surprise"] = field_range(
+        "kl", help="how an area's surprise is measured (Alg. 2 l. 4): sampled KL(Q||P) or -log P"
+    )
+    area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
     max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")
 
 

@@ -130,7 +130,10 @@ BAD = {
     "unknown key": (["model.lrr=0.5"], "hel-train: override: unknown key 'model.lrr' (did you mean 'model.lr'?)"),
     "wrong type": (["model.lr=fast"], "hel-train: override: model.lr must be a number, got 'fast'"),
     "out of range": (["env.slip=1.5"], "hel-train: override: env.slip must be <= 1.0, got 1.5"),
-    "bad choice": (["agent=greedy"], "hel-train: override: agent must be one of 'surprise_hel', 'surprise', 'random', got 'greedy'"),
+    "bad choice": (
+        ["agent=greedy"],
+        "hel-train: override: agent must be one of 'surprise_hel', 'surprise', 'random', got 'greedy'",
+    ),
     "syntax": (["model.lr"], "hel-train: override 'model.lr': expected KEY=VALUE"),
     "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: Environment `Nope` doesn't exist in namespace"),
     "missing map": (["env.map_file=/no/such/map.txt"], "hel-train: /no/such/map.txt: cannot read map file"),
@@ -191,5 +194,5 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     masses = []
     for c, a in often:
         log_p = agent.model.log_probs(torch.tensor([c]), torch.tensor([a]))[0]
-        masses.append(math.exp(log_mass_of_seen(log_p, agent.seen_next[(c, a)])))
+        masses.append(math.exp(log_mass_of_seen(log_p, list(agent.seen_next[(c, a)]))))
     assert min(masses) > 0.8 and sum(masses) / len(masses) > 0.95
