@@ -98,11 +98,11 @@ class Option:
         self.local[self.cells] = np.arange(self.size)
         terminal = ~self.initiation[self.cells]
         terminal[self.local[self.goal]] = True
-        self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells of I^o minus the goal
-        # Where the learned policy acts: the states of I^o from which its value says the goal can
-        # be reached (V_o >= min_value); elsewhere the option terminates (β^o = 1), see _plan.
-        self.acting = np.zeros(self.size, dtype=bool)
-        self.beta = torch.ones(self.size)  # β^o over L^o
+        self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells where o acts: I^o minus the goal
+        self.beta = torch.from_numpy(terminal.astype(np.float32))  # β^o over L^o
+        # Where the option may start: the states of I^o from which its value says the goal can be
+        # reached (V_o >= min_value, see _plan); none until it has learned.
+        self.startable = np.zeros(self.size, dtype=bool)
         features = OneHotFeatures(self.size)
         self.u = FeatureLinear(features, self.size)  # U^o, Eq. 19
         self.p = FeatureLinear(features, self.size)  # P^o, Eq. 20
@@ -118,16 +118,16 @@ class Option:
         """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
         policy knows a way to the goal from there)."""
         local = self.local[cell]
-        return bool(local >= 0 and self.acting[local])
+        return bool(local >= 0 and self.startable[local])
 
     def available_at(self, cells: np.ndarray) -> np.ndarray:
         """:meth:`available` for many cells: a boolean mask."""
         local = self.local[cells]
-        return (local >= 0) & self.acting[local.clip(min=0)]
+        return (local >= 0) & self.startable[local.clip(min=0)]
 
     def terminates(self, cell: int) -> bool:
-        """β^o(cell) = 1: at the goal, outside I^o, or where the policy knows no way on."""
-        return not self.available(cell)
+        """β^o(cell) = 1: at the goal or outside I^o."""
+        return cell == self.goal or not self.initiation[cell]
 
     def choice(self, cell: int) -> int:
         """π_o(cell): 0..3 a primitive, N_ACTIONS + j the inner option ``inner[j]``."""
@@ -135,7 +135,7 @@ class Option:
 
     def policy_by_cell(self) -> dict[int, int]:
         """π_o at every cell where the option acts (global cell -> choice)."""
-        return {int(self.cells[s]): int(self.policy[s]) for s in np.flatnonzero(self.acting)}
+        return {int(self.cells[s]): int(self.policy[s]) for s in self.states.tolist() if self.policy[s] >= 0}
 
     def state_dict(self) -> dict:
         return {
@@ -143,7 +143,7 @@ class Option:
             "p": self.p.state_dict(),
             "values": self.values.state_dict(),
             "policy": self.policy.copy(),
-            "acting": self.acting.copy(),
+            "startable": self.startable.copy(),
             "inner": list(self.inner),
             "learned": self.learned,
             "stats": vars(self.stats).copy(),
@@ -154,8 +154,7 @@ class Option:
         self.p.load_state_dict(state["p"])
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
-        self.acting[:] = state["acting"]
-        self.beta = torch.from_numpy((~self.acting).astype(np.float32))
+        self.startable[:] = state["startable"]
         self.inner = list(state["inner"])
         self.learned = bool(state["learned"])
         self.stats = OptionStats(**state["stats"])
@@ -304,19 +303,18 @@ class OptionSet:
         return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
 
     def _plan(self, option: Option, choices: list[Successors]) -> None:
-        """Gradient value iteration over I^o (minus the goal) with the termination values fixed;
-        then the policy acts where V_o ≥ ``min_value`` (a route to the goal is known) and the
-        option terminates elsewhere, so it is never run into states its model cannot navigate."""
+        """Gradient value iteration over I^o (minus the goal) with the termination values fixed.
+        The option may then start only where V_o ≥ ``min_value`` (a route to the goal is known),
+        so it is not launched from states its model cannot navigate; once running it acts
+        everywhere in I^o."""
         states = option.states
         for _ in range(self.iterations):
             delta = self._choice_values(option, choices).max(1).values - option.values.rows[states, 0]
             option.values.sgd_step(states, -delta[:, None], self.lr)
         knows_a_way = (option.values.rows[states, 0] >= self.min_value).numpy()
-        option.acting[:] = False
-        option.acting[states.numpy()[knows_a_way]] = True
-        option.beta = torch.from_numpy((~option.acting).astype(np.float32))
-        option.policy[:] = -1
-        option.policy[states.numpy()[knows_a_way]] = self._choice_values(option, choices).argmax(1).numpy()[knows_a_way]
+        option.startable[:] = False
+        option.startable[states.numpy()[knows_a_way]] = True
+        option.policy[states.numpy()] = self._choice_values(option, choices).argmax(1).numpy()
 
     @staticmethod
     def _choice_values(option: Option, choices: list[Successors]) -> torch.Tensor:
@@ -330,17 +328,16 @@ class OptionSet:
 
     def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy, expected over successors."""
-        acting = torch.from_numpy(option.acting[option.states.numpy()])
-        states = option.states[acting]
+        states = option.states
         chosen = torch.from_numpy(option.policy[states.numpy()])
         eye = torch.eye(option.size)
         rows = torch.arange(len(states))
-        cells = torch.stack([succ.cells[acting] for succ in choices], 1)[rows, chosen]  # [S, K]
-        weights = torch.stack([succ.weights[acting] for succ in choices], 1)[rows, chosen]
+        cells = torch.stack([succ.cells for succ in choices], 1)[rows, chosen]  # [S, K]
+        weights = torch.stack([succ.weights for succ in choices], 1)[rows, chosen]
         occupancy = eye[states].clone()
         for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
             calls = chosen == j
-            occupancy[calls] = succ.occupancy[acting][calls]
+            occupancy[calls] = succ.occupancy[calls]
         beta = option.beta[cells]
         for _ in range(self.model_iterations):
             for start in range(0, len(states), _CHUNK):

@@ -80,6 +80,21 @@ def test_smoke_run_writes_events_config_checkpoint(smoke_run):
     assert final["step"] == 600 and final["model/accuracy"] == pytest.approx(accuracy[-1], rel=1e-6)
 
 
+def test_surprise_hel_logs_options(tmp_path):
+    hel_train(
+        "--config", SMOKE, "agent=surprise_hel", "options.every=100", f"run.out_dir={tmp_path}", "run.progress=false"
+    )
+    acc = EventAccumulator(str(only_run(tmp_path)), size_guidance={"scalars": 0, "images": 0})
+    acc.Reload()
+    scalar_tags, image_tags = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
+    counts = [e.value for e in acc.Scalars("options/count")]
+    assert counts == sorted(counts) and counts[-1] >= 1
+    names = {tag.split("/")[1] for tag in scalar_tags if tag.startswith("options/") and tag != "options/count"}
+    assert names <= {"H1", "H2", "H3", "H4"} and len(names) == counts[-1]
+    assert any(f"options/{n}/policy" in image_tags for n in names)
+    assert any(f"options/{n}/success_rate" in scalar_tags for n in names)
+
+
 def test_same_seed_same_scalars(smoke_run, tmp_path):
     hel_train("--config", SMOKE, f"run.out_dir={tmp_path}", "run.progress=false")
     first, second = scalars(smoke_run), scalars(only_run(tmp_path))
@@ -89,10 +104,15 @@ def test_same_seed_same_scalars(smoke_run, tmp_path):
     assert scalars(only_run(tmp_path / "other"))["model/loss"] != first["model/loss"]
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path):
+@pytest.mark.parametrize("agent", ["surprise", "surprise_hel"])
+def test_killed_run_resumes_to_the_same_result(tmp_path, agent):
+    """SIGKILL after the checkpoint of step >= 2000, resume: the same final metrics (options'
+    counts, executions and success rates included) and the same curves as a run never killed."""
     args = [
         "--config",
         SMOKE,
+        f"agent={agent}",
+        "options.every=250",
         "run.total_steps=8000",
         "run.checkpoint_every=1000",
         "eval.every=500",
@@ -121,6 +141,8 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     final_whole = json.loads((whole / "final_metrics.json").read_text())
     final_resumed = json.loads((killed / "final_metrics.json").read_text())
     assert final_resumed == final_whole
+    if agent == "surprise_hel":
+        assert final_whole["options/count"] == 4 and sum(v for k, v in final_whole.items() if k.endswith("executions"))
     resumed_scalars, whole_scalars = scalars(killed), scalars(whole)
     for tag in ("model/loss", "explore/visited_states"):
         assert dict(resumed_scalars[tag]) == dict(whole_scalars[tag])

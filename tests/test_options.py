@@ -1,0 +1,198 @@
+"""Options: Eqs. 19–20 by hand, option models against dynamic programming, learned options
+reaching their goals in the true world, discovery, nested execution."""
+
+import numpy as np
+import pytest
+import torch
+
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import load_config
+from hel_torch.envs import World
+from hel_torch.features import FeatureLinear, OneHotFeatures
+from hel_torch.option_model import uom_targets
+from hel_torch.options import OptionSet, initiation_set, simulate_option
+from hel_torch.train import Trainer
+from hel_torch.transition_model import TransitionModel
+
+# -- Eqs. 19 and 20: one TD step by hand ---------------------------------------------------------
+U_ROWS = [[0.5, 0.1, 0.0], [0.2, 0.3, 0.1], [0.0, 0.0, 1.0]]  # U φ(s) for s = 0, 1, 2
+P_ROWS = [[0.0, 0.2, 0.1], [0.1, 0.0, 0.4], [0.0, 0.0, 0.0]]
+
+
+@pytest.mark.parametrize(
+    "next_state, beta, expected_u0, expected_p0",
+    [
+        # s_{t+1} = 1 continues: U target φ0 + 0.9·Uφ1 = [1.18, .27, .09]; P target 0.9·Pφ1 = [.09, 0, .36]
+        (1, 0.0, [0.84, 0.185, 0.045], [0.045, 0.1, 0.23]),
+        # s_{t+1} = 2 terminates: U target φ0 = [1, 0, 0]; P target 0.9·φ2 = [0, 0, .9]
+        (2, 1.0, [0.75, 0.05, 0.0], [0.0, 0.1, 0.5]),
+    ],
+)
+def test_one_td_step_of_eqs_19_and_20(next_state, beta, expected_u0, expected_p0):
+    gamma, eta = 0.9, 0.5
+    u, p = (FeatureLinear(OneHotFeatures(3), 3) for _ in range(2))
+    with torch.no_grad():
+        u.rows.copy_(torch.tensor(U_ROWS))
+        p.rows.copy_(torch.tensor(P_ROWS))
+    s_t = torch.tensor([0])
+    phi_tp1 = torch.eye(3)[[next_state]][None]
+    u_target, p_target = uom_targets(
+        torch.eye(3)[s_t],
+        torch.tensor([[gamma]]),
+        torch.tensor([[beta]]),
+        u.rows[[next_state]][None],
+        p.rows[[next_state]][None],
+        phi_tp1,
+    )
+    u.sgd_step(s_t, u(s_t) - u_target, eta)
+    p.sgd_step(s_t, p(s_t) - p_target, eta)
+    torch.testing.assert_close(u.rows[0], torch.tensor(expected_u0))
+    torch.testing.assert_close(p.rows[0], torch.tensor(expected_p0))
+    torch.testing.assert_close(u.rows[1:], torch.tensor(U_ROWS[1:]))  # only φ(s_t)'s column moves
+
+
+# -- option models against dynamic programming ---------------------------------------------------
+def true_model(world):
+    """A transition model whose P is the true Q (logits log Q, impossible outcomes at e^-30)."""
+    n = world.n_cells
+    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
+    q = torch.from_numpy(world.transition_matrix()).float()
+    with torch.no_grad():
+        model.logits.rows.view(n, 4, n).copy_(q.clamp(min=1e-30).log())
+    return model
+
+
+@pytest.mark.parametrize("name", ["H1", "H3"])
+def test_option_models_match_dynamic_programming(name):
+    """FourRooms, the true model: after learning, the option's policy is held fixed and U^o φ(s),
+    P^o φ(s) learned by TD equal (I − C)^{-1} φ and (I − C)^{-1} S from DP, within 1e-3."""
+    world = World.from_map("fourrooms")
+    gamma = 0.9
+    options = OptionSet(world, 6, gamma, successors=6, iterations=200, model_iterations=400, lr=1.0, min_value=0.0)
+    world_options = options
+    assert world_options.discover(world.subgoals[name]) is not None
+    options.update(true_model(world))
+    option = options.options[name]
+    acting = option.states.numpy()
+    assert option.startable[acting].all()  # with the true model, every cell of I^o knows the way
+    q = world.transition_matrix()[np.ix_(option.cells, range(4), option.cells)]  # [L, 4, L]
+    step = gamma * q[acting, option.policy[acting]]  # [A, L]: the fixed policy's γ·Q
+    beta = option.beta.numpy()
+    continues = step * (1 - beta)[None, :]
+    stops = step * beta[None, :]
+    inverse = np.linalg.inv(np.eye(len(acting)) - continues[:, acting])
+    u_dp = inverse @ np.eye(option.size)[acting]
+    p_dp = inverse @ stops
+    np.testing.assert_allclose(option.u.rows[acting].numpy(), u_dp, atol=1e-3)
+    np.testing.assert_allclose(option.p.rows[acting].numpy(), p_dp, atol=1e-3)
+    # The occupancy includes the start (≥ 1 at s), and the termination mass is E[γ^k] < 1.
+    assert (np.diag(u_dp[:, acting]) >= 1).all() and (p_dp.sum(1) < 1).all()
+
+
+def test_initiation_sets():
+    world = World.from_map("household_10x10")
+    door = initiation_set(world, "D1", radius=6)
+    assert set(np.unique(world.cell_room[door])) == {1, 4} and door.sum() == 200
+    goal = initiation_set(world, "g5", radius=6)  # room 5 and, one doorway away, rooms 2, 4, 8 (5–6 is solid)
+    assert set(np.unique(world.cell_room[goal])) == {0, 2, 4, 5, 8}
+    doors_inside = {int(c) for c in np.flatnonzero(goal & (world.cell_room == 0))}
+    assert doors_inside == {world.subgoals[d] for d in ("D4", "D6", "D7")}
+    assert goal.sum() == 4 * 100 + 3
+    fourrooms = World.from_map("fourrooms")
+    assert set(np.unique(fourrooms.cell_room[initiation_set(fourrooms, "H1", 6)])) == {1, 2}
+
+
+# -- learning in the world -----------------------------------------------------------------------
+def train(env_id, steps, seed=0):
+    """Run surprise_hel, recording at each step the options that exist and the execution stack."""
+    config = load_config(
+        TrainConfig, None, [f"env.id={env_id}", "agent=surprise_hel", f"seed={seed}", "run.progress=false"]
+    )
+    trainer = Trainer(config)
+    agent, cell = trainer.agent, trainer.cell
+    world = trainer.world
+    record = {"first_visit": {}, "created": {}, "stacks": [], "cells": [cell], "frames": []}
+    for step in range(1, steps + 1):
+        action = agent.act(cell)
+        record["stacks"].append(tuple(id(f) for f in agent.explorer.stack))
+        record["frames"].extend(agent.explorer.stack)  # kept alive, so an id names one frame
+        cell, *_ = trainer.env.step(action)
+        agent.observe(record["cells"][-1], action, cell)
+        record["cells"].append(cell)
+        for name, goal in world.subgoals.items():
+            if goal == cell:
+                record["first_visit"].setdefault(name, step)
+        for name in agent.options.options:
+            record["created"].setdefault(name, step)
+    agent.options.update(agent.model)
+    return trainer, record
+
+
+@pytest.fixture(scope="module")
+def household():
+    return train("hel_torch/HouseholdExplore-10x10-v0", 15_000)
+
+
+@pytest.fixture(scope="module")
+def fourrooms_run():
+    return train("hel_torch/FourRooms-v0", 5_000)
+
+
+@pytest.mark.parametrize("run", ["fourrooms_run", "household"])
+def test_learned_options_reach_their_goals(run, request):
+    """Each option, from every cell where it may start, 10 executions in the true world (slip
+    0.2, nested options included): ≥ 95% end at the goal. An option may start only where its
+    value says it knows a way, so we also ask that this covers most of the initiation set the
+    agent has visited (≥ 60%): the bar is not met by shrinking the options."""
+    trainer, _ = request.getfixturevalue(run)
+    agent, world = trainer.agent, trainer.world
+    rng = np.random.default_rng(0)
+    assert len(agent.options) >= 4
+    for option in agent.options:
+        visited = [c for c in np.flatnonzero(option.initiation) if agent.visits[c] > 0 and c != option.goal]
+        starts = [c for c in visited if option.available(int(c))]
+        if len(visited) < 20:
+            continue  # discovered late, around too few visited cells to judge
+        assert len(starts) >= 0.6 * len(visited), (option.name, len(starts), len(visited))
+        ends = [
+            simulate_option(option, int(c), agent.options.options, world, rng, 400)[0]
+            for c in starts
+            for _ in range(10)
+        ]
+        success = np.mean(np.array(ends) == option.goal)
+        assert success >= 0.95, (option.name, success)
+
+
+def test_each_option_is_created_once_at_the_first_visit_of_its_subgoal(household):
+    trainer, record = household
+    assert record["created"] == record["first_visit"]
+    unvisited = set(trainer.world.subgoals) - set(record["first_visit"])
+    assert not unvisited & set(trainer.agent.options.options)
+    assert len(trainer.agent.options) == len(record["first_visit"]) > 0
+
+
+def test_options_call_options_and_nested_execution_ends_cleanly(household):
+    """Some goal option's policy calls a doorway option; nested executions happened; every
+    execution's length equals the steps it spent on the stack; the stack empties."""
+    trainer, record = household
+    agent = trainer.agent
+    callers = [o for o in agent.options if any(c >= 4 for c in o.policy_by_cell().values())]
+    assert callers, "no option's policy calls another option"
+    stacks = record["stacks"]
+    assert max(len(s) for s in stacks) >= 2, "no nested execution happened"
+    # Frame ids on the stack at each step: a frame's steps are the steps it was on the stack.
+    lifetimes: dict[int, int] = {}
+    for stack in stacks:
+        for frame in stack:
+            lifetimes[frame] = lifetimes.get(frame, 0) + 1
+    executions = sum(o.stats.executions for o in agent.options)
+    running = len(agent.explorer.stack)
+    assert len(lifetimes) == executions + running
+    assert sum(lifetimes.values()) == sum(o.stats.steps for o in agent.options) + sum(
+        f.steps for f in agent.explorer.stack
+    )
+    # Nothing lost or counted twice: every step was taken either by the top-level policy or
+    # inside exactly one outermost option execution.
+    outermost = sum(1 for s in stacks if s)
+    primitive_steps = sum(1 for s in stacks if not s)
+    assert outermost + primitive_steps == len(stacks) == agent.steps
