@@ -1,15 +1,18 @@
-"""Throughput, memory and exploration quality of the exploring agent, each measured for real.
+"""Throughput, memory and exploration quality of the exploring agents, each measured for real.
 
-Run: ``python benchmarks/bench_agent.py`` (a few minutes) or ``--quick`` (a smoke version).
+Run: ``python benchmarks/bench_agent.py`` (about 10 minutes) or ``--quick`` (a smoke version).
 
 1. Agent steps/s with all learning on (model update every step, intrinsic reward, re-planning
-   every K steps) and peak RSS, for household 10x10 and 20x20 x one-hot and compact features,
-   agent=surprise. Each configuration runs in its own fresh subprocess pinned to one core with one
-   torch thread, so its peak RSS is its own. The warm-up steps are not timed.
-   Targets: >= 1,000 steps/s on 10x10 one-hot; 20x20 one-hot within 2 GiB of peak RSS.
-2. Flat surprise explorer vs uniform random primitives at equal steps on household 10x10
-   (one-hot): visited states and model accuracy at 1/8, 1/4, 1/2 and all of the run, mean +-
-   sample std over seeds, and on how many seeds surprise visited more.
+   every K steps; for surprise_hel also option discovery, option updates every T steps and the
+   option override) and peak RSS, per world size, agent and features. Each configuration runs
+   in its own fresh subprocess pinned to one core with one torch thread, so its peak RSS is its
+   own; warm-up steps are not timed. surprise_hel is measured with all 20 options: after its
+   warm-up, the options of subgoals it has not reached yet are created and learned too.
+   Targets: surprise >= 1,000 steps/s on 10x10 one-hot and within 2 GiB on 20x20 one-hot;
+   surprise_hel >= 500 steps/s on 10x10 with 20 options and within 4 GiB on 20x20 one-hot.
+2. surprise_hel vs the flat surprise explorer vs uniform random primitives at equal steps on
+   household 10x10 (one-hot): visited states and model accuracy at 1/8, 1/4, 1/2 and all of the
+   run, mean +- sample std over seeds, and on how many seeds surprise_hel beat the others.
 3. The total wall time.
 """
 
@@ -28,8 +31,17 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ENV_IDS = {"10x10": "hel_torch/HouseholdExplore-10x10-v0", "20x20": "hel_torch/HouseholdExplore-20x20-v0"}
-TARGET_SPS = 1_000  # steps/s, 10x10 one-hot
-TARGET_MIB = 2 * 1024  # peak RSS, 20x20 one-hot
+AGENTS = ("surprise_hel", "surprise", "random")
+# (size, agent, features) -> (target text, check on the measured row)
+TARGETS = {
+    ("10x10", "surprise", "onehot"): (">= 1,000 steps/s", lambda r: r["sps"] >= 1_000),
+    ("20x20", "surprise", "onehot"): ("<= 2,048 MiB", lambda r: r["peak_mib"] <= 2_048),
+    ("10x10", "surprise_hel", "onehot"): (">= 500 steps/s", lambda r: r["sps"] >= 500),
+    ("20x20", "surprise_hel", "onehot"): ("<= 4,096 MiB", lambda r: r["peak_mib"] <= 4_096),
+}
+CONFIGS = [(size, "surprise", f) for size in ENV_IDS for f in ("onehot", "compact")] + [
+    (size, "surprise_hel", "onehot") for size in ENV_IDS
+]
 
 
 def pin(cpu: int) -> None:
@@ -60,35 +72,42 @@ def run_steps(trainer, steps: int) -> None:
     trainer.cell = cell
 
 
-def measure_one(size: str, features: str, steps: int, warmup: int, cpu: int) -> dict:
+def measure_one(size: str, agent: str, features: str, steps: int, warmup: int, cpu: int) -> dict:
     """Runs in a fresh subprocess: steps/s after ``warmup`` untimed steps, and this process's peak RSS."""
     pin(cpu)
     import torch
 
-    trainer = make_trainer(size, "surprise", features, seed=0, steps=warmup + steps)
+    trainer = make_trainer(size, agent, features, seed=0, steps=warmup + steps)
     assert torch.get_num_threads() == 1
     run_steps(trainer, warmup)
+    options = trainer.agent.options
+    if trainer.agent.uses_options:
+        for goal in trainer.world.subgoals.values():
+            options.discover(goal)
+        options.update(trainer.agent.model)
     start = time.perf_counter()
     run_steps(trainer, steps)
     elapsed = time.perf_counter() - start
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    return {"size": size, "features": features, "steps": steps, "sps": steps / elapsed, "peak_mib": peak_mib}
+    return {"size": size, "agent": agent, "features": features, "steps": steps, "sps": steps / elapsed,
+            "peak_mib": peak_mib, "options": len(options) if trainer.agent.uses_options else 0}
 
 
-def throughput_table(steps: dict[str, int], warmup: int, cpu: int) -> None:
-    print(f"1. Agent steps/s, all learning on (agent=surprise, 1 core, 1 torch thread, {warmup} warm-up steps)")
-    print(f"{'env':8s} {'features':9s} {'steps':>6s} {'steps/s':>9s} {'peak MiB':>9s}  target")
-    for size in ENV_IDS:
-        for features in ("onehot", "compact"):
-            cmd = [sys.executable, __file__, "--one", size, features, str(steps[size]), str(warmup), str(cpu)]
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-            r = json.loads(out.strip().splitlines()[-1])
-            target = ""
-            if (size, features) == ("10x10", "onehot"):
-                target = f">= {TARGET_SPS:,} steps/s: {'met' if r['sps'] >= TARGET_SPS else 'MISSED'}"
-            elif (size, features) == ("20x20", "onehot"):
-                target = f"<= {TARGET_MIB:,} MiB: {'met' if r['peak_mib'] <= TARGET_MIB else 'MISSED'}"
-            print(f"{size:8s} {features:9s} {r['steps']:6d} {r['sps']:9,.0f} {r['peak_mib']:9,.0f}  {target}".rstrip())
+def throughput_table(steps: dict[tuple[str, str], int], warmup: dict[tuple[str, str], int], cpu: int) -> None:
+    print("1. Agent steps/s with all learning on (1 core, 1 torch thread; warm-up steps not timed)")
+    print(f"{'env':6s} {'agent':13s} {'features':9s} {'options':>7s} {'steps':>6s} {'steps/s':>9s} "
+          f"{'peak MiB':>9s}  target")
+    for size, agent, features in CONFIGS:
+        n, w = steps[size, agent], warmup[size, agent]
+        cmd = [sys.executable, __file__, "--one", size, agent, features, str(n), str(w), str(cpu)]
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        r = json.loads(out.strip().splitlines()[-1])
+        target = ""
+        if (size, agent, features) in TARGETS:
+            text, check = TARGETS[size, agent, features]
+            target = f"{text}: {'met' if check(r) else 'MISSED'}"
+        print(f"{size:6s} {agent:13s} {features:9s} {r['options']:7d} {r['steps']:6d} {r['sps']:9,.0f} "
+              f"{r['peak_mib']:9,.0f}  {target}".rstrip())
 
 
 def init_worker(cpus) -> None:
@@ -122,43 +141,43 @@ def comparison_table(seeds: list[int], steps: int, cpus: list[int]) -> None:
     queue = ctx.Queue()
     for i in range(2):
         queue.put(cpus[i % len(cpus)])
-    tasks = [(agent, seed, steps) for seed in seeds for agent in ("surprise", "random")]
+    tasks = [(agent, seed, steps) for seed in seeds for agent in AGENTS]
     with ctx.Pool(2, initializer=init_worker, initargs=(queue,)) as pool:
         results = {(r["agent"], r["seed"]): r for r in pool.map(explore, tasks, chunksize=1)}
-    print(f"2. Surprise explorer vs uniform random primitives: household 10x10 (910 cells), one-hot, "
-          f"seeds {seeds[0]}..{seeds[-1]}, mean ± sample std")
-    print(f"{'steps':>8s} {'visited (surprise)':>19s} {'visited (random)':>17s} {'acc (surprise)':>16s} "
-          f"{'acc (random)':>16s}  surprise > random (visited)")
-    for mark in milestones(steps):
-        col = {(agent, key): [float(results[agent, seed][key][mark]) for seed in seeds]
-               for agent in ("surprise", "random") for key in ("visited", "accuracy")}
-        wins = sum(a > b for a, b in zip(col["surprise", "visited"], col["random", "visited"]))
-        print(f"{mark:8d} {mean_std(col['surprise', 'visited'], 1):>19s} {mean_std(col['random', 'visited'], 1):>17s} "
-              f"{mean_std(col['surprise', 'accuracy'], 4):>16s} {mean_std(col['random', 'accuracy'], 4):>16s}  "
-              f"{wins}/{len(seeds)} seeds")
+    print(f"2. Household 10x10 (910 cells), one-hot, seeds {seeds[0]}..{seeds[-1]}: mean ± sample std at equal steps")
+    for key, digits, label in (("visited", 1, "visited states"), ("accuracy", 4, "model accuracy")):
+        print(f"   {label}")
+        print(f"{'steps':>8s} " + " ".join(f"{agent:>17s}" for agent in AGENTS) + "   HEL > flat   HEL > random")
+        for mark in milestones(steps):
+            col = {agent: [float(results[agent, seed][key][mark]) for seed in seeds] for agent in AGENTS}
+            beats = {other: sum(h > o for h, o in zip(col["surprise_hel"], col[other])) for other in AGENTS[1:]}
+            print(f"{mark:8d} " + " ".join(f"{mean_std(col[agent], digits):>17s}" for agent in AGENTS)
+                  + f"   {beats['surprise']:>4d}/{len(seeds)}   {beats['random']:>8d}/{len(seeds)}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a fast smoke version with few steps and seeds")
-    parser.add_argument("--steps-10x10", type=int, default=5000, help="timed steps on 10x10 (table 1)")
-    parser.add_argument("--steps-20x20", type=int, default=3000, help="timed steps on 20x20 (table 1)")
-    parser.add_argument("--warmup", type=int, default=200, help="untimed steps before timing (table 1)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(5)), help="seeds of table 2")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="seeds of table 2")
     parser.add_argument("--explore-steps", type=int, default=20_000, help="steps per run of table 2")
-    parser.add_argument("--one", nargs=5, metavar=("SIZE", "FEATURES", "STEPS", "WARMUP", "CPU"),
+    parser.add_argument("--one", nargs=6, metavar=("SIZE", "AGENT", "FEATURES", "STEPS", "WARMUP", "CPU"),
                         help=argparse.SUPPRESS)  # internal: one configuration of table 1, as a JSON line
     args = parser.parse_args()
     if args.one:
-        size, features, steps, warmup, cpu = args.one
-        print(json.dumps(measure_one(size, features, int(steps), int(warmup), int(cpu))))
+        size, agent, features, steps, warmup, cpu = args.one
+        print(json.dumps(measure_one(size, agent, features, int(steps), int(warmup), int(cpu))))
         return
+    steps = {("10x10", "surprise"): 5000, ("20x20", "surprise"): 3000,
+             ("10x10", "surprise_hel"): 3000, ("20x20", "surprise_hel"): 1000}
+    warmup = {("10x10", "surprise"): 200, ("20x20", "surprise"): 200,
+              ("10x10", "surprise_hel"): 5000, ("20x20", "surprise_hel"): 3000}
     if args.quick:
-        args.steps_10x10, args.steps_20x20, args.warmup = 300, 200, 50
+        steps = {key: 200 for key in steps}
+        warmup = {key: 100 for key in warmup}
         args.seeds, args.explore_steps = args.seeds[:2], 1000
     start = time.perf_counter()
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
-    throughput_table({"10x10": args.steps_10x10, "20x20": args.steps_20x20}, args.warmup, cpus[0])
+    throughput_table(steps, warmup, cpus[0])
     print()
     comparison_table(args.seeds, args.explore_steps, cpus)
     print()
