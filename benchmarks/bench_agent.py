@@ -55,9 +55,18 @@ def make_trainer(size: str, agent: str, features: str, seed: int, steps: int):
     from hel_torch.configtools import load_config
     from hel_torch.train import Trainer
 
-    overrides = [f"env.id={ENV_IDS[size]}", f"agent={agent}", f"model.features={features}", f"seed={seed}",
-                 f"run.total_steps={steps}", "run.threads=1", "eval.every=1000000", "eval.images=false",
-                 "run.progress=false", "run.checkpoint_every=1000000000"]
+    overrides = [
+        f"env.id={ENV_IDS[size]}",
+        f"agent={agent}",
+        f"model.features={features}",
+        f"seed={seed}",
+        f"run.total_steps={steps}",
+        "run.threads=1",
+        "eval.every=1000000",
+        "eval.images=false",
+        "run.progress=false",
+        "run.checkpoint_every=1000000000",
+    ]
     return Trainer(load_config(TrainConfig, None, overrides))
 
 
@@ -89,14 +98,23 @@ def measure_one(size: str, agent: str, features: str, steps: int, warmup: int, c
     run_steps(trainer, steps)
     elapsed = time.perf_counter() - start
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    return {"size": size, "agent": agent, "features": features, "steps": steps, "sps": steps / elapsed,
-            "peak_mib": peak_mib, "options": len(options) if trainer.agent.uses_options else 0}
+    return {
+        "size": size,
+        "agent": agent,
+        "features": features,
+        "steps": steps,
+        "sps": steps / elapsed,
+        "peak_mib": peak_mib,
+        "options": len(options) if trainer.agent.uses_options else 0,
+    }
 
 
 def throughput_table(steps: dict[tuple[str, str], int], warmup: dict[tuple[str, str], int], cpu: int) -> None:
     print("1. Agent steps/s with all learning on (1 core, 1 torch thread; warm-up steps not timed)")
-    print(f"{'env':6s} {'agent':13s} {'features':9s} {'options':>7s} {'steps':>6s} {'steps/s':>9s} "
-          f"{'peak MiB':>9s}  target")
+    print(
+        f"{'env':6s} {'agent':13s} {'features':9s} {'options':>7s} {'steps':>6s} {'steps/s':>9s} "
+        f"{'peak MiB':>9s}  target"
+    )
     for size, agent, features in CONFIGS:
         n, w = steps[size, agent], warmup[size, agent]
         cmd = [sys.executable, __file__, "--one", size, agent, features, str(n), str(w), str(cpu)]
@@ -106,8 +124,10 @@ def throughput_table(steps: dict[tuple[str, str], int], warmup: dict[tuple[str, 
         if (size, agent, features) in TARGETS:
             text, check = TARGETS[size, agent, features]
             target = f"{text}: {'met' if check(r) else 'MISSED'}"
-        print(f"{size:6s} {agent:13s} {features:9s} {r['options']:7d} {r['steps']:6d} {r['sps']:9,.0f} "
-              f"{r['peak_mib']:9,.0f}  {target}".rstrip())
+        print(
+            f"{size:6s} {agent:13s} {features:9s} {r['options']:7d} {r['steps']:6d} {r['sps']:9,.0f} "
+            f"{r['peak_mib']:9,.0f}  {target}".rstrip()
+        )
 
 
 def init_worker(cpus) -> None:
@@ -151,8 +171,11 @@ def comparison_table(seeds: list[int], steps: int, cpus: list[int]) -> None:
         for mark in milestones(steps):
             col = {agent: [float(results[agent, seed][key][mark]) for seed in seeds] for agent in AGENTS}
             beats = {other: sum(h > o for h, o in zip(col["surprise_hel"], col[other])) for other in AGENTS[1:]}
-            print(f"{mark:8d} " + " ".join(f"{mean_std(col[agent], digits):>17s}" for agent in AGENTS)
-                  + f"   {beats['surprise']:>4d}/{len(seeds)}   {beats['random']:>8d}/{len(seeds)}")
+            print(
+                f"{mark:8d} "
+                + " ".join(f"{mean_std(col[agent], digits):>17s}" for agent in AGENTS)
+                + f"   {beats['surprise']:>4d}/{len(seeds)}   {beats['random']:>8d}/{len(seeds)}"
+            )
 
 
 def main() -> None:
@@ -160,17 +183,26 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a fast smoke version with few steps and seeds")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="seeds of table 2")
     parser.add_argument("--explore-steps", type=int, default=20_000, help="steps per run of table 2")
-    parser.add_argument("--one", nargs=6, metavar=("SIZE", "AGENT", "FEATURES", "STEPS", "WARMUP", "CPU"),
-                        help=argparse.SUPPRESS)  # internal: one configuration of table 1, as a JSON line
+    parser.add_argument(
+        "--one", nargs=6, metavar=("SIZE", "AGENT", "FEATURES", "STEPS", "WARMUP", "CPU"), help=argparse.SUPPRESS
+    )  # internal: one configuration of table 1, as a JSON line
     args = parser.parse_args()
     if args.one:
         size, agent, features, steps, warmup, cpu = args.one
         print(json.dumps(measure_one(size, agent, features, int(steps), int(warmup), int(cpu))))
         return
-    steps = {("10x10", "surprise"): 5000, ("20x20", "surprise"): 3000,
-             ("10x10", "surprise_hel"): 3000, ("20x20", "surprise_hel"): 1000}
-    warmup = {("10x10", "surprise"): 200, ("20x20", "surprise"): 200,
-              ("10x10", "surprise_hel"): 5000, ("20x20", "surprise_hel"): 3000}
+    steps = {
+        ("10x10", "surprise"): 5000,
+        ("20x20", "surprise"): 3000,
+        ("10x10", "surprise_hel"): 3000,
+        ("20x20", "surprise_hel"): 1000,
+    }
+    warmup = {
+        ("10x10", "surprise"): 200,
+        ("20x20", "surprise"): 200,
+        ("10x10", "surprise_hel"): 5000,
+        ("20x20", "surprise_hel"): 3000,
+    }
     if args.quick:
         steps = {key: 200 for key in steps}
         warmup = {key: 100 for key in warmup}

@@ -58,8 +58,10 @@ class PlanningConfig:
 class OptionsConfig:
     """Options of Surprise-HEL (SPEC items 4, 6–8); used by agent ``surprise_hel``."""
 
-    every: int = field_range(500, ge=1, help="T: update intra-option policies and option models every T steps")
-    iterations: int = field_range(30, ge=1, help="value-iteration sweeps of an intra-option policy per update")
+    every: int = field_range(1000, ge=1, help="T: update intra-option policies and option models every T steps")
+    iterations: int = field_range(
+        30, ge=1, help="value-iteration sweeps of an intra-option policy per update (warm-started)"
+    )
     model_iterations: int = field_range(
         5, ge=1, help="TD sweeps of an option's model per update (warm-started from the last update)"
     )

@@ -40,8 +40,8 @@ def uom_targets(
     """
     if occupancy_t.ndim != 2 or weights_tp1.shape != beta_tp1.shape or u_tp1.shape != phi_tp1.shape:
         raise ValueError("uom_targets: shapes must be [B, d], [B, K], [B, K] and [B, K, d]")
-    continues = (weights_tp1 * (1.0 - beta_tp1)).unsqueeze(-1)
-    stops = (weights_tp1 * beta_tp1).unsqueeze(-1)
-    u_target = occupancy_t + (continues * u_tp1).sum(1)
-    p_target = (continues * p_tp1 + stops * phi_tp1).sum(1)
+    continues = (weights_tp1 * (1.0 - beta_tp1)).unsqueeze(1)  # [B, 1, K]: sums over K as batched matmuls
+    stops = (weights_tp1 * beta_tp1).unsqueeze(1)
+    u_target = occupancy_t + (continues @ u_tp1).squeeze(1)
+    p_target = (continues @ p_tp1 + stops @ phi_tp1).squeeze(1)
     return u_target.detach(), p_target.detach()

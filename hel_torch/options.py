@@ -339,12 +339,13 @@ class OptionSet:
             calls = chosen == j
             occupancy[calls] = succ.occupancy[calls]
         beta = option.beta[cells]
+        parts = [slice(start, start + _CHUNK) for start in range(0, len(states), _CHUNK)]
+        phi_next = [eye[cells[part]] for part in parts]
         for _ in range(self.model_iterations):
-            for start in range(0, len(states), _CHUNK):
-                part = slice(start, start + _CHUNK)
+            for part, phi in zip(parts, phi_next):
                 nxt = cells[part]
                 u_target, p_target = uom_targets(
-                    occupancy[part], weights[part], beta[part], option.u.rows[nxt], option.p.rows[nxt], eye[nxt]
+                    occupancy[part], weights[part], beta[part], option.u.rows[nxt], option.p.rows[nxt], phi
                 )
                 s = states[part]
                 option.u.sgd_step(s, option.u.rows[s] - u_target, self.lr)

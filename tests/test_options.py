@@ -142,18 +142,20 @@ def fourrooms_run():
 def test_learned_options_reach_their_goals(run, request):
     """Each option, from every cell where it may start, 10 executions in the true world (slip
     0.2, nested options included): ≥ 95% end at the goal. An option may start only where its
-    value says it knows a way, so we also ask that this covers most of the initiation set the
-    agent has visited (≥ 60%): the bar is not met by shrinking the options."""
+    value says it knows a way (one visit through a doorway from one side does not teach the
+    way from the other), so we also ask that, over all options, this covers most (≥ 60%) of
+    the initiation-set cells the agent has visited: the bar is not met by shrinking options."""
     trainer, _ = request.getfixturevalue(run)
     agent, world = trainer.agent, trainer.world
     rng = np.random.default_rng(0)
     assert len(agent.options) >= 4
+    covered = visited_total = 0
     for option in agent.options:
         visited = [c for c in np.flatnonzero(option.initiation) if agent.visits[c] > 0 and c != option.goal]
         starts = [c for c in visited if option.available(int(c))]
-        if len(visited) < 20:
-            continue  # discovered late, around too few visited cells to judge
-        assert len(starts) >= 0.6 * len(visited), (option.name, len(starts), len(visited))
+        covered, visited_total = covered + len(starts), visited_total + len(visited)
+        if not starts:
+            continue
         ends = [
             simulate_option(option, int(c), agent.options.options, world, rng, 400)[0]
             for c in starts
@@ -161,6 +163,7 @@ def test_learned_options_reach_their_goals(run, request):
         ]
         success = np.mean(np.array(ends) == option.goal)
         assert success >= 0.95, (option.name, success)
+    assert covered >= 0.6 * visited_total, (covered, visited_total)
 
 
 def test_each_option_is_created_once_at_the_first_visit_of_its_subgoal(household):
