@@ -67,7 +67,9 @@ class HierarchicalExplorer(SurpriseExplorer):
     At a decision (no option running) the default is the greedy choice under Q_int over
     primitives and available options; every available option o_i then replaces it when the mean
     surprise of replayed transitions around o_i's goal exceeds that around the current choice
-    (around the robot for a primitive, around the goal for an option). A chosen option runs to
+    (around the robot for a primitive, around the goal for an option); an option whose goal is
+    inside the robot's own area is not a candidate, since going there shows nothing new (without
+    this rule the robot steps off a goal and the override sends it straight back). A chosen option runs to
     termination: its policy may call an inner option, which runs to its own termination before
     the caller chooses again (call-and-return); an option stops at its goal, outside its
     initiation set, or after ``options.max_steps`` steps.

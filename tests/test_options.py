@@ -199,3 +199,15 @@ def test_options_call_options_and_nested_execution_ends_cleanly(household):
     outermost = sum(1 for s in stacks if s)
     primitive_steps = sum(1 for s in stacks if not s)
     assert outermost + primitive_steps == len(stacks) == agent.steps
+
+
+def test_initiation_set_on_a_map_without_rooms():
+    from hel_torch.envs import parse_map
+
+    text = "#######\n#S....#\n#.....#\n#...1.#\n#######\n\n1 goal g1\n"
+    world = World(parse_map(text, name="open.txt"))
+    assert world.n_rooms == 1
+    mask = initiation_set(world, "g1", radius=2)
+    goal_rc = world.cell_rc[world.subgoals["g1"]]
+    distance = np.abs(world.cell_rc - goal_rc).sum(1)
+    np.testing.assert_array_equal(mask, distance <= 2)
