@@ -2,7 +2,7 @@
 env:
   id: hel_torch/HouseholdExplore-10x10-v0
   slip: 0.2
-agent: surprise
+agent: surprise_hel
 model:
   features: onehot
   lr: 1.0
