@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard.summary import hparams
 from tqdm import tqdm
 
 import hel_torch  # noqa: F401  (registers the environments)
@@ -61,18 +62,53 @@ def new_run_dir(config: TrainConfig) -> Path:
     raise RuntimeError(f"could not create a fresh run directory next to {base}")
 
 
-def hparams_markdown(config: TrainConfig) -> str:
-    rows = []
+def flat_config(config: TrainConfig) -> dict[str, object]:
+    """The config as ``{"model.lr": 1.0, ...}``."""
+    flat: dict[str, object] = {}
 
     def walk(prefix: str, tree: dict) -> None:
         for key, value in tree.items():
             if isinstance(value, dict):
                 walk(f"{prefix}{key}.", value)
             else:
-                rows.append(f"|{prefix}{key}|{value}|")
+                flat[f"{prefix}{key}"] = value
 
     walk("", to_dict(config))
+    return flat
+
+
+def hparams_markdown(config: TrainConfig) -> str:
+    rows = [f"|{key}|{value}|" for key, value in flat_config(config).items()]
     return "|param|value|\n|-|-|\n" + "\n".join(rows)
+
+
+# The HParams tab lists these scalars next to each run's settings, so sweeps can be sorted by them.
+HPARAM_METRICS = ("model/loss", "model/accuracy", "model/kl", "explore/visited_states", "options/count")
+
+# The custom-scalars tab: the quantities of the paper's Figure 4 (and the intrinsic drive), one
+# chart each, every run of the log directory overlaid, so explorers compare on one screen.
+DASHBOARD = {
+    "Figure 4": {
+        "model loss": ["Multiline", ["^model/loss$"]],
+        "model accuracy": ["Multiline", ["^model/accuracy$"]],
+        "visited states": ["Multiline", ["^explore/visited_states$"]],
+    },
+    "Exploration": {
+        "KL(Q||P)": ["Multiline", ["^model/kl$"]],
+        "surprise": ["Multiline", ["^intrinsic/surprise$"]],
+        "mean intrinsic reward": ["Multiline", ["^intrinsic/reward_mean$"]],
+        "options": ["Multiline", ["^options/count$"]],
+    },
+}
+
+
+def write_run_header(writer: SummaryWriter, config: TrainConfig) -> None:
+    """Hyperparameters as a Markdown table (Text tab) and as HParams, and the dashboard layout."""
+    writer.add_text("hyperparameters", hparams_markdown(config))
+    values = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in flat_config(config).items()}
+    for summary in hparams(values, {metric: 0.0 for metric in HPARAM_METRICS}):
+        writer.file_writer.add_summary(summary)
+    writer.add_custom_scalars(DASHBOARD)
 
 
 def atomic_save(obj: object, path: Path) -> None:
@@ -180,7 +216,7 @@ class Trainer:
         # TensorBoard drops them (purge_step) so that the resumed run writes each step once.
         writer = SummaryWriter(str(self.run_dir), purge_step=self.step + 1 if resumed else None)
         if not resumed:
-            writer.add_text("hyperparameters", hparams_markdown(self.config))
+            write_run_header(writer, self.config)
             self.log(writer, sps=0.0)
         bar = tqdm(
             total=cfg.total_steps,

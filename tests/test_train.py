@@ -80,6 +80,29 @@ def test_smoke_run_writes_events_config_checkpoint(smoke_run):
     assert final["step"] == 600 and final["model/accuracy"] == pytest.approx(accuracy[-1], rel=1e-6)
 
 
+def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
+    from tensorboard.plugins.custom_scalar import layout_pb2
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    acc = EventAccumulator(str(smoke_run), size_guidance={"tensors": 0})
+    acc.Reload()
+    content = acc.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+    assert start.session_start_info.hparams["model.lr"].number_value == 1.0
+    assert start.session_start_info.hparams["env.id"].string_value == "hel_torch/FourRooms-v0"
+    experiment = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/experiment"]).experiment
+    assert {m.name.tag for m in experiment.metric_infos} >= {"model/accuracy", "explore/visited_states"}
+    layout_tensor = acc.Tensors("custom_scalars__config__")[0].tensor_proto
+    layout = layout_pb2.Layout.FromString(layout_tensor.string_val[0])
+    figure4 = next(c for c in layout.category if c.title == "Figure 4")
+    charts = {chart.title: list(chart.multiline.tag) for chart in figure4.chart}
+    assert charts == {
+        "model loss": ["^model/loss$"],
+        "model accuracy": ["^model/accuracy$"],
+        "visited states": ["^explore/visited_states$"],
+    }
+
+
 def test_surprise_hel_logs_options(tmp_path):
     hel_train(
         "--config", SMOKE, "agent=surprise_hel", "options.every=100", f"run.out_dir={tmp_path}", "run.progress=false"
