@@ -36,6 +36,8 @@ TIE_BREAK_NOISE = 1e-9
 class RandomExplorer:
     """Uniform over primitives; never plans."""
 
+    uses_options = False  # whether the agent discovers and learns options for this explorer
+
     def act(self, agent: ExplorationAgent, cell: int) -> int:
         return int(agent.rng.integers(N_ACTIONS))
 
@@ -69,22 +71,47 @@ class HierarchicalExplorer(SurpriseExplorer):
     surprise of replayed transitions around o_i's goal exceeds that around the current choice
     (around the robot for a primitive, around the goal for an option); an option whose goal is
     inside the robot's own area is not a candidate, since going there shows nothing new (without
-    this rule the robot steps off a goal and the override sends it straight back). A chosen option runs to
-    termination: its policy may call an inner option, which runs to its own termination before
-    the caller chooses again (call-and-return); an option stops at its goal, outside its
-    initiation set, or after ``options.max_steps`` steps.
+    this rule the robot steps off a goal and the override sends it straight back). A chosen
+    option runs to termination: its policy may call an inner option, which runs to its own
+    termination before the caller chooses again (call-and-return); an option stops at its goal,
+    outside its initiation set, or after ``options.max_steps`` steps.
     """
+
+    uses_options = True
 
     def __init__(self) -> None:
         self.stack: list[Frame] = []
 
     def act(self, agent: ExplorationAgent, cell: int) -> int:
         if not self.stack:
-            choice = agent.decide(cell)
+            choice = self.decide(agent, cell)
             if isinstance(choice, int):
                 return choice
             self.stack.append(Frame(choice))
         return next_primitive(self.stack, cell, agent.options.options)
+
+    @torch.no_grad()
+    def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
+        """Alg. 2 lines 1–9: the greedy choice under Q_int, replaced by a more surprising option."""
+        options = agent.available_options(cell)
+        cells = torch.tensor([cell])
+        v_all = agent.values.all_values()
+        state_reward = agent.state_rewards() if options else None
+        q = agent.q_values(cells)[0].tolist() + [
+            float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options
+        ]
+        noise = TIE_BREAK_NOISE * agent.rng.random(len(q))
+        best = int(np.argmax(np.array(q) + noise))
+        choice: int | Option = best if best < N_ACTIONS else options[best - N_ACTIONS]
+        surprise = agent.area_surprise(cell if best < N_ACTIONS else choice.goal)
+        here = agent.world.cell_rc[cell]
+        for option in options:
+            if np.abs(agent.world.cell_rc[option.goal] - here).sum() <= agent.config.options.area_radius:
+                continue  # its goal area is where the robot already is: nothing to go and see
+            option_surprise = agent.area_surprise(option.goal)
+            if option_surprise > surprise:
+                choice, surprise = option, option_surprise
+        return choice
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
@@ -130,7 +157,7 @@ class ExplorationAgent:
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         self.explorer = EXPLORERS[config.agent]()
         oc = config.options
-        self.uses_options = config.agent == "surprise_hel"
+        self.uses_options = self.explorer.uses_options
         self.options = OptionSet(
             world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.model_iterations, oc.lr, oc.min_value
         )
@@ -150,7 +177,7 @@ class ExplorationAgent:
         gamma = self.config.planning.gamma
         return lambda v_all: rewards + gamma * probs @ v_all
 
-    def _option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
+    def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
         ``state_reward`` is r_o for every cell: the intrinsic reward averaged over actions."""
         local = torch.from_numpy(option.local[cells.numpy()])
@@ -177,29 +204,6 @@ class ExplorationAgent:
         count = self.area_surprise_count[near].sum() + unvisited
         total = self.area_surprise_sum[near].sum() + unvisited * self.unknown_surprise
         return float(total / count) if count else self.unknown_surprise
-
-    @torch.no_grad()
-    def decide(self, cell: int) -> int | Option:
-        """Alg. 2 lines 1–9: the greedy choice under Q_int, replaced by a more surprising option."""
-        options = self.available_options(cell)
-        cells = torch.tensor([cell])
-        v_all = self.values.all_values()
-        state_reward = self.state_rewards() if options else None
-        q = self.q_values(cells)[0].tolist() + [
-            float(self._option_q(o, cells, state_reward)(v_all)[0]) for o in options
-        ]
-        noise = TIE_BREAK_NOISE * self.rng.random(len(q))
-        best = int(np.argmax(np.array(q) + noise))
-        choice: int | Option = best if best < N_ACTIONS else options[best - N_ACTIONS]
-        surprise = self.area_surprise(cell if best < N_ACTIONS else choice.goal)
-        here = self.world.cell_rc[cell]
-        for option in options:
-            if np.abs(self.world.cell_rc[option.goal] - here).sum() <= self.config.options.area_radius:
-                continue  # its goal area is where the robot already is: nothing to go and see
-            option_surprise = self.area_surprise(option.goal)
-            if option_surprise > surprise:
-                choice, surprise = option, option_surprise
-        return choice
 
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
@@ -246,7 +250,7 @@ class ExplorationAgent:
         for option in self.options if self.uses_options else []:
             at = torch.from_numpy(option.available_at(states.numpy()))
             if at.any():
-                with_options.append((at, self._option_q(option, states[at], state_reward)))
+                with_options.append((at, self.option_q(option, states[at], state_reward)))
 
         def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
             q = primitive(v_all)
