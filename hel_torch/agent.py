@@ -1,16 +1,20 @@
-"""The exploring agent: model learning, surprise, intrinsic reward and exploration values.
+"""The exploring agent: model learning, exploration rewards, options and exploration values.
 
 One :class:`ExplorationAgent` per run. What it learns from a step is the same for every
-explorer (Alg. 1 line 4: the transition model and the intrinsic reward learn every step); the
-explorer only decides what to do next (``EXPLORERS``):
+explorer (Alg. 1 line 4: the transition model learns every step; options are discovered and
+learned alike); the explorer (``EXPLORERS``) only says which exploration reward drives it and
+decides what to do next:
 
 * ``surprise_hel``: Surprise-HEL (Alg. 2 lines 1–9): greedy over primitives and options under
-  Q_int, overridden by the available option whose goal area the model knows worst; options run
-  to termination (call-and-return, with an execution stack of nested options);
-* ``surprise``: the same without options (greedy over primitives), re-planned every K steps;
-* ``random``: uniform over primitives.
+  Q_int with the surprise reward r_int (Eqs. 9–11), overridden by the available option whose
+  goal area the model knows worst;
+* ``surprise``: the flat explorer: greedy over primitives under the same Q_int, no options;
+* ``ex2`` and ``count``: greedy over primitives and options, with r_int replaced by the EX2
+  novelty bonus or by β/√n(s, a) (:mod:`hel_torch.bonuses`);
+* ``random``: uniform over primitives and available options.
 
-Options are discovered and learned only by agents that use them (``surprise_hel``).
+Greedy explorers re-plan every K steps (Alg. 1 l. 12). A chosen option runs to termination
+(call-and-return, with an execution stack of nested options) whatever the explorer.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import math
 import numpy as np
 import torch
 
+from hel_torch.bonuses import CountBonus, Ex2Bonus
 from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import make_features
@@ -34,53 +39,24 @@ TIE_BREAK_NOISE = 1e-9
 
 
 class RandomExplorer:
-    """Uniform over primitives; never plans."""
+    """Uniform over the primitives and the options available here; never plans.
 
-    uses_options = False  # whether the agent discovers and learns options for this explorer
-
-    def act(self, agent: ExplorationAgent, cell: int) -> int:
-        return int(agent.rng.integers(N_ACTIONS))
-
-    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
-        pass
-
-    def state_dict(self) -> dict:
-        return {}
-
-    def load_state_dict(self, state: dict, options: OptionSet) -> None:
-        pass
-
-
-class SurpriseExplorer(RandomExplorer):
-    """Greedy under Q_int (Alg. 2 line 2); the policy is re-planned every K steps (Alg. 1 l. 12)."""
-
-    def act(self, agent: ExplorationAgent, cell: int) -> int:
-        q = agent.q_values(torch.tensor([cell]))[0].numpy()
-        return int(np.argmax(q + TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)))
-
-    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
-        if agent.steps % agent.config.planning.every == 0:
-            agent.plan()
-
-
-class HierarchicalExplorer(SurpriseExplorer):
-    """Surprise-HEL's choice (Alg. 2 lines 1–9) and the execution of options.
-
-    At a decision (no option running) the default is the greedy choice under Q_int over
-    primitives and available options; every available option o_i then replaces it when the mean
-    surprise of replayed transitions around o_i's goal exceeds that around the current choice
-    (around the robot for a primitive, around the goal for an option); an option whose goal is
-    inside the robot's own area is not a candidate, since going there shows nothing new (without
-    this rule the robot steps off a goal and the override sends it straight back). A chosen
-    option runs to termination: its policy may call an inner option, which runs to its own
-    termination before the caller chooses again (call-and-return); an option stops at its goal,
-    outside its initiation set, or after ``options.max_steps`` steps.
+    The base of every explorer: it runs a chosen option to termination (its policy may call an
+    inner option, which runs to its own termination before the caller chooses again); an option
+    stops at its goal, outside its initiation set, or after ``options.max_steps`` steps.
     """
 
-    uses_options = True
+    uses_options = True  # whether the agent discovers and learns options for this explorer
+    reward: str | None = None  # the exploration reward the agent learns: surprise, count, ex2
+    plans = False  # whether the agent re-plans Q_int every K steps
 
     def __init__(self) -> None:
         self.stack: list[Frame] = []
+
+    def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
+        options = agent.available_options(cell)
+        pick = int(agent.rng.integers(N_ACTIONS + len(options)))
+        return pick if pick < N_ACTIONS else options[pick - N_ACTIONS]
 
     def act(self, agent: ExplorationAgent, cell: int) -> int:
         if not self.stack:
@@ -90,20 +66,64 @@ class HierarchicalExplorer(SurpriseExplorer):
             self.stack.append(Frame(choice))
         return next_primitive(self.stack, cell, agent.options.options)
 
+    def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
+            stats = frame.option.stats
+            stats.executions += 1
+            stats.steps += frame.steps
+            stats.successes += int(next_cell == frame.option.goal)
+        if self.plans and agent.steps % agent.config.planning.every == 0:
+            agent.plan()
+
+    def state_dict(self) -> dict:
+        return {"stack": [(frame.option.name, frame.steps) for frame in self.stack]}
+
+    def load_state_dict(self, state: dict, options: OptionSet) -> None:
+        self.stack = [Frame(options.options[name], steps) for name, steps in state["stack"]]
+
+
+class GreedyExplorer(RandomExplorer):
+    """Greedy under Q_int over primitives and available options (Alg. 2 line 2)."""
+
+    plans = True
+
+    def __init__(self, reward: str, uses_options: bool) -> None:
+        super().__init__()
+        self.reward, self.uses_options = reward, uses_options
+
     @torch.no_grad()
-    def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
-        """Alg. 2 lines 1–9: the greedy choice under Q_int, replaced by a more surprising option."""
-        options = agent.available_options(cell)
+    def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
         cells = torch.tensor([cell])
-        v_all = agent.values.all_values()
-        state_reward = agent.state_rewards() if options else None
-        q = agent.q_values(cells)[0].tolist() + [
-            float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options
-        ]
-        noise = TIE_BREAK_NOISE * agent.rng.random(len(q))
-        best = int(np.argmax(np.array(q) + noise))
-        choice: int | Option = best if best < N_ACTIONS else options[best - N_ACTIONS]
-        surprise = agent.area_surprise(cell if best < N_ACTIONS else choice.goal)
+        q = agent.q_values(cells)[0].tolist()
+        if options:
+            v_all = agent.values.all_values()
+            state_reward = agent.state_rewards()
+            q += [float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options]
+        best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
+        return best if best < N_ACTIONS else options[best - N_ACTIONS]
+
+    def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
+        return self.greedy(agent, cell, agent.available_options(cell))
+
+
+class HierarchicalExplorer(GreedyExplorer):
+    """Surprise-HEL's choice (Alg. 2 lines 1–9).
+
+    At a decision (no option running) the default is the greedy choice under Q_int over
+    primitives and available options; every available option o_i then replaces it when the mean
+    surprise of replayed transitions around o_i's goal exceeds that around the current choice
+    (around the robot for a primitive, around the goal for an option); an option whose goal is
+    inside the robot's own area is not a candidate, since going there shows nothing new (without
+    this rule the robot steps off a goal and the override sends it straight back).
+    """
+
+    def __init__(self) -> None:
+        super().__init__(reward="surprise", uses_options=True)
+
+    def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
+        options = agent.available_options(cell)
+        choice = self.greedy(agent, cell, options)
+        surprise = agent.area_surprise(cell if isinstance(choice, int) else choice.goal)
         here = agent.world.cell_rc[cell]
         for option in options:
             if np.abs(agent.world.cell_rc[option.goal] - here).sum() <= agent.config.options.area_radius:
@@ -114,21 +134,18 @@ class HierarchicalExplorer(SurpriseExplorer):
         return choice
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
-        for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
-            stats = frame.option.stats
-            stats.executions += 1
-            stats.steps += frame.steps
-            stats.successes += int(next_cell == frame.option.goal)
         super().after_step(agent, next_cell)
-
-    def state_dict(self) -> dict:
-        return {"stack": [(frame.option.name, frame.steps) for frame in self.stack]}
-
-    def load_state_dict(self, state: dict, options: OptionSet) -> None:
-        self.stack = [Frame(options.options[name], steps) for name, steps in state["stack"]]
+        if agent.steps % agent.config.planning.every == 0:
+            agent.refresh_area_surprise()
 
 
-EXPLORERS = {"surprise_hel": HierarchicalExplorer, "surprise": SurpriseExplorer, "random": RandomExplorer}
+EXPLORERS = {
+    "surprise_hel": HierarchicalExplorer,
+    "surprise": lambda: GreedyExplorer(reward="surprise", uses_options=False),
+    "ex2": lambda: GreedyExplorer(reward="ex2", uses_options=True),
+    "count": lambda: GreedyExplorer(reward="count", uses_options=True),
+    "random": RandomExplorer,
+}
 
 
 class ExplorationAgent:
@@ -138,14 +155,13 @@ class ExplorationAgent:
         n = world.n_cells
         self.features = make_features(config.model.features, world)
         self.model = TransitionModel(self.features, n, N_ACTIONS, config.model.lr, config.model.prob_floor)
-        ic = config.intrinsic
-        self.intrinsic = IntrinsicReward(
-            self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor
-        )
-        p = config.planning
-        optimistic = ic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
-        self.values = LinearValues(self.features, initial_value=optimistic)
         self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1)
+        self.explorer = EXPLORERS[config.agent]()
+        self.uses_options = self.explorer.uses_options
+        self.intrinsic = self._exploration_reward(self.explorer.reward)
+        p = config.planning
+        optimistic = config.intrinsic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
+        self.values = LinearValues(self.features, initial_value=optimistic)
         self.rng = np.random.default_rng(config.seed + 2)
         # How often each next state followed each pair: its keys are the "seen" states of Eq. 10's
         # m(s, a); its frequencies are the empirical Q̂ that the area KL of Alg. 2 line 4 uses.
@@ -155,9 +171,7 @@ class ExplorationAgent:
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
-        self.explorer = EXPLORERS[config.agent]()
         oc = config.options
-        self.uses_options = self.explorer.uses_options
         self.options = OptionSet(
             world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.model_iterations, oc.lr, oc.min_value
         )
@@ -166,6 +180,22 @@ class ExplorationAgent:
         self.area_surprise_sum = np.zeros(n)
         self.area_surprise_count = np.zeros(n)
         self.unknown_surprise = math.log(n)  # an area with no replayed transition: the untrained model's
+
+    def _exploration_reward(self, kind: str | None) -> IntrinsicReward | CountBonus | Ex2Bonus | None:
+        """What r_int(s, a) is for this explorer: the surprise reward of Eqs. 9–11 or a baseline's."""
+        n = self.world.n_cells
+        if kind == "surprise":
+            ic = self.config.intrinsic
+            return IntrinsicReward(self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor)
+        if kind == "count":
+            return CountBonus(n, N_ACTIONS, self.config.count.beta)
+        if kind == "ex2":
+            e = self.config.ex2
+            return Ex2Bonus(
+                self.features, n, N_ACTIONS, self.replay, self.config.seed + 3,
+                e.hidden, e.lr, e.batch_size, e.updates, e.every, e.window, self.config.intrinsic.floor,
+            )  # fmt: skip
+        return None
 
     # -- acting --------------------------------------------------------------------------------
     @torch.no_grad()
@@ -221,8 +251,10 @@ class ExplorationAgent:
         self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
         seen = self.seen_next.setdefault((cell, action), {})
         seen[next_cell] = seen.get(next_cell, 0) + 1
-        log_m = log_mass_of_seen(self.model.log_probs(s, a)[0], list(seen))
-        self.intrinsic.update(cell, action, log_m)
+        if isinstance(self.intrinsic, IntrinsicReward):
+            self.intrinsic.update(cell, action, log_mass_of_seen(self.model.log_probs(s, a)[0], list(seen)))
+        elif self.intrinsic is not None:
+            self.intrinsic.observe(cell, action, next_cell)
         self.visits[next_cell] += 1
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
@@ -241,7 +273,7 @@ class ExplorationAgent:
     @torch.no_grad()
     def plan(self) -> None:
         """Update the exploration policy by gradient value iteration over replayed states, over
-        primitives and (for Surprise-HEL) the learned options available at each state."""
+        primitives and (for explorers with options) the learned options available at each state."""
         p = self.config.planning
         states = self.replay.states()
         primitive = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
@@ -262,8 +294,6 @@ class ExplorationAgent:
             return torch.cat([q, extra], 1)
 
         self.planning_residual = self.values.sweep(states, q_of_values, p.lr, p.iterations)
-        if self.uses_options:
-            self.refresh_area_surprise()
 
     @torch.no_grad()
     def refresh_area_surprise(self) -> None:
@@ -293,8 +323,10 @@ class ExplorationAgent:
         return int((self.visits > 0).sum())
 
     @torch.no_grad()
-    def intrinsic_table(self) -> np.ndarray:
-        """r_int(s, a) for every pair: ``[n_cells, 4]``."""
+    def intrinsic_table(self) -> np.ndarray | None:
+        """r_int(s, a) for every pair, ``[n_cells, 4]``; None for an explorer without one."""
+        if self.intrinsic is None:
+            return None
         return self.intrinsic(torch.arange(self.world.n_cells)).numpy()
 
     def mean_surprise_by_cell(self) -> np.ndarray:
@@ -304,7 +336,7 @@ class ExplorationAgent:
     def state_dict(self) -> dict:
         return {
             "model": self.model.state_dict(),
-            "intrinsic": self.intrinsic.state_dict(),
+            "intrinsic": None if self.intrinsic is None else self.intrinsic.state_dict(),
             "values": self.values.state_dict(),
             "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state,
@@ -321,7 +353,8 @@ class ExplorationAgent:
 
     def load_state_dict(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])
-        self.intrinsic.load_state_dict(state["intrinsic"])
+        if self.intrinsic is not None:
+            self.intrinsic.load_state_dict(state["intrinsic"])
         self.values.load_state_dict(state["values"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]

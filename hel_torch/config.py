@@ -56,7 +56,7 @@ class PlanningConfig:
 
 @dataclass
 class OptionsConfig:
-    """Options of Surprise-HEL (SPEC items 4, 6–8); used by agent ``surprise_hel``."""
+    """Options (SPEC items 4, 6–8): discovered and learned by every agent except the flat ``surprise``."""
 
     every: int = field_range(1000, ge=1, help="T: update intra-option policies and option models every T steps")
     iterations: int = field_range(
@@ -80,6 +80,27 @@ class OptionsConfig:
 
 
 @dataclass
+class CountConfig:
+    """The count baseline's bonus (agent ``count``)."""
+
+    beta: float = field_range(1.0, gt=0.0, le=1.0, help="β of the bonus β/sqrt(n(s, a)); an untried pair gets β")
+
+
+@dataclass
+class Ex2Config:
+    """The EX2 baseline's exemplar discriminator (agent ``ex2``; Fu et al. 2017)."""
+
+    hidden: int = field_range(32, ge=1, help="width of the discriminator's encoder and head")
+    lr: float = field_range(0.01, gt=0.0, help="Adam step of the discriminator")
+    batch_size: int = field_range(
+        128, ge=1, help="exemplars per discriminator step (each with a positive and a negative)"
+    )
+    updates: int = field_range(20, ge=1, help="discriminator steps per fit")
+    every: int = field_range(100, ge=1, help="fit the discriminator and refresh the bonus every this many steps")
+    window: int = field_range(1000, ge=1, help="exemplars are drawn from this many most recent states")
+
+
+@dataclass
 class ReplayConfig:
     capacity: int = field_range(100_000, ge=1, help="transitions kept; the oldest are overwritten")
 
@@ -90,6 +111,7 @@ class EvalConfig:
     samples_per_pair: int = field_range(4, ge=1, help="evaluation draws from Q per state-action pair")
     seed: int = field_range(12345, ge=0, help="seed of the evaluation set (shared by all runs)")
     images: bool = field_range(True, help="draw visit counts, r_int and surprise on the map")
+    image_every: int = field_range(1000, ge=1, help="draw the map pictures every this many steps, and at the end")
 
 
 @dataclass
@@ -103,13 +125,15 @@ class RunConfig:
 
 @dataclass
 class TrainConfig:
-    agent: Literal["surprise_hel", "surprise", "random"] = "surprise"
+    agent: Literal["surprise_hel", "surprise", "random", "ex2", "count"] = "surprise"
     seed: int = field_range(0, ge=0)
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     intrinsic: IntrinsicConfig = field(default_factory=IntrinsicConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     options: OptionsConfig = field(default_factory=OptionsConfig)
+    count: CountConfig = field(default_factory=CountConfig)
+    ex2: Ex2Config = field(default_factory=Ex2Config)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     run: RunConfig = field(default_factory=RunConfig)

@@ -1,7 +1,8 @@
 """Typed configs: nested dataclasses loaded from YAML plus ``KEY=VALUE`` command-line overrides.
 
 A field whose type is a dataclass is a section (a YAML mapping); any other field is a leaf of type ``bool``, ``int``,
-``float``, ``str``, ``Literal[...]`` or a union of these such as ``X | None``. Everything is validated once, here, so
+``float``, ``str``, ``Literal[...]``, a union of these such as ``X | None``, or a ``list[...]`` of one of them (bounds
+and choices then apply to each item). Everything is validated once, here, so
 the rest of the program can trust the types; each problem is a one-line ConfigError naming its source (a file or
 ``override``), the dotted field and what is wrong, e.g. ``run.yaml: model.lr must be > 0, got -1.0``::
 
@@ -58,7 +59,10 @@ def field_range(
 ) -> Any:
     """A dataclass field with a default, bounds and/or allowed values checked on loading, and a help string."""
     metadata = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": None if choices is None else tuple(choices)}
-    return dataclasses.field(default=default, metadata={**metadata, "help": help})
+    metadata["help"] = help
+    if isinstance(default, list):  # each instance gets its own copy of a list default
+        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 def from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "config") -> T:
@@ -193,14 +197,16 @@ def _check(field_type: Any, value: Any, metadata: Mapping[str, Any], path: KeyPa
         raise ConfigError(f"{blame(path)}: {_dotted(path)} must be {_describe(field_type)}, got {_show(value)}")
     if converted is None:
         return None
-    for name, (within, symbol) in _BOUNDS.items():
-        bound = metadata.get(name)
-        if bound is not None and not within(converted, bound):
-            raise ConfigError(f"{blame(path)}: {_dotted(path)} must be {symbol} {bound}, got {_show(converted)}")
-    choices = metadata.get("choices")
-    if choices is not None and converted not in choices:
-        allowed = ", ".join(map(repr, choices))
-        raise ConfigError(f"{blame(path)}: {_dotted(path)} must be one of {allowed}, got {_show(converted)}")
+    for index, item in enumerate(converted if isinstance(converted, list) else [converted]):
+        where = _dotted(path) + (f"[{index}]" if isinstance(converted, list) else "")
+        for name, (within, symbol) in _BOUNDS.items():
+            bound = metadata.get(name)
+            if bound is not None and not within(item, bound):
+                raise ConfigError(f"{blame(path)}: {where} must be {symbol} {bound}, got {_show(item)}")
+        choices = metadata.get("choices")
+        if choices is not None and item not in choices:
+            allowed = ", ".join(map(repr, choices))
+            raise ConfigError(f"{blame(path)}: {where} must be one of {allowed}, got {_show(item)}")
     return converted
 
 
@@ -212,6 +218,12 @@ def _coerce(field_type: Any, value: Any) -> Any:
             if converted is not _MISMATCH:
                 return converted
         return _MISMATCH
+    if get_origin(field_type) is list:
+        if not isinstance(value, list):
+            return _MISMATCH
+        (item_type,) = get_args(field_type)
+        items = [_coerce(item_type, item) for item in value]
+        return _MISMATCH if any(item is _MISMATCH for item in items) else items
     if get_origin(field_type) is Literal:
         # Compare types too, since 1 == True in Python and Literal[1] must not accept true.
         allowed = get_args(field_type)
@@ -227,6 +239,8 @@ def _coerce(field_type: Any, value: Any) -> Any:
 
 
 def _describe(field_type: Any) -> str:
+    if get_origin(field_type) is list:
+        return f"a list of items each {_describe(get_args(field_type)[0])}"
     if get_origin(field_type) in (Union, types.UnionType):
         return " or ".join(_describe(arm) for arm in get_args(field_type))
     if get_origin(field_type) is Literal:

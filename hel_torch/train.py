@@ -17,10 +17,10 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
-import numpy as np
 import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
@@ -159,9 +159,9 @@ class Trainer:
         atomic_save(self.state_dict(), self.run_dir / CHECKPOINT)
 
     # -- logging -------------------------------------------------------------------------------
-    def metrics(self, r_int: np.ndarray | None = None) -> dict[str, float]:
+    def metrics(self) -> dict[str, float]:
         model = self.evaluator(self.agent.model)
-        r_int = self.agent.intrinsic_table() if r_int is None else r_int
+        r_int = self.agent.intrinsic_table()
         visited = self.agent.visited_states()
         metrics = {
             "model/loss": model["loss"],
@@ -170,10 +170,11 @@ class Trainer:
             "explore/visited_states": float(visited),
             "explore/visited_fraction": visited / self.world.n_cells,
             "intrinsic/surprise": self.window_surprise / max(self.window_steps, 1),
-            "intrinsic/reward_mean": float(r_int.mean()),
-            "intrinsic/reward_min": float(r_int.min()),
             "replay/size": float(len(self.agent.replay)),
         }
+        if r_int is not None:  # the exploration reward: r_int, or a baseline's bonus
+            metrics["intrinsic/reward_mean"] = float(r_int.mean())
+            metrics["intrinsic/reward_min"] = float(r_int.min())
         if not math.isnan(self.agent.planning_residual):  # NaN until the first re-plan
             metrics["planning/residual"] = self.agent.planning_residual
         if self.agent.uses_options:
@@ -187,17 +188,19 @@ class Trainer:
         return metrics
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
-        r_int = self.agent.intrinsic_table()
-        metrics = self.metrics(r_int)
+        metrics = self.metrics()
         for tag, value in metrics.items():
             writer.add_scalar(tag, value, self.step)
         writer.add_scalar("charts/SPS", sps, self.step)
-        if self.config.eval.images:
+        ev = self.config.eval
+        if ev.images and (self.step % ev.image_every == 0 or self.step == self.config.run.total_steps):
             pictures = {
                 "maps/visits": (self.agent.visits, True),
-                "maps/intrinsic_reward": (r_int.mean(1), False),
                 "maps/surprise": (self.agent.mean_surprise_by_cell(), False),
             }
+            r_int = self.agent.intrinsic_table()
+            if r_int is not None:
+                pictures["maps/intrinsic_reward"] = (r_int.mean(1), False)
             for tag, (values, log_scale) in pictures.items():
                 image = draw_world(self.world, cell_values=values, log_scale=log_scale)
                 writer.add_image(tag, image, self.step, dataformats="HWC")
@@ -209,7 +212,9 @@ class Trainer:
         return metrics
 
     # -- the loop ------------------------------------------------------------------------------
-    def train(self) -> dict[str, float]:
+    def train(self, on_eval: Callable[[int], None] | None = None) -> dict[str, float]:
+        """Run to ``run.total_steps``; ``on_eval(step)`` is called after each evaluation (a sweep's
+        progress display listens there)."""
         cfg = self.config.run
         resumed = self.step > 0
         # Events after the checkpoint's step were written by the killed process after it saved;
@@ -244,6 +249,8 @@ class Trainer:
                     acc=f"{metrics['model/accuracy']:.3f}",
                 )
                 clock, clock_step = time.perf_counter(), self.step
+                if on_eval is not None:
+                    on_eval(self.step)
             if self.step % cfg.checkpoint_every == 0 or self.step == cfg.total_steps:
                 writer.flush()  # what the checkpoint has seen logged is on disk before it is
                 self.checkpoint()

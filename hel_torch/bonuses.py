@@ -1,0 +1,153 @@
+"""Exploration rewards of the baselines (paper §5.2; SPEC "Baselines"), in place of r_int.
+
+Each is read like :class:`~hel_torch.intrinsic_reward.IntrinsicReward`: ``reward(cells)`` is the
+reward of every action at a batch of cells, ``[B, 4]``, in (0, 1] like r_int, so that the shared
+planning settings (γ, the optimistic θ⁰ = 1/(1 − γ)) mean the same for every explorer. Each learns
+from the real transitions through ``observe(cell, action, next_cell)``.
+
+* :class:`CountBonus`: β / √n(s, a), the classic tabular count bonus; an untried pair gets β.
+* :class:`Ex2Bonus`: EX2 (Fu, Co-Reyes, Levine 2017), an amortised exemplar discriminator
+  D(x*, x) trained to tell an exemplar x* (a recently visited state) from replayed states x. With
+  one positive (x*, x*) and one negative (x*, x ~ replay) per exemplar, the optimal
+  D(x*, x*) = 1 / (1 + p(x*)), p the replay's state distribution, so the novelty bonus
+  −log((1 − D)/D) = logit D(x*, x*) estimates −log p(x*).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import torch
+from torch import nn
+
+from hel_torch.features import Features
+from hel_torch.replay import ReplayBuffer
+
+
+class CountBonus(nn.Module):
+    def __init__(self, n_cells: int, n_actions: int, beta: float = 1.0):
+        super().__init__()
+        self.beta = beta
+        self.register_buffer("counts", torch.zeros(n_cells, n_actions, dtype=torch.int64))
+
+    def forward(self, cells: torch.Tensor) -> torch.Tensor:
+        """β / √n(s, a) for every action; n = 0 reads as one visit (the bonus starts at β)."""
+        return self.beta * self.counts[cells].clamp(min=1).to(torch.float32).rsqrt()
+
+    def observe(self, cell: int, action: int, next_cell: int) -> None:
+        self.counts[cell, action] += 1
+
+
+class ExemplarDiscriminator(nn.Module):
+    """logit D(x*, x): is x the exemplar x*? Both go through one shared encoder; the head sees
+    the two codes and their product (which says "same state" whatever the state is, so the
+    net generalises to exemplars it was never trained on: never-seen states look novel)."""
+
+    def __init__(self, in_features: int, hidden: int):
+        super().__init__()
+        self.encoder = nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(3 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, exemplars: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        e, q = self.encoder(exemplars), self.encoder(queries)
+        return self.head(torch.cat([e, q, e * q], -1)).squeeze(-1)
+
+
+class Ex2Bonus(nn.Module):
+    """The EX2 novelty bonus of each state, for every action (it rewards being in s).
+
+    Every ``every`` steps the discriminator takes ``updates`` Adam steps on ``batch_size``
+    exemplars drawn from the last ``window`` visited states, each with its positive (x*, x*) and
+    a negative (x*, x) with x a replayed next state; then the bonus of every cell is refreshed.
+    Scale (our reading, to share r_int's range): the bonus is divided by log |replay|, the bonus
+    of a state seen once, and clipped to [floor, 1]; before the first fit every state reads 1,
+    and so does every state the replay has never seen.
+    """
+
+    def __init__(
+        self,
+        features: Features,
+        n_cells: int,
+        n_actions: int,
+        replay: ReplayBuffer,
+        seed: int,
+        hidden: int = 32,
+        lr: float = 0.01,
+        batch_size: int = 128,
+        updates: int = 20,
+        every: int = 100,
+        window: int = 1000,
+        floor: float = 1e-6,
+    ):
+        super().__init__()
+        self.features, self.n_cells, self.n_actions, self.replay = features, n_cells, n_actions, replay
+        self.batch_size, self.updates, self.every, self.floor = batch_size, updates, every, floor
+        self.discriminator = ExemplarDiscriminator(features.dim, hidden)
+        self.optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=lr)
+        self.recent: deque[int] = deque(maxlen=window)
+        self.rng = np.random.default_rng(seed)
+        self.steps = 0
+        self.register_buffer("table", torch.ones(n_cells))
+
+    def forward(self, cells: torch.Tensor) -> torch.Tensor:
+        return self.table[cells, None].expand(-1, self.n_actions)
+
+    def observe(self, cell: int, action: int, next_cell: int) -> None:
+        self.recent.append(next_cell)
+        self.steps += 1
+        if self.steps % self.every == 0:
+            self.fit()
+            self.refresh()
+
+    def fit(self) -> float:
+        """``updates`` discriminator steps; returns the last minibatch's loss."""
+        recent = np.fromiter(self.recent, dtype=np.int64)
+        loss = torch.tensor(float("nan"))
+        with torch.enable_grad():
+            for _ in range(self.updates):
+                exemplars = torch.from_numpy(recent[self.rng.integers(len(recent), size=self.batch_size)])
+                replayed = self.rng.integers(len(self.replay), size=self.batch_size)
+                negatives = torch.from_numpy(self.replay.next_cells[replayed])
+                x_star = self.features.encode(exemplars)
+                queries = self.features.encode(torch.cat([exemplars, negatives]))
+                logits = self.discriminator(torch.cat([x_star, x_star]), queries)
+                labels = torch.cat([torch.ones(self.batch_size), torch.zeros(self.batch_size)])
+                loss = nn.functional.binary_cross_entropy_with_logits(logits, labels)
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def novelty(self, cells: torch.Tensor) -> torch.Tensor:
+        """−log((1 − D)/D) = logit D(x*, x*) of each cell as its own exemplar: ≈ −log p(x*)."""
+        phi = self.features.encode(cells)
+        return self.discriminator(phi, phi)
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        """The bonus of every cell. A cell the replay never mentions has p = 0, so −log p = ∞:
+        it reads 1 (the clip) rather than whatever the net extrapolates for a code never trained."""
+        scale = math.log(max(len(self.replay), 2))
+        table = torch.ones(self.n_cells)
+        seen = self.replay.states()
+        table[seen] = (self.novelty(seen) / scale).clamp(self.floor, 1.0)
+        self.table = table
+
+    # What a checkpoint needs beyond the parameters (nn.Module puts it in ``state_dict``).
+    def get_extra_state(self) -> dict:
+        return {
+            "recent": list(self.recent),
+            "rng": self.rng.bit_generator.state,
+            "steps": self.steps,
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self.recent.clear()
+        self.recent.extend(state["recent"])
+        self.rng.bit_generator.state = state["rng"]
+        self.steps = int(state["steps"])
+        self.optimizer.load_state_dict(state["optimizer"])

@@ -1,0 +1,144 @@
+"""``hel-report``: the runs of a sweep turned into the paper's Figure 4 and Table 1 (§5.3.1).
+
+    hel-report runs/sweep --out reports/sweep
+    hel-report runs/sweep --out reports/sweep --include-unfinished --resamples 2000
+
+Finds every run below RUNS_DIR (directories with ``config.yaml`` and TensorBoard events, nested at any
+depth), groups them by explorer and domain, and writes into ``--out``:
+
+* ``figure4.png`` — Figure 4: model loss, model accuracy and visited states (rows) per domain (columns),
+  each explorer's mean over runs with its 95% bootstrap band; panels (a)–(f) as in the paper;
+* ``figure4_<metric>.png`` — one row of it each (``model_loss``, ``model_accuracy``, ``visited_states``);
+* ``extra_metrics.png`` — the exact KL(Q‖P) and, for explorers with options, the options discovered;
+* ``curves.csv`` — every plotted point: metric, domain, explorer, step, runs, mean, band;
+* ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`).
+
+Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
+stderr and exit code 2. Planning results (CSV files of ``hel-plan``) found below RUNS_DIR are named and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from hel_torch import analysis
+
+FIGURE4 = "figure4.png"
+EXTRA = "extra_metrics.png"
+CURVES = "curves.csv"
+TABLE1_MD = "table1.md"
+TABLE1_CSV = "table1.csv"
+
+
+def _note(message: object) -> None:
+    print(f"hel-report: note: {message}", file=sys.stderr)
+
+
+def _row_file(metric: str) -> str:
+    return f"figure4_{analysis.METRIC_LABELS[metric].replace(' ', '_')}.png"
+
+
+def write_report(
+    runs: list[analysis.Run],
+    out: Path,
+    *,
+    confidence: float = analysis.CONFIDENCE,
+    n_resamples: int = analysis.RESAMPLES,
+    seed: int = analysis.ANALYSIS_SEED,
+    dpi: int = 120,
+) -> list[Path]:
+    """Write the figures, curves and Table 1 of ``runs`` into ``out``; returns the files written.
+
+    If Table 1 cannot be made (no surprise_hel runs, or no baseline beside them), says so on stderr and removes a
+    Table 1 left in ``out`` by an earlier report, so that no stale table stands next to new figures.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    bootstrap = {"confidence": confidence, "n_resamples": n_resamples, "seed": seed}
+    written = []
+
+    bands = analysis.compute_bands(runs, analysis.FIGURE4_METRICS, **bootstrap)
+    analysis.plot_bands(bands, analysis.FIGURE4_METRICS).savefig(out / FIGURE4, dpi=dpi)
+    written.append(out / FIGURE4)
+    for metric in analysis.FIGURE4_METRICS:
+        analysis.plot_bands(bands, [metric], panel_letters=False).savefig(out / _row_file(metric), dpi=dpi)
+        written.append(out / _row_file(metric))
+
+    extra_metrics = [m for m in analysis.EXTRA_METRICS if any(m in run.scalars for run in runs)]
+    extra = analysis.compute_bands(runs, extra_metrics, skip_missing=True, **bootstrap) if extra_metrics else {}
+    if extra:
+        analysis.plot_bands(extra, extra_metrics, panel_letters=False).savefig(out / EXTRA, dpi=dpi)
+        written.append(out / EXTRA)
+
+    analysis.write_csv(out / CURVES, analysis.BAND_FIELDS, analysis.band_rows({**bands, **extra}))
+    written.append(out / CURVES)
+
+    try:
+        cells = analysis.table1(runs, **bootstrap)
+    except analysis.AnalysisError as err:
+        _note(f"no Table 1: {err}")
+        for name in (TABLE1_MD, TABLE1_CSV):
+            (out / name).unlink(missing_ok=True)
+    else:
+        (out / TABLE1_MD).write_text(analysis.table1_markdown(cells, confidence=confidence))
+        analysis.write_table1_csv(cells, out / TABLE1_CSV)
+        written += [out / TABLE1_MD, out / TABLE1_CSV]
+    return written
+
+
+def _load(runs_dir: Path, include_unfinished: bool) -> list[analysis.Run]:
+    """load_runs, with the analysis' warnings (unfinished runs left out, mixed settings) as notes on stderr."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", analysis.AnalysisWarning)
+        runs = analysis.load_runs(runs_dir, include_unfinished=include_unfinished)
+    for warning in caught:
+        if issubclass(warning.category, analysis.AnalysisWarning):
+            _note(warning.message)
+        else:
+            warnings.showwarning(warning.message, warning.category, warning.filename, warning.lineno)
+    return runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="hel-report", description="Figure 4 and Table 1 of the paper from the runs below a directory."
+    )
+    parser.add_argument("runs_dir", type=Path, metavar="RUNS_DIR", help="directory holding the runs (at any depth)")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="where to write the report (default RUNS_DIR/report)")
+    parser.add_argument("--include-unfinished", action="store_true", help="also analyse runs without final metrics")
+    parser.add_argument("--resamples", type=int, default=analysis.RESAMPLES, help="bootstrap resamples (9999)")
+    parser.add_argument("--confidence", type=float, default=analysis.CONFIDENCE, help="confidence level (0.95)")
+    parser.add_argument("--seed", type=int, default=analysis.ANALYSIS_SEED, help="seed of the bootstrap (0)")
+    parser.add_argument("--dpi", type=int, default=120, help="resolution of the PNG files")
+    args = parser.parse_args(argv)
+    if args.resamples < 1:
+        parser.error("--resamples must be >= 1")
+    if not 0 < args.confidence < 1:
+        parser.error("--confidence must be between 0 and 1")
+    out = args.out if args.out is not None else args.runs_dir / "report"
+    try:
+        runs = _load(args.runs_dir, args.include_unfinished)
+        for path in analysis.find_planning_results(args.runs_dir, exclude=[out]):
+            _note(f"skipping planning results {path}: hel-report does not read hel-plan's CSV yet")
+        groups = ", ".join(
+            f"{analysis.explorer_label(explorer)} on {analysis.domain_label(domain)} ×{count}"
+            for (domain, explorer), count in analysis.group_sizes(runs).items()
+        )
+        print(f"hel-report: {len(runs)} runs: {groups}", file=sys.stderr)
+        written = write_report(
+            runs, out, confidence=args.confidence, n_resamples=args.resamples, seed=args.seed, dpi=args.dpi
+        )
+    except analysis.AnalysisError as err:
+        print(f"hel-report: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"hel-report: cannot write the report: {err}", file=sys.stderr)
+        return 2
+    print(f"hel-report: wrote {', '.join(str(path) for path in written)}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

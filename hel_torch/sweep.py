@@ -1,0 +1,347 @@
+"""``hel-sweep``: explorers × seeds × domains from one config, in parallel, resumable.
+
+    hel-sweep --config configs/paper_10x10.yaml
+    hel-sweep --config configs/paper_10x10.yaml sweep.seeds=10 sweep.workers=2 train.run.total_steps=5000
+
+The config has two sections: ``sweep`` (what to run and where, :class:`SweepSpec`) and ``train``
+(the :class:`~hel_torch.config.TrainConfig` every run shares; each run sets its own ``agent``,
+``seed`` and ``env.id``). Run ``k`` of explorer ``e`` on domain ``d`` lives in
+``<out_dir>/<d>/<e>/seed_<k>/``, an ordinary ``hel-train`` run directory. A run with
+``final_metrics.json`` is done and skipped; one with a checkpoint is resumed from it; so a killed
+sweep started again redoes only what was lost.
+
+Engines: ``local`` runs ``workers`` processes on this machine, one torch thread each, with one
+progress bar over the steps of the whole sweep; ``ray`` submits each run as a one-CPU task to a
+Ray cluster (``ray_address``; none starts a local instance with ``workers`` CPUs). Ray is an
+optional extra: ``pip install 'hel_torch[ray]'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
+from hel_torch.envs import MapError
+
+EXPLORER_NAMES = ["surprise_hel", "surprise", "ex2", "count", "random"]
+SWEEP_FILE = "sweep.yaml"
+
+
+@dataclass
+class SweepSpec:
+    explorers: list[Literal["surprise_hel", "surprise", "ex2", "count", "random"]] = field_range(
+        EXPLORER_NAMES, help="explorers to run, each with the same budget and shared settings"
+    )
+    domains: list[str] = field_range(["hel_torch/HouseholdExplore-10x10-v0"], help="env ids to run on")
+    seeds: int = field_range(100, ge=1, help="runs per explorer and domain: seeds first_seed .. first_seed+seeds-1")
+    first_seed: int = field_range(0, ge=0)
+    workers: int = field_range(2, ge=1, help="runs at once (local), or CPUs of a local Ray instance")
+    engine: Literal["local", "ray"] = field_range("local", help="local processes, or tasks on a Ray cluster")
+    ray_address: str | None = field_range(None, help="Ray cluster to submit to; null starts a local instance")
+    out_dir: str = field_range("runs/sweep", help="root of the sweep's run directories")
+
+
+@dataclass
+class SweepConfig:
+    sweep: SweepSpec = field(default_factory=SweepSpec)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+class SweepError(RuntimeError):
+    """A sweep that cannot go on as asked; the message is one line."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: where it lives and its resolved config (plain data, to send to a worker)."""
+
+    domain: str
+    explorer: str
+    seed: int
+    run_dir: str
+    config: dict
+
+    @property
+    def name(self) -> str:
+        return str(Path(self.run_dir).relative_to(Path(self.run_dir).parents[2]))
+
+
+def domain_name(env_id: str) -> str:
+    return env_id.split("/")[-1]
+
+
+def plan_runs(config: SweepConfig) -> list[RunSpec]:
+    """Every run of the sweep, domain-major, then seed, then explorer: a sweep stopped early has
+    the same seeds of every explorer."""
+    spec, base = config.sweep, config.train
+    runs = []
+    for domain in spec.domains:
+        for seed in range(spec.first_seed, spec.first_seed + spec.seeds):
+            for explorer in spec.explorers:
+                run_dir = Path(spec.out_dir) / domain_name(domain) / explorer / f"seed_{seed}"
+                run = dataclasses.replace(
+                    base,
+                    agent=explorer,
+                    seed=seed,
+                    env=dataclasses.replace(base.env, id=domain),
+                    run=dataclasses.replace(base.run, out_dir=str(run_dir.parent), progress=False, threads=1),
+                )
+                runs.append(RunSpec(domain, explorer, seed, str(run_dir), to_dict(run)))
+    return runs
+
+
+def status(run: RunSpec) -> Literal["done", "partial", "new"]:
+    """``done`` (final metrics written), ``partial`` (started, resumable) or ``new``; refuses a
+    directory that holds a run of another config, which would mix two experiments."""
+    from hel_torch.train import CONFIG, FINAL_METRICS
+
+    run_dir = Path(run.run_dir)
+    if not (run_dir / CONFIG).is_file():
+        return "new"
+    existing = yaml.safe_load((run_dir / CONFIG).read_text())
+    if existing != run.config:
+        changed = sorted(_differences(existing, run.config))
+        raise SweepError(
+            f"{run_dir} holds a run with other settings ({', '.join(changed[:3])}); "
+            "use another sweep.out_dir or remove it"
+        )
+    return "done" if (run_dir / FINAL_METRICS).is_file() else "partial"
+
+
+def _differences(a: object, b: object, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        keys = set(a) | set(b)
+        return [d for k in keys for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def execute(run: RunSpec, report: Callable[[str, int, int], None] | None = None) -> dict:
+    """Run (or finish) one run in this process; returns its final metrics.
+
+    ``report(name, start_step, step)`` is called after each evaluation.
+    """
+    from hel_torch.train import CONFIG, FINAL_METRICS, Trainer, resume_run
+
+    run_dir = Path(run.run_dir)
+    if (run_dir / FINAL_METRICS).is_file():
+        return json.loads((run_dir / FINAL_METRICS).read_text())
+    if (run_dir / CONFIG).is_file():
+        trainer = resume_run(run_dir)
+    else:
+        config = from_dict(TrainConfig, run.config, source=str(run_dir / CONFIG))
+        trainer = Trainer(config, run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / CONFIG).write_text(yaml.safe_dump(run.config, sort_keys=False))
+    start = trainer.step
+    on_eval = None if report is None else (lambda step: report(run.name, start, step))
+    return trainer.train(on_eval=on_eval)
+
+
+def _execute_reporting(run: RunSpec, messages: queue.Queue | None) -> dict:
+    """The local worker: :func:`execute`, with its progress sent to the parent's queue."""
+    return execute(run, None if messages is None else lambda *event: messages.put(event))
+
+
+class Progress:
+    """One bar over the environment steps of the whole sweep (finished runs count in full)."""
+
+    def __init__(self, runs: list[RunSpec], done: int, enabled: bool):
+        self.per_run = runs[0].config["run"]["total_steps"] if runs else 0
+        self.total = len(runs)
+        self.bar = tqdm(
+            total=self.per_run * len(runs),
+            initial=self.per_run * done,
+            unit="step",
+            disable=not enabled,
+            dynamic_ncols=True,
+            mininterval=1.0,
+        )
+        self.finished, self.failed = done, 0
+        self.at: dict[str, int] = {}
+        self._postfix()
+
+    def step(self, name: str, start: int, step: int) -> None:
+        if name not in self.at:  # a resumed run counts the steps its checkpoint had already done
+            self.bar.update(start)
+        self.bar.update(step - self.at.get(name, start))
+        self.at[name] = step
+
+    def run_ended(self, name: str, ok: bool) -> None:
+        self.bar.update(self.per_run - self.at.pop(name, 0) if ok else 0)
+        self.finished += ok
+        self.failed += not ok
+        self._postfix()
+
+    def _postfix(self) -> None:
+        self.bar.set_postfix_str(
+            f"runs {self.finished}/{self.total}" + (f", {self.failed} failed" if self.failed else "")
+        )
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str, str]:
+    """Runs ``runs`` on ``workers`` processes (spawned: a clean torch in each); returns failures."""
+    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers before they import torch
+    context = multiprocessing.get_context("spawn")
+    failures: dict[str, str] = {}
+    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
+        messages = manager.Queue()
+        stop = threading.Event()
+
+        def listen() -> None:
+            while not stop.is_set():
+                try:
+                    progress.step(*messages.get(timeout=0.2))
+                except queue.Empty:
+                    pass
+
+        listener = threading.Thread(target=listen, daemon=True)
+        listener.start()
+        pending = {pool.submit(_execute_reporting, run, messages): run for run in runs}
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    run = pending.pop(future)
+                    error = future.exception()
+                    if error is not None:
+                        failures[run.run_dir] = f"{type(error).__name__}: {error}"
+                    progress.run_ended(run.name, error is None)
+        except KeyboardInterrupt:
+            for future in pending:
+                future.cancel()
+            raise
+        finally:
+            stop.set()
+            listener.join()
+    return failures
+
+
+def run_ray(runs: list[RunSpec], address: str | None, workers: int, progress: Progress) -> dict[str, str]:
+    """Submits each run as a one-CPU Ray task; progress advances as runs finish."""
+    try:
+        import ray
+    except ImportError as err:
+        raise SweepError("sweep.engine=ray needs Ray: pip install 'hel_torch[ray]'") from err
+    started_here = not ray.is_initialized()
+    if started_here:
+        local = {} if address else {"num_cpus": workers, "include_dashboard": False}
+        ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}}, **local)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(execute)
+        pending = {task.remote(run): run for run in runs}
+        failures: dict[str, str] = {}
+        while pending:
+            finished, _ = ray.wait(list(pending), num_returns=1)
+            for ref in finished:
+                run = pending.pop(ref)
+                try:
+                    ray.get(ref)
+                    progress.run_ended(run.name, True)
+                except Exception as error:  # a failed run is reported, the others go on
+                    failures[run.run_dir] = f"{type(error).__name__}: {error}".splitlines()[0]
+                    progress.run_ended(run.name, False)
+        return failures
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def summary(runs: list[RunSpec]) -> str:
+    """Final visited states and model accuracy per domain and explorer (mean ± sd over seeds)."""
+    from hel_torch.train import FINAL_METRICS
+
+    lines = []
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for run in runs:
+        path = Path(run.run_dir) / FINAL_METRICS
+        if path.is_file():
+            groups.setdefault((run.domain, run.explorer), []).append(json.loads(path.read_text()))
+    for (domain, explorer), finals in groups.items():
+        visited = np.array([m["explore/visited_states"] for m in finals])
+        accuracy = np.array([m["model/accuracy"] for m in finals])
+        lines.append(
+            f"  {domain_name(domain)} {explorer:>12}: {len(finals)} runs, visited {visited.mean():.1f} ± "
+            f"{visited.std():.1f}, accuracy {accuracy.mean():.3f} ± {accuracy.std():.3f}"
+        )
+    return "\n".join(lines)
+
+
+def run_sweep(config: SweepConfig, progress: bool = True) -> dict[str, str]:
+    """Run every unfinished run of the sweep; returns the failures (run dir -> error)."""
+    runs = plan_runs(config)
+    states = [status(run) for run in runs]
+    todo = [run for run, state in zip(runs, states) if state != "done"]
+    out = Path(config.sweep.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / SWEEP_FILE).write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    print(
+        f"hel-sweep: {len(runs)} runs in {out}: {states.count('done')} done, {states.count('partial')} to resume, "
+        f"{states.count('new')} new; engine {config.sweep.engine}, {config.sweep.workers} workers",
+        file=sys.stderr,
+    )
+    bar = Progress(runs, len(runs) - len(todo), progress)
+    try:
+        if config.sweep.engine == "ray":
+            failures = run_ray(todo, config.sweep.ray_address, config.sweep.workers, bar)
+        else:
+            failures = run_local(todo, config.sweep.workers, bar)
+    finally:
+        bar.close()
+    return failures
+
+
+def _check_domains(config: SweepConfig) -> None:
+    import hel_torch  # noqa: F401  (registers the environments)
+
+    for index, domain in enumerate(config.sweep.domains):
+        if domain not in gym.registry:
+            raise ConfigError(f"sweep.domains[{index}]: unknown env id {domain!r}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hel-sweep", description="Explorers x seeds x domains, resumable.")
+    parser.add_argument("--config", type=Path, help="YAML sweep config with sections sweep and train")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. in logs)")
+    parser.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE", help="e.g. sweep.seeds=10 train.run.total_steps=5000"
+    )
+    args = parser.parse_args(argv)
+    clock = time.perf_counter()
+    try:
+        config = load_config(SweepConfig, args.config, args.overrides)
+        _check_domains(config)
+        failures = run_sweep(config, progress=not args.no_progress)
+    except (ConfigError, MapError, SweepError) as err:
+        print(f"hel-sweep: {err}", file=sys.stderr)
+        return 2
+    minutes = (time.perf_counter() - clock) / 60
+    print(f"hel-sweep: finished in {minutes:.1f} min\n{summary(plan_runs(config))}", file=sys.stderr)
+    for run_dir, error in failures.items():
+        print(f"hel-sweep: FAILED {run_dir}: {error}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

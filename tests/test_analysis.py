@@ -1,0 +1,331 @@
+"""Analysis of runs: every logged point read, Table 1 against a hand computation, hel-report, the notebook, errors."""
+
+import contextlib
+import csv
+import io
+import shutil
+from collections import defaultdict
+from pathlib import Path
+
+import nbclient
+import nbformat
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+from tensorboard.util import tensor_util
+from torch.utils.tensorboard import SummaryWriter
+
+from hel_torch import analysis
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import load_config
+from hel_torch.report import main as hel_report
+from hel_torch.train import start_run
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+NOTEBOOK = ROOT / "notebooks" / "analysis.ipynb"
+DOMAINS = {"FourRooms-v0": "hel_torch/FourRooms-v0", "HouseholdExplore-10x10-v0": "hel_torch/HouseholdExplore-10x10-v0"}
+EXPLORERS = ("surprise_hel", "random")
+SEEDS = (0, 1)
+STEPS = [0, 100, 200, 300]
+PLAN = Path("plans") / "HouseholdPickPlace-10x10-v0__plan__0__1"
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory) -> Path:
+    """2 domains × 2 explorers × 2 seeds of 300 real steps, nested as root/<domain>/<explorer>/<run>, and a
+    planning output beside them."""
+    root = tmp_path_factory.mktemp("sweep")
+    for domain, env_id in DOMAINS.items():
+        for explorer in EXPLORERS:
+            for seed in SEEDS:
+                overrides = [
+                    f"env.id={env_id}",
+                    f"agent={explorer}",
+                    f"seed={seed}",
+                    "run.total_steps=300",
+                    "run.checkpoint_every=300",
+                    "eval.every=100",
+                    "options.every=100",
+                    "run.progress=false",
+                    f"run.out_dir={root / domain / explorer}",
+                ]
+                start_run(load_config(TrainConfig, SMOKE, overrides)).train()
+    # A planning output among the runs, as hel-plan writes one (config.yaml, events, a results CSV); only the CSV's
+    # planner column is relied on.
+    with SummaryWriter(str(root / PLAN)) as writer:
+        writer.add_scalar("plan/return", -40.0, 8)
+    (root / PLAN / "config.yaml").write_text(yaml.safe_dump({"run_dir": str(root), "budgets": [8, 16]}))
+    (root / PLAN / "results.csv").write_text("planner,simulations,runs,return_mean\nflat,8,1,-40\n")
+    return root
+
+
+def load_sweep(sweep: Path) -> list[analysis.Run]:
+    with pytest.warns(analysis.NotARunWarning, match="left out 1 directory whose config.yaml is not a hel-train"):
+        return analysis.load_runs(sweep)
+
+
+def raw_scalars(run_dir: Path) -> dict[str, dict[int, float]]:
+    """Every scalar point of a run's event files, read event by event (not through EventAccumulator)."""
+    points: dict[str, dict[int, float]] = defaultdict(dict)
+    for events_file in sorted(run_dir.glob("events.out.tfevents.*")):
+        for event in EventFileLoader(str(events_file)).Load():
+            for value in event.summary.value:
+                # The loader hands scalars over as 0-d tensors of the scalars plugin (older files: simple_value).
+                if value.HasField("simple_value"):
+                    points[value.tag][event.step] = value.simple_value
+                elif value.metadata.plugin_data.plugin_name == "scalars":
+                    points[value.tag][event.step] = float(tensor_util.make_ndarray(value.tensor))
+    return points
+
+
+def hand_curves(root: Path, metric: str) -> dict[tuple[str, str], np.ndarray]:
+    """[seeds, steps] arrays of ``metric`` per (domain, explorer), from the raw events and each run's config."""
+    curves = defaultdict(list)
+    for config_file in sorted(root.rglob("config.yaml")):
+        config = yaml.safe_load(config_file.read_text())
+        if "agent" not in config:  # the planning output
+            continue
+        points = raw_scalars(config_file.parent)[metric]
+        assert sorted(points) == STEPS
+        curves[config["env"]["id"].split("/")[-1], config["agent"]].append([points[s] for s in STEPS])
+    return {key: np.array(rows) for key, rows in curves.items()}
+
+
+def test_runs_are_found_nested_and_every_logged_step_is_read(sweep):
+    runs = load_sweep(sweep)
+    assert [(r.domain, r.explorer, r.seed) for r in runs] == [
+        (d, e, s) for d in DOMAINS for e in EXPLORERS for s in SEEDS
+    ]
+    assert all(run.finished for run in runs)
+    for run in runs:
+        raw = raw_scalars(run.path)
+        assert set(run.scalars) == set(raw)
+        for tag, series in run.scalars.items():
+            assert series.steps.tolist() == sorted(raw[tag])
+            assert series.values.tolist() == pytest.approx([raw[tag][s] for s in sorted(raw[tag])])
+        assert run.scalars[analysis.ACCURACY].steps.tolist() == STEPS
+    table = analysis.tidy_table(runs, analysis.FIGURE4_METRICS)
+    assert len(table) == len(runs) * 3 * len(STEPS)
+    one_run = (table["domain"] == "FourRooms-v0") & (table["explorer"] == "random") & (table["seed"] == 1)
+    rows = table[one_run & (table["metric"] == analysis.VISITED)]
+    assert rows["step"].tolist() == STEPS and rows["value"][0] == 1.0
+
+
+def test_size_guidance_is_lifted(tmp_path):
+    """More points than EventAccumulator keeps by default (a 10,000-point reservoir): all are read."""
+    n_points = 10_500
+    run_dir = tmp_path / "long_run"
+    with SummaryWriter(str(run_dir)) as writer:
+        for step in range(n_points):
+            writer.add_scalar(analysis.LOSS, 1.0 / (step + 1), step)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({"agent": "random", "seed": 0, "env": {"id": "x/Long-v0"}}))
+    (run_dir / "final_metrics.json").write_text("{}")
+    sampled = EventAccumulator(str(run_dir))
+    sampled.Reload()
+    assert len(sampled.Scalars(analysis.LOSS)) < n_points  # the default would have dropped points
+    (run,) = analysis.load_runs(tmp_path)
+    assert run.scalars[analysis.LOSS].steps.tolist() == list(range(n_points))
+    assert run.scalars[analysis.LOSS].values[-1] == pytest.approx(1.0 / n_points)
+    with pytest.raises(analysis.AnalysisError, match="no map pictures"):
+        analysis.run_images(run)
+
+
+@pytest.fixture(scope="module")
+def report(sweep, tmp_path_factory):
+    """hel-report on the sweep, its notes on stderr captured."""
+    out = tmp_path_factory.mktemp("report")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = hel_report([str(sweep), "--out", str(out)])
+    return out, code, err.getvalue()
+
+
+def test_report_writes_figures_and_table1(report):
+    out, code, _ = report
+    assert code == 0
+    for name in ["figure4.png", "figure4_model_loss.png", "figure4_model_accuracy.png", "figure4_visited_states.png"]:
+        with Image.open(out / name) as image:
+            assert image.width > 300 and image.height > 200
+    with Image.open(out / "figure4.png") as image:
+        assert image.height > image.width  # three rows of panels over two domains
+    assert (out / "extra_metrics.png").is_file()
+    with open(out / "curves.csv") as handle:
+        curves = list(csv.DictReader(handle))
+    visited = [row for row in curves if row["metric"] == analysis.VISITED and row["explorer"] == "random"]
+    assert [int(row["step"]) for row in visited] == STEPS * 2
+
+
+def test_figure4_has_six_panels_in_the_papers_order(sweep):
+    runs = load_sweep(sweep)
+    figure = analysis.figure4(runs, n_resamples=200)
+    titles = [ax.get_title() for ax in figure.axes]
+    assert len(titles) == 6
+    assert titles[0].startswith("(a) model loss") and "FourRooms" in titles[0]
+    assert titles[1].startswith("(b) model loss") and "Household 10 × 10" in titles[1]
+    assert titles[3].startswith("(d) model accuracy") and titles[5].startswith("(f) visited states")
+    for ax in figure.axes:
+        assert [line.get_label() for line in ax.get_lines()] == ["Surprise-HEL (n=2)", "random (n=2)"]
+        assert len(ax.collections) == 2  # one band per explorer
+
+
+def test_table1_matches_a_hand_computation(sweep, report):
+    out, _, _ = report
+    with open(out / "table1.csv") as handle:
+        rows = {(row["metric"], row["domain"], row["baseline"]): row for row in csv.DictReader(handle)}
+    assert set(rows) == {(m, d, "random") for m in analysis.TABLE1_METRICS for d in DOMAINS}
+    markdown = (out / "table1.md").read_text()
+    for metric, scale in ((analysis.ACCURACY, 100.0), (analysis.VISITED, 1.0)):
+        curves = hand_curves(sweep, metric)
+        for domain in DOMAINS:
+            hel, base = curves[domain, "surprise_hel"].mean(0), curves[domain, "random"].mean(0)
+            row = rows[metric, domain, "random"]
+            difference = np.max(hel - base) * scale  # percentage points for accuracy, as in the paper
+            increase = np.max((hel - base) / base) * 100
+            assert float(row["difference"]) == pytest.approx(difference, rel=1e-9, abs=1e-12)
+            assert float(row["increase_pct"]) == pytest.approx(increase, rel=1e-9, abs=1e-12)
+            assert int(row["difference_step"]) == STEPS[int(np.argmax(hel - base))]
+            assert (int(row["n_hel"]), int(row["n_baseline"]), int(row["n_steps"])) == (2, 2, 4)
+            low, high = float(row["difference_low"]), float(row["difference_high"])
+            assert np.isfinite(low) and low <= high
+            assert f"{difference:.2f} [" in markdown and f"{increase:.2f}% [" in markdown
+
+
+def test_table1_intervals_by_hand():
+    """Runs that agree within each explorer leave the bootstrap nothing to vary: the interval is the point."""
+    steps = np.array(STEPS)
+
+    def run(explorer: str, seed: int, accuracy: list[float], visited: list[float]) -> analysis.Run:
+        scalars = {
+            analysis.ACCURACY: analysis.Series(steps, np.array(accuracy)),
+            analysis.VISITED: analysis.Series(steps, np.array(visited)),
+        }
+        return analysis.Run(Path(f"{explorer}{seed}"), explorer, "D", seed, True, {}, scalars, ())
+
+    hel = [run("surprise_hel", s, [0.1, 0.3, 0.5, 0.6], [1, 20, 40, 50]) for s in (0, 1, 2)]
+    ex2 = [run("ex2", s, [0.1, 0.2, 0.4, 0.55], [1, 10, 30, 45]) for s in (0, 1)]
+    cells = {cell.metric: cell for cell in analysis.table1(hel + ex2, n_resamples=500)}
+    accuracy, visited = cells[analysis.ACCURACY], cells[analysis.VISITED]
+    assert accuracy.difference == pytest.approx(10.0) and accuracy.difference_step == 100  # 0.3 - 0.2, in pp
+    assert accuracy.increase_pct == pytest.approx(50.0) and accuracy.increase_step == 100  # 0.1 / 0.2
+    assert (accuracy.difference_low, accuracy.difference_high) == pytest.approx((10.0, 10.0))
+    assert visited.difference == 10 and visited.increase_pct == pytest.approx(100.0)  # 10 / 10 at step 100
+    assert (visited.increase_low, visited.increase_high) == pytest.approx((100.0, 100.0))
+    spread = [run("ex2", 0, [0.1, 0.1, 0.4, 0.5], [1, 5, 30, 45]), *ex2[1:]]
+    wide = {cell.metric: cell for cell in analysis.table1(hel + spread, n_resamples=500)}[analysis.VISITED]
+    assert wide.difference_low < wide.difference < wide.difference_high
+    single = {cell.metric: cell for cell in analysis.table1(hel + ex2[:1], n_resamples=500)}[analysis.VISITED]
+    assert np.isnan(single.difference_low) and single.difference == 10  # one baseline run: no interval
+
+
+def test_report_names_and_skips_planning_results(sweep, report):
+    _, code, err = report
+    assert code == 0
+    plan = sweep / PLAN
+    assert f"hel-report: note: skipping planning results {plan / 'results.csv'}" in err
+    assert (
+        f"hel-report: note: left out 1 directory whose config.yaml is not a hel-train run's (no agent): {plan}" in err
+    )
+    assert "hel-report: 8 runs: Surprise-HEL on FourRooms-v0 ×2, random on FourRooms-v0 ×2" in err
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("case", ["missing", "file", "empty", "no runs"])
+def test_bad_directories_are_one_line_and_exit_2(case, tmp_path, capsys):
+    target = {"missing": tmp_path / "nope", "file": tmp_path / "a.txt", "empty": tmp_path / "e", "no runs": tmp_path}
+    (tmp_path / "a.txt").write_text("not runs")
+    (tmp_path / "e").mkdir()
+    (tmp_path / "stray" / "deeper").mkdir(parents=True)
+    (tmp_path / "stray" / "config.yaml").write_text("agent: random\n")  # no events: not a run
+    message = {
+        "missing": "no such directory",
+        "file": "not a directory",
+        "empty": "empty directory, no runs to analyse",
+        "no runs": "no runs (no directory at or below it holds config.yaml and an events file)",
+    }[case]
+    assert hel_report([str(target[case]), "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"hel-report: {target[case]}: {message}"]
+    with pytest.raises(analysis.AnalysisError, match=message.split(" (")[0]):
+        analysis.load_runs(target[case])
+
+
+def copy_run(sweep: Path, domain: str, explorer: str, seed: int, to: Path) -> Path:
+    (source,) = (d for d in (sweep / domain / explorer).iterdir() if d.name.split("__")[2] == str(seed))
+    return Path(shutil.copytree(source, to / source.name, ignore=shutil.ignore_patterns("checkpoint.pt")))
+
+
+def test_unfinished_runs_are_left_out_unless_asked(sweep, tmp_path):
+    finished = copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path)
+    unfinished = copy_run(sweep, "FourRooms-v0", "random", 1, tmp_path)
+    (unfinished / "final_metrics.json").unlink()
+    with pytest.warns(analysis.UnfinishedRunsWarning, match="left out 1 unfinished run"):
+        runs = analysis.load_runs(tmp_path)
+    assert [run.seed for run in runs] == [0]
+    runs = analysis.load_runs(tmp_path, include_unfinished=True)
+    assert [(run.seed, run.finished) for run in runs] == [(0, True), (1, False)]
+    (finished / "final_metrics.json").unlink()
+    with pytest.raises(analysis.AnalysisError, match="none finished"):
+        analysis.load_runs(tmp_path)
+
+
+def test_the_same_seed_twice_is_refused(sweep, tmp_path):
+    copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path / "a")
+    copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path / "b")
+    with pytest.raises(analysis.AnalysisError, match="two runs of random on FourRooms-v0 with seed 0"):
+        analysis.load_runs(tmp_path)
+
+
+def test_no_table1_without_a_baseline(sweep, tmp_path, capsys):
+    copy_run(sweep, "FourRooms-v0", "surprise_hel", 0, tmp_path / "runs")
+    copy_run(sweep, "FourRooms-v0", "surprise_hel", 1, tmp_path / "runs")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "table1.md").write_text("stale")
+    assert hel_report([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--resamples", "100"]) == 0
+    assert "no Table 1: Table 1 needs surprise_hel runs and runs of a baseline" in capsys.readouterr().err
+    assert (tmp_path / "out" / "figure4.png").is_file() and not (tmp_path / "out" / "table1.md").exists()
+
+
+def test_map_pictures_of_a_run(sweep):
+    runs = load_sweep(sweep)
+    run = analysis.select_run(runs, explorer="surprise_hel", domain="FourRooms-v0", seed=1)
+    images = analysis.run_images(run)
+    assert list(images)[:3] == list(analysis.MAP_TAGS)
+    assert all(step == 300 and picture.shape == (13 * 19, 13 * 19, 3) for step, picture in images.values())
+    assert any(analysis.OPTION_POLICY_TAG.fullmatch(tag) for tag in images)
+    assert set(analysis.run_images(run, step=0)) == set(analysis.MAP_TAGS)  # no option is learned at step 0
+    with pytest.raises(analysis.AnalysisError, match=r"no map pictures at step 7; pictures were logged at \[0, "):
+        analysis.run_images(run, step=7)
+    figure = analysis.plot_run_images(run)
+    assert sum(ax.has_data() for ax in figure.axes) == len(images)
+    with pytest.raises(analysis.AnalysisError, match="no run matches explorer=ex2"):
+        analysis.select_run(runs, explorer="ex2")
+
+
+def execute_notebook(runs_dir: Path, monkeypatch) -> nbformat.NotebookNode:
+    monkeypatch.setenv("HEL_RUNS_DIR", str(runs_dir))
+    notebook = nbformat.read(NOTEBOOK, as_version=4)
+    client = nbclient.NotebookClient(
+        notebook, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOK.parent)}}
+    )
+    client.execute()
+    return notebook
+
+
+def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
+    out = report[0]
+    notebook = execute_notebook(sweep, monkeypatch)
+    outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.outputs]
+    assert not [output for output in outputs if output.output_type == "error"]
+    markdown = [output.data["text/markdown"] for output in outputs if "text/markdown" in output.get("data", {})]
+    tables = [text for text in markdown if text.startswith("# Table 1.")]
+    assert tables == [(out / "table1.md").read_text()]
+    assert sum("image/png" in output.get("data", {}) for output in outputs) == 3  # Figure 4, extra metrics, maps
+
+
+def test_notebook_fails_loudly_on_an_empty_directory(tmp_path, monkeypatch):
+    with pytest.raises(nbclient.exceptions.CellExecutionError, match="AnalysisError.*empty directory"):
+        execute_notebook(tmp_path, monkeypatch)
