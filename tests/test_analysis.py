@@ -19,13 +19,12 @@ from tensorboard.util import tensor_util
 from torch.utils.tensorboard import SummaryWriter
 
 from hel_torch import analysis
-from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.report import main as hel_report
-from hel_torch.train import start_run
+from hel_torch.sweep import SweepConfig, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
-SMOKE = ROOT / "configs" / "smoke.yaml"
+SMOKE_SWEEP = ROOT / "configs" / "smoke_sweep.yaml"
 NOTEBOOK = ROOT / "notebooks" / "analysis.ipynb"
 DOMAINS = {"FourRooms-v0": "hel_torch/FourRooms-v0", "HouseholdExplore-10x10-v0": "hel_torch/HouseholdExplore-10x10-v0"}
 EXPLORERS = ("surprise_hel", "random")
@@ -36,24 +35,20 @@ PLAN = Path("plans") / "HouseholdPickPlace-10x10-v0__plan__0__1"
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory) -> Path:
-    """2 domains × 2 explorers × 2 seeds of 300 real steps, nested as root/<domain>/<explorer>/<run>, and a
-    planning output beside them."""
+    """A smoke sweep made by hel-sweep: 2 domains × 2 explorers × 2 seeds of 300 real steps, nested as
+    root/<domain>/<explorer>/seed_<k>, and a planning output beside them."""
     root = tmp_path_factory.mktemp("sweep")
-    for domain, env_id in DOMAINS.items():
-        for explorer in EXPLORERS:
-            for seed in SEEDS:
-                overrides = [
-                    f"env.id={env_id}",
-                    f"agent={explorer}",
-                    f"seed={seed}",
-                    "run.total_steps=300",
-                    "run.checkpoint_every=300",
-                    "eval.every=100",
-                    "options.every=100",
-                    "run.progress=false",
-                    f"run.out_dir={root / domain / explorer}",
-                ]
-                start_run(load_config(TrainConfig, SMOKE, overrides)).train()
+    overrides = [
+        f"sweep.domains=[{', '.join(DOMAINS.values())}]",
+        f"sweep.explorers=[{', '.join(EXPLORERS)}]",
+        f"sweep.seeds={len(SEEDS)}",
+        f"sweep.out_dir={root}",
+        "train.run.total_steps=300",
+        "train.run.checkpoint_every=300",
+        "train.eval.every=100",
+        "train.options.every=100",
+    ]
+    assert run_sweep(load_config(SweepConfig, SMOKE_SWEEP, overrides), progress=False) == {}
     # A planning output among the runs, as hel-plan writes one (config.yaml, events, a results CSV); only the CSV's
     # planner column is relied on.
     with SummaryWriter(str(root / PLAN)) as writer:
@@ -254,7 +249,7 @@ def test_bad_directories_are_one_line_and_exit_2(case, tmp_path, capsys):
 
 
 def copy_run(sweep: Path, domain: str, explorer: str, seed: int, to: Path) -> Path:
-    (source,) = (d for d in (sweep / domain / explorer).iterdir() if d.name.split("__")[2] == str(seed))
+    source = sweep / domain / explorer / f"seed_{seed}"
     return Path(shutil.copytree(source, to / source.name, ignore=shutil.ignore_patterns("checkpoint.pt")))
 
 
