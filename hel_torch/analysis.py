@@ -101,7 +101,15 @@ _BATCH_ELEMENTS = 4_000_000
 _SCALARS_IN_FULL = {"scalars": 0, "images": 1, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
 _IMAGES_IN_FULL = {"scalars": 1, "images": 0, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
 # Config keys that may differ between the seeds of one curve without making them different experiments.
-_BOOKKEEPING_KEYS = ("seed", "run.out_dir", "run.progress", "run.threads", "run.checkpoint_every", "eval.images")
+_BOOKKEEPING_KEYS = (
+    "seed",
+    "run.out_dir",
+    "run.progress",
+    "run.threads",
+    "run.checkpoint_every",
+    "eval.images",
+    "eval.image_every",
+)
 
 
 class AnalysisError(Exception):

@@ -3,7 +3,15 @@
 from gymnasium.envs.registration import register, registry
 
 from hel_torch.envs.gridmap import BUILTIN_MAPS, GridMap, MapError, load_map, parse_map
-from hel_torch.envs.household import ExploreEnv, PickPlaceEnv
+from hel_torch.envs.household import (
+    HELD,
+    NOT_HELD,
+    PLACED,
+    ExploreEnv,
+    PickPlaceEnv,
+    PickPlaceSimulator,
+    pickplace_rule,
+)
 from hel_torch.envs.world import ACTION_NAMES, N_ACTIONS, World
 
 ENV_IDS = {
@@ -24,10 +32,15 @@ __all__ = [
     "ENV_IDS",
     "ExploreEnv",
     "GridMap",
+    "HELD",
     "MapError",
     "N_ACTIONS",
+    "NOT_HELD",
+    "PLACED",
     "PickPlaceEnv",
+    "PickPlaceSimulator",
     "World",
     "load_map",
     "parse_map",
+    "pickplace_rule",
 ]

@@ -17,6 +17,33 @@ from hel_torch.envs import render
 from hel_torch.envs.world import N_ACTIONS, World
 
 
+def pickplace_rule(
+    next_cell: Any,
+    held: Any,
+    object_cell: Any,
+    destination_cell: Any,
+    step_reward: float = -1.0,
+    pickup_reward: float = 10.0,
+    place_reward: float = 10.0,
+) -> tuple[Any, Any, Any]:
+    """The Pickup-and-Place reward and termination rule (paper §5.3.2), applied after a move.
+
+    ``next_cell`` is the cell the robot has just moved to and ``held`` whether it held the object
+    *before* the move. The step costs ``step_reward`` (-1); entering ``object_cell`` while not
+    holding the object picks it up (+``pickup_reward``, so +9 in all); entering
+    ``destination_cell`` while holding it places it (+``place_reward``) and ends the episode.
+    Returns ``(held_after, reward, placed)``.
+
+    Pure and elementwise: Python scalars (what :class:`PickPlaceEnv` passes) and numpy arrays
+    (what :class:`PickPlaceSimulator` passes) go through the same expression, so the planner's
+    model of the task is the env's rule itself, not a copy of it.
+    """
+    picked = (held ^ True) & (next_cell == object_cell)
+    placed = held & (next_cell == destination_cell)
+    reward = step_reward + pickup_reward * picked + place_reward * placed
+    return held | picked, reward, placed
+
+
 class GridEnv(gym.Env):
     """Shared machinery: the world, the action space, seeding and rendering."""
 
@@ -196,15 +223,22 @@ class PickPlaceEnv(GridEnv):
     def step(self, action: Any) -> tuple[tuple, float, bool, bool, dict]:
         cell = self._move(action)
         self.steps += 1
-        reward, terminated = self.step_reward, False
-        if self.object_status != self.held and cell == self.goal_cells[self.object_status]:
+        held = self.object_status == self.held
+        object_cell = -1 if held else self.goal_cells[self.object_status]
+        now_held, reward, placed = pickplace_rule(
+            cell,
+            held,
+            object_cell,
+            self.goal_cells[self.destination],
+            self.step_reward,
+            self.pickup_reward,
+            self.place_reward,
+        )
+        if now_held:
             self.object_status = self.held
-            reward += self.pickup_reward
-        elif self.object_status == self.held and cell == self.goal_cells[self.destination]:
-            reward += self.place_reward
-            terminated = True
+        terminated = bool(placed)
         truncated = not terminated and self.steps >= self.max_steps
-        return self._obs(), reward, terminated, truncated, {}
+        return self._obs(), float(reward), terminated, truncated, {}
 
     def _marks(self) -> dict[int, str]:
         marks = {self.goal_cells[self.destination]: "X"}
@@ -221,3 +255,144 @@ class PickPlaceEnv(GridEnv):
         super()._paint(image)
         if self.object_status == self.held:
             render.fill_cell(image, self.world, self.cell, render.OBJECT_RGB, px, px // 3)
+
+
+# Task status of a PickPlaceSimulator state.
+NOT_HELD, HELD, PLACED = 0, 1, 2
+
+
+class _ConstantDraws:
+    """Stands in for a generator whose uniform draws all equal ``u``, so that
+    :meth:`World.step_cells` takes one chosen slip outcome everywhere (used to tabulate it)."""
+
+    def __init__(self, u: float):
+        self.u = u
+
+    def random(self, shape: Any = None) -> np.ndarray:
+        return np.full(shape, self.u)
+
+
+class PickPlaceSimulator:
+    """The PickPlace task as a generative model over task states, for planning (paper §5.3.2).
+
+    A task state is (robot cell, status) with status :data:`NOT_HELD`, :data:`HELD` or
+    :data:`PLACED`, encoded as the integer ``status * n_cells + cell`` (``n_states = 3 n_cells``);
+    placed states are terminal (absorbing, reward 0). Object and destination are fixed: one
+    simulator models one task instance. Time (the 400-step truncation) is the planner's business.
+
+    The dynamics are the env's, in two forms of one rule:
+
+    * :meth:`step`, batched: :meth:`World.step_cells` (the env's slip dynamics, one uniform draw
+      per robot) followed by :func:`pickplace_rule` on arrays;
+    * outcome tables ``next_state``, ``reward``, ``done``, each ``[n_states, 4, 3]``, indexed by
+      the slip outcome (0 as intended, 1 and 2 the perpendicular slips), built once by passing
+      every (state, action, outcome) through the same two functions. A tight loop (MCTS rollouts)
+      draws ``u`` uniform and looks up outcome :meth:`outcome_of` ``(u) = [u >= 1 - slip] +
+      [u >= 1 - slip/2]``, World's own thresholds, so one uniform gives the same next state as
+      ``step_cells`` with that draw (tested draw for draw).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        object_cell: int,
+        destination_cell: int,
+        step_reward: float = -1.0,
+        pickup_reward: float = 10.0,
+        place_reward: float = 10.0,
+    ):
+        if object_cell == destination_cell:
+            raise ValueError(f"object and destination must differ, both are cell {object_cell}")
+        self.world = world
+        self.n_cells = n = world.n_cells
+        self.n_states = 3 * n
+        self.object_cell, self.destination_cell = int(object_cell), int(destination_cell)
+        self.rewards = (float(step_reward), float(pickup_reward), float(place_reward))
+        self.slip = world.slip
+        self.thresholds = (1.0 - world.slip, 1.0 - world.slip / 2)
+        self.outcome_probs = np.array([1.0 - world.slip, world.slip / 2, world.slip / 2])
+
+        live = 2 * n  # NOT_HELD and HELD states
+        cells = np.tile(np.arange(n), 2)[:, None].repeat(N_ACTIONS, 1)  # [2n, 4]
+        held = (np.arange(live) >= n)[:, None]
+        actions = np.broadcast_to(np.arange(N_ACTIONS), cells.shape)
+        self.next_state = np.empty((self.n_states, N_ACTIONS, 3), dtype=np.int64)
+        self.reward = np.zeros((self.n_states, N_ACTIONS, 3))
+        self.done = np.ones((self.n_states, N_ACTIONS, 3), dtype=bool)
+        # One representative uniform per slip outcome: 0 moves as intended, 1 - slip slips first
+        # way, 1 - slip/2 the second way (with slip = 0 the slips are never drawn).
+        for o, u in enumerate((0.0, *self.thresholds)):
+            next_cells = world.step_cells(cells, actions, _ConstantDraws(u))
+            self.next_state[:live, :, o], self.reward[:live, :, o], self.done[:live, :, o] = self._apply_rule(
+                next_cells, held
+            )
+        self.next_state[live:] = np.arange(live, self.n_states)[:, None, None]  # placed: absorbing
+
+    @classmethod
+    def from_env(cls, env: PickPlaceEnv) -> PickPlaceSimulator:
+        """The task of ``env``'s current episode (after ``reset``), with its world and rewards."""
+        env = env.unwrapped
+        obj = env.goal_cells[env.object_status] if env.object_status != env.held else -1
+        if obj < 0:
+            raise ValueError("from_env needs an episode whose object has not been picked up yet")
+        return cls(
+            env.world, obj, env.goal_cells[env.destination], env.step_reward, env.pickup_reward, env.place_reward
+        )
+
+    def _apply_rule(self, next_cells: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        held_after, reward, placed = pickplace_rule(
+            next_cells, held, self.object_cell, self.destination_cell, *self.rewards
+        )
+        status = np.where(placed, PLACED, np.where(held_after, HELD, NOT_HELD))
+        return status * self.n_cells + next_cells, np.broadcast_to(reward, next_cells.shape), placed
+
+    # -- states -----------------------------------------------------------------------------------
+    def state(self, cell: int, status: int = NOT_HELD) -> int:
+        """The integer task state of (cell, status)."""
+        return int(status) * self.n_cells + int(cell)
+
+    def state_of_env(self, env: PickPlaceEnv) -> int:
+        """The task state of ``env``'s current robot cell and object status."""
+        env = env.unwrapped
+        return self.state(env.cell, HELD if env.object_status == env.held else NOT_HELD)
+
+    def cell_status(self, state: int) -> tuple[int, int]:
+        """(cell, status) of an integer task state."""
+        status, cell = divmod(int(state), self.n_cells)
+        return cell, status
+
+    def outcome_of(self, u: float) -> int:
+        """The slip outcome of a uniform draw ``u`` (World's thresholds)."""
+        return int(u >= self.thresholds[0]) + int(u >= self.thresholds[1])
+
+    # -- dynamics ---------------------------------------------------------------------------------
+    def step(
+        self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance many task states at once: ``(next_states, rewards, done)``.
+
+        The move is :meth:`World.step_cells` (one draw per state, terminal states included, so the
+        generator advances as in ``step_cells``), then :func:`pickplace_rule`. Placed states stay
+        put with reward 0 and ``done``.
+        """
+        states = np.asarray(states, dtype=np.int64)
+        status, cells = np.divmod(states, self.n_cells)
+        next_cells = self.world.step_cells(cells, np.asarray(actions, dtype=np.int64), rng)
+        next_states, rewards, placed = self._apply_rule(next_cells, status == HELD)
+        terminal = status == PLACED
+        return np.where(terminal, states, next_states), np.where(terminal, 0.0, rewards), terminal | placed
+
+    def optimal_values(self, horizon: int, gamma: float = 1.0) -> np.ndarray:
+        """Exact finite-horizon dynamic programming on the true task model: ``V[h, s]``, the best
+        expected (γ-discounted, by default undiscounted) return from ``s`` with ``h`` steps left,
+        ``h = 0..horizon``. ``V[horizon, start]`` is the optimal return of an episode."""
+        values = np.zeros((horizon + 1, self.n_states))
+        continuing = ~self.done
+        for h in range(1, horizon + 1):
+            backup = self.reward + gamma * continuing * values[h - 1][self.next_state]  # [S, 4, 3]
+            values[h] = (backup @ self.outcome_probs).max(1)
+        return values
+
+    def optimal_return(self, state: int, horizon: int, gamma: float = 1.0) -> float:
+        """The optimal expected return from ``state`` with ``horizon`` steps left (see :meth:`optimal_values`)."""
+        return float(self.optimal_values(horizon, gamma)[horizon, state])
