@@ -804,6 +804,46 @@ def table1_markdown(cells: Sequence[Table1Cell], *, confidence: float = CONFIDEN
     return "\n".join(lines) + "\n"
 
 
+def curves_at_steps_markdown(
+    bands: Mapping[tuple[str, str, str], Band],
+    metrics: Sequence[str] = TABLE1_METRICS,
+    *,
+    fractions: Sequence[float] = (0.125, 0.25, 0.5, 1.0),
+    confidence: float = CONFIDENCE,
+) -> str:
+    """Each explorer's mean curve read at a few steps (``fractions`` of the domain's last common step), with
+    its bootstrap band: the numbers behind Figure 4 at a glance, which Table 1's maxima alone do not show
+    (a baseline ahead of Surprise-HEL everywhere still has a Difference ≥ 0, from step 0)."""
+    lines = [
+        "# The curves at equal steps",
+        "",
+        f"Mean over runs at the logged step nearest 1/8, 1/4, 1/2 and all of the run, {confidence:.0%} bootstrap band "
+        "in brackets.",
+    ]
+    for metric in metrics:
+        for domain in sorted({d for m, d, _ in bands if m == metric}, key=domain_sort_key):
+            group = [band for (m, d, _), band in bands.items() if m == metric and d == domain]
+            group.sort(key=lambda band: explorer_sort_key(band.explorer))
+            common = sorted(set.intersection(*(set(band.steps.tolist()) for band in group)))
+            if not common:
+                continue
+            # the logged step nearest each fraction of the last common step (no interpolation)
+            targets = sorted({min(common, key=lambda step: abs(step - f * common[-1])) for f in fractions})
+            scale = 100.0 if metric == ACCURACY else 1.0  # accuracy in percent, as in Table 1
+            unit = " (%)" if metric == ACCURACY else ""
+            lines += ["", f"## {METRIC_LABELS[metric]}{unit}, {domain_label(domain)}", ""]
+            lines.append("| explorer | runs | " + " | ".join(f"step {t:,}" for t in targets) + " |")
+            lines.append("|---|---|" + "---|" * len(targets))
+            for band in group:
+                row = [explorer_label(band.explorer), str(band.n_runs)]
+                for target in targets:
+                    i = int(np.flatnonzero(band.steps == target)[0])
+                    mean, low, high = (scale * float(x[i]) for x in (band.mean, band.low, band.high))
+                    row.append(f"{mean:.1f}" + ("" if np.isnan(low) else f" [{low:.1f}, {high:.1f}]"))
+                lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # -- figures -------------------------------------------------------------------------------------------------
 
 

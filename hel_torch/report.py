@@ -11,6 +11,7 @@ depth), groups them by explorer and domain, and writes into ``--out``:
 * ``figure4_<metric>.png`` — one row of it each (``model_loss``, ``model_accuracy``, ``visited_states``);
 * ``extra_metrics.png`` — the exact KL(Q‖P) and, for explorers with options, the options discovered;
 * ``curves.csv`` — every plotted point: metric, domain, explorer, step, runs, mean, band;
+* ``curves_at_steps.md`` — model accuracy and visited states of each explorer at 1/8, 1/4, 1/2 and all of the run;
 * ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`).
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
@@ -29,6 +30,7 @@ from hel_torch import analysis
 FIGURE4 = "figure4.png"
 EXTRA = "extra_metrics.png"
 CURVES = "curves.csv"
+AT_STEPS = "curves_at_steps.md"
 TABLE1_MD = "table1.md"
 TABLE1_CSV = "table1.csv"
 
@@ -73,7 +75,8 @@ def write_report(
         written.append(out / EXTRA)
 
     analysis.write_csv(out / CURVES, analysis.BAND_FIELDS, analysis.band_rows({**bands, **extra}))
-    written.append(out / CURVES)
+    (out / AT_STEPS).write_text(analysis.curves_at_steps_markdown(bands, confidence=confidence))
+    written += [out / CURVES, out / AT_STEPS]
 
     try:
         cells = analysis.table1(runs, **bootstrap)

@@ -154,6 +154,24 @@ def test_report_writes_figures_and_table1(report):
     assert [int(row["step"]) for row in visited] == STEPS * 2
 
 
+def test_curves_at_steps_are_the_mean_curves_read_at_those_steps(sweep, report):
+    out, _, _ = report
+    text = (out / "curves_at_steps.md").read_text()
+    runs = load_sweep(sweep)
+    for metric, scale in ((analysis.ACCURACY, 100.0), (analysis.VISITED, 1.0)):
+        for (domain, explorer), group in analysis.curve_groups(runs, metric).items():
+            mean = group.values.mean(axis=0) * scale
+            # the run has steps 0, 100, 200, 300: 1/8 and 1/4 of 300 are nearest 0 and 100, 1/2 is 100 or 200
+            expected = [f"{mean[list(group.steps).index(step)]:.1f} [" for step in (0, 100, 300)]
+            rows = [line for line in text.split("## ")[1:] if analysis.domain_label(domain) in line.splitlines()[0]]
+            section = next(r for r in rows if r.startswith(analysis.METRIC_LABELS[metric]))
+            row = next(
+                line for line in section.splitlines() if line.startswith(f"| {analysis.explorer_label(explorer)} |")
+            )
+            assert all(value in row for value in expected), (row, expected)
+            assert row.split(" | ")[1] == str(len(SEEDS))
+
+
 def test_figure4_has_six_panels_in_the_papers_order(sweep):
     runs = load_sweep(sweep)
     figure = analysis.figure4(runs, n_resamples=200)
