@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,45 +26,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from hel_torch.envs import PickPlaceEnv, PickPlaceSimulator, World  # noqa: E402
-from hel_torch.features import OneHotFeatures  # noqa: E402
 from hel_torch.mcts import MCTS  # noqa: E402
 from hel_torch.options import OptionSet  # noqa: E402
 from hel_torch.plan import load_options, play_episode, run_seeds  # noqa: E402
 from hel_torch.plan_config import MCTSConfig  # noqa: E402
 from hel_torch.transition_model import TransitionModel  # noqa: E402
 
-FOUR_ROOMS = """\
-; 2x2 rooms of 4x4 cells (the map of tests/test_mcts.py)
-###########
-#S...#....#
-#....A..2.#
-#.1..#....#
-#....#....#
-##B####C###
-#....#....#
-#..3.D....#
-#....#..4.#
-#....#....#
-###########
-
-1 goal g1
-2 goal g2
-3 goal g3
-4 goal g4
-A door D1
-B door D2
-C door D3
-D door D4
-"""
-
 
 def true_model_options(world: World) -> list:
     """Every subgoal option, learned by OptionSet.update from the true transition model."""
-    n = world.n_cells
-    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
-    q = torch.from_numpy(world.transition_matrix()).float()
-    with torch.no_grad():
-        model.logits.rows.view(n, 4, n).copy_(q.clamp(min=1e-30).log())
+    model = TransitionModel.exact(world)
     options = OptionSet(world, 6, 0.99, successors=6, iterations=60, model_iterations=1, lr=1.0, min_value=0.05)
     for cell in world.subgoals.values():
         options.discover(cell)
@@ -88,10 +58,7 @@ def throughput(sim: PickPlaceSimulator, options: list, simulations: int, repeats
 
 
 def budget_to_optimum(max_log2: int, runs: int, tolerance: float) -> None:
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "four.txt"
-        path.write_text(FOUR_ROOMS)
-        env = PickPlaceEnv(str(path), slip=0.2, object_at="g2", destination="g4")
+    env = PickPlaceEnv("household_2x2", slip=0.2, object_at="g2", destination="g4")
     env.reset(seed=0)
     sim = PickPlaceSimulator.from_env(env)
     optimum = sim.optimal_return(sim.state(sim.world.start_cell), 400)

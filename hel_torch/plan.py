@@ -45,6 +45,7 @@ from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlace
 from hel_torch.mcts import MCTS
 from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
 from hel_torch.plan_config import PlanConfig, budgets, validate
+from hel_torch.train import fresh_directory
 
 PLANNER_LABELS = {"options": "option-based hierarchical MCTS", "flat": "flat MCTS"}
 EPISODE_FIELDS = (
@@ -185,16 +186,9 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
 def new_out_dir(config: PlanConfig) -> Path:
     """A fresh directory ``<map>__plan__<seed>__<time>`` under ``experiment.out_dir``."""
     stem = Path(config.task.map_file).stem
-    base = Path(config.experiment.out_dir) / f"{stem}__plan__{config.experiment.seed}__{int(time.time())}"
-    base.parent.mkdir(parents=True, exist_ok=True)
-    for suffix in range(1000):
-        path = base.with_name(base.name + (f"_{suffix}" if suffix else ""))
-        try:
-            path.mkdir()
-            return path
-        except FileExistsError:
-            continue
-    raise RuntimeError(f"could not create a fresh directory next to {base}")
+    return fresh_directory(
+        Path(config.experiment.out_dir) / f"{stem}__plan__{config.experiment.seed}__{int(time.time())}"
+    )
 
 
 def run_seeds(seed: int, run: int) -> tuple[int, np.random.SeedSequence]:

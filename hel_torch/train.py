@@ -50,7 +50,11 @@ def make_env(config: TrainConfig) -> gym.Env:
 def new_run_dir(config: TrainConfig) -> Path:
     """A fresh directory ``<env>__<agent>__<seed>__<time>``; never one that exists already."""
     env_name = config.env.id.split("/")[-1]
-    base = Path(config.run.out_dir) / f"{env_name}__{config.agent}__{config.seed}__{int(time.time())}"
+    return fresh_directory(Path(config.run.out_dir) / f"{env_name}__{config.agent}__{config.seed}__{int(time.time())}")
+
+
+def fresh_directory(base: Path) -> Path:
+    """Create ``base``, or ``base_1``, ``base_2``, ... if it exists; never reuses a directory."""
     base.parent.mkdir(parents=True, exist_ok=True)
     for suffix in range(1000):
         path = base.with_name(base.name + (f"_{suffix}" if suffix else ""))
@@ -59,7 +63,7 @@ def new_run_dir(config: TrainConfig) -> Path:
             return path
         except FileExistsError:
             continue
-    raise RuntimeError(f"could not create a fresh run directory next to {base}")
+    raise RuntimeError(f"could not create a fresh directory next to {base}")
 
 
 def flat_config(config: TrainConfig) -> dict[str, object]:

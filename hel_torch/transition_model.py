@@ -14,7 +14,8 @@ import math
 import torch
 from torch import nn
 
-from hel_torch.features import FeatureLinear, Features
+from hel_torch.envs.world import N_ACTIONS, World
+from hel_torch.features import FeatureLinear, Features, OneHotFeatures
 
 
 class TransitionModel(nn.Module):
@@ -26,6 +27,17 @@ class TransitionModel(nn.Module):
         self.lr = lr
         self.log_floor = math.log(prob_floor)
         self.logits = FeatureLinear(features, n_actions * n_cells)
+
+    @classmethod
+    def exact(cls, world: World, lr: float = 1.0) -> TransitionModel:
+        """A one-hot model whose P is the world's true Q (logits log Q; impossible outcomes at
+        e^-30): the reference that option models and planners are checked against."""
+        n = world.n_cells
+        model = cls(OneHotFeatures(n), n, N_ACTIONS, lr)
+        q = torch.from_numpy(world.transition_matrix()).float()
+        with torch.no_grad():
+            model.logits.rows.view(n, N_ACTIONS, n).copy_(q.clamp(min=1e-30).log())
+        return model
 
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""

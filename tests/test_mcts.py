@@ -15,40 +15,14 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from hel_torch.configtools import load_config
 from hel_torch.envs import HELD, NOT_HELD, PickPlaceEnv, PickPlaceSimulator, World, pickplace_rule
-from hel_torch.features import OneHotFeatures
 from hel_torch.mcts import MCTS
 from hel_torch.options import OptionSet, simulate_option
 from hel_torch.plan import bootstrap_ci, main, play_episode, run_seeds
 from hel_torch.plan_config import MCTSConfig, PlanConfig, budgets, validate
 from hel_torch.transition_model import TransitionModel
-
-FOUR_ROOMS = """\
-; 2x2 rooms of 4x4 cells
-###########
-#S...#....#
-#....A..2.#
-#.1..#....#
-#....#....#
-##B####C###
-#....#....#
-#..3.D....#
-#....#..4.#
-#....#....#
-###########
-
-1 goal g1
-2 goal g2
-3 goal g3
-4 goal g4
-A door D1
-B door D2
-C door D3
-D door D4
-"""
 
 TINY = """\
 ######
@@ -63,10 +37,8 @@ TINY = """\
 
 
 @pytest.fixture(scope="module")
-def map_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("maps") / "four.txt"
-    path.write_text(FOUR_ROOMS)
-    return str(path)
+def map_file():
+    return "household_2x2"  # 2x2 rooms of 4x4 cells, a built-in map
 
 
 def task(map_file, object_at, destination, slip):
@@ -76,13 +48,7 @@ def task(map_file, object_at, destination, slip):
 
 
 def true_model(world):
-    """A transition model whose P is the true Q (logits log Q, impossible outcomes at e^-30)."""
-    n = world.n_cells
-    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
-    q = torch.from_numpy(world.transition_matrix()).float()
-    with torch.no_grad():
-        model.logits.rows.view(n, 4, n).copy_(q.clamp(min=1e-30).log())
-    return model
+    return TransitionModel.exact(world)
 
 
 def learned_options(world):

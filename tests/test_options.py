@@ -53,13 +53,7 @@ def test_one_td_step_of_eqs_19_and_20(next_state, beta, expected_u0, expected_p0
 
 # -- option models against dynamic programming ---------------------------------------------------
 def true_model(world):
-    """A transition model whose P is the true Q (logits log Q, impossible outcomes at e^-30)."""
-    n = world.n_cells
-    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
-    q = torch.from_numpy(world.transition_matrix()).float()
-    with torch.no_grad():
-        model.logits.rows.view(n, 4, n).copy_(q.clamp(min=1e-30).log())
-    return model
+    return TransitionModel.exact(world)
 
 
 @pytest.mark.parametrize("name", ["H1", "H3"])
