@@ -964,6 +964,12 @@ def plot_run_images(run: Run | str | Path, *, step: int | None = None, columns: 
 # -- planning results ----------------------------------------------------------------------------------------
 
 
+def find_plan_outputs(root: str | Path) -> list[Path]:
+    """The ``hel-plan`` output directories below ``root``: those holding ``results.csv`` and ``summary.json``
+    (read back with :func:`hel_torch.plan.read_results`)."""
+    return sorted(p.parent for p in Path(root).rglob("summary.json") if (p.parent / "results.csv").is_file())
+
+
 def find_planning_results(root: str | Path, *, exclude: Iterable[str | Path] = ()) -> list[Path]:
     """CSV files below ``root`` that look like ``hel-plan`` results (a header naming a planner or a budget).
 

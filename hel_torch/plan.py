@@ -319,12 +319,30 @@ def first_reaching(rows: list[dict[str, object]]) -> dict[str, int | None]:
     return out
 
 
+def figure_title(config: PlanConfig) -> str:
+    return f"{Path(config.task.map_file).stem}: object {config.task.object_at} -> {config.task.destination}"
+
+
+def read_results(out_dir: str | Path) -> tuple[list[dict[str, object]], float, str]:
+    """A ``hel-plan`` output directory read back: the rows of ``results.csv`` (numbers as numbers), V*
+    and the figure title, as :func:`draw_figures` takes them (the notebook and ``hel-report`` redraw
+    Figure 5 from these)."""
+    out_dir = Path(out_dir)
+    with open(out_dir / "results.csv", newline="") as handle:
+        rows: list[dict[str, object]] = list(csv.DictReader(handle))
+    for row in rows:
+        for key, text in row.items():
+            if key != "planner":
+                row[key] = text == "True" if text in ("True", "False") else float(text)
+        row["simulations"] = int(row["simulations"])
+    optimal = float(json.loads((out_dir / "summary.json").read_text())["optimal_return"])
+    config = load_config(PlanConfig, out_dir / "config.yaml")
+    return rows, optimal, figure_title(config)
+
+
 def draw_figures(rows: list[dict[str, object]], optimal: float, title: str):
     """Figure 5: (a) cumulative reward vs simulations per decision (log2 axis), (b) vs mean
     computation time per action (log axis); mean over runs with the bootstrap band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figures = {}
@@ -444,7 +462,7 @@ def run_experiment(config: PlanConfig, options: list[Option], option_max_steps: 
         table.writerows(rows)
     for row in rows:
         log_row(writer, row)
-    title = f"{Path(config.task.map_file).stem}: object {config.task.object_at} -> {config.task.destination}"
+    title = figure_title(config)
     for key, fig in draw_figures(rows, optimal, title).items():
         fig.savefig(out / f"figure5{key}.png")
         writer.add_figure(f"figure5/{key}", fig, 0)  # closes the figure
@@ -458,6 +476,9 @@ def run_experiment(config: PlanConfig, options: list[Option], option_max_steps: 
 
 
 def main(argv: list[str] | None = None) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")  # figures go to files
     parser = argparse.ArgumentParser(
         prog="hel-plan", description="Option-based hierarchical MCTS vs flat MCTS on Pickup-and-Place (Figure 5)."
     )

@@ -15,7 +15,8 @@ depth), groups them by explorer and domain, and writes into ``--out``:
 * ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`).
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
-stderr and exit code 2. Planning results (CSV files of ``hel-plan``) found below RUNS_DIR are named and skipped.
+stderr and exit code 2. For each ``hel-plan`` output directory found below RUNS_DIR, Figure 5 (a) and (b) are drawn
+again as ``figure5a_<name>.png`` and ``figure5b_<name>.png``.
 """
 
 from __future__ import annotations
@@ -91,6 +92,25 @@ def write_report(
     return written
 
 
+def write_figure5(plan_outputs: list[Path], out: Path, *, dpi: int = 120) -> list[Path]:
+    """Figure 5 (a) and (b) of each ``hel-plan`` output found, as ``figure5<a|b>_<output name>.png``."""
+    if not plan_outputs:
+        return []
+    import matplotlib.pyplot as plt
+
+    from hel_torch.plan import draw_figures, read_results  # torch is imported only when planning outputs exist
+
+    written = []
+    for plan_dir in plan_outputs:
+        rows, optimal, title = read_results(plan_dir)
+        for key, figure in draw_figures(rows, optimal, title).items():
+            path = out / f"figure5{key}_{plan_dir.name}.png"
+            figure.savefig(path, dpi=dpi)
+            plt.close(figure)
+            written.append(path)
+    return written
+
+
 def _load(runs_dir: Path, include_unfinished: bool) -> list[analysis.Run]:
     """load_runs, with the analysis' warnings (unfinished runs left out, mixed settings) as notes on stderr."""
     with warnings.catch_warnings(record=True) as caught:
@@ -123,8 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out if args.out is not None else args.runs_dir / "report"
     try:
         runs = _load(args.runs_dir, args.include_unfinished)
-        for path in analysis.find_planning_results(args.runs_dir, exclude=[out]):
-            _note(f"skipping planning results {path}: hel-report does not read hel-plan's CSV yet")
+        plan_outputs = analysis.find_plan_outputs(args.runs_dir)
+        for path in analysis.find_planning_results(args.runs_dir, exclude=[out, *plan_outputs]):
+            _note(f"skipping {path}: a planning table that is not a hel-plan output directory")
         groups = ", ".join(
             f"{analysis.explorer_label(explorer)} on {analysis.domain_label(domain)} ×{count}"
             for (domain, explorer), count in analysis.group_sizes(runs).items()
@@ -133,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         written = write_report(
             runs, out, confidence=args.confidence, n_resamples=args.resamples, seed=args.seed, dpi=args.dpi
         )
+        written += write_figure5(plan_outputs, out, dpi=args.dpi)
     except analysis.AnalysisError as err:
         print(f"hel-report: {err}", file=sys.stderr)
         return 2

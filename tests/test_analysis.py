@@ -19,6 +19,7 @@ from tensorboard.util import tensor_util
 from torch.utils.tensorboard import SummaryWriter
 
 from hel_torch import analysis
+from hel_torch import plan as plan_module
 from hel_torch.configtools import load_config
 from hel_torch.report import main as hel_report
 from hel_torch.sweep import SweepConfig, run_sweep
@@ -30,7 +31,8 @@ DOMAINS = {"FourRooms-v0": "hel_torch/FourRooms-v0", "HouseholdExplore-10x10-v0"
 EXPLORERS = ("surprise_hel", "random")
 SEEDS = (0, 1)
 STEPS = [0, 100, 200, 300]
-PLAN = Path("plans") / "HouseholdPickPlace-10x10-v0__plan__0__1"
+PLAN = Path("plans") / "household_10x10__plan__0__1"
+PLAN_RESULTS = ROOT / "docs" / "results" / "plan_10x10"  # a real hel-plan output: results.csv, summary.json, ...
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +53,9 @@ def sweep(tmp_path_factory) -> Path:
     assert run_sweep(load_config(SweepConfig, SMOKE_SWEEP, overrides), progress=False) == {}
     # A planning output among the runs, as hel-plan writes one (config.yaml, events, a results CSV); only the CSV's
     # planner column is relied on.
-    with SummaryWriter(str(root / PLAN)) as writer:
-        writer.add_scalar("plan/return", -40.0, 8)
-    (root / PLAN / "config.yaml").write_text(yaml.safe_dump({"run_dir": str(root), "budgets": [8, 16]}))
-    (root / PLAN / "results.csv").write_text("planner,simulations,runs,return_mean\nflat,8,1,-40\n")
+    shutil.copytree(PLAN_RESULTS, root / PLAN)
+    with SummaryWriter(str(root / PLAN)) as writer:  # hel-plan logs its table to TensorBoard as well
+        writer.add_scalar("plan/flat/return", -40.0, 8)
     return root
 
 
@@ -234,11 +235,17 @@ def test_table1_intervals_by_hand():
     assert np.isnan(single.difference_low) and single.difference == 10  # one baseline run: no interval
 
 
-def test_report_names_and_skips_planning_results(sweep, report):
-    _, code, err = report
+def test_report_draws_figure5_of_planning_outputs(sweep, report):
+    out, code, err = report
     assert code == 0
     plan = sweep / PLAN
-    assert f"hel-report: note: skipping planning results {plan / 'results.csv'}" in err
+    rows, optimal, title = plan_module.read_results(plan)
+    assert len(rows) == 22 and {row["planner"] for row in rows} == {"options", "flat"}
+    assert optimal == pytest.approx(-55.75, abs=0.01) and title == "household_10x10: object g5 -> g9"
+    for key in "ab":
+        with Image.open(out / f"figure5{key}_{plan.name}.png") as image:
+            assert image.width > 300 and image.height > 200
+    assert "skipping" not in err
     assert (
         f"hel-report: note: left out 1 directory whose config.yaml is not a hel-train run's (no agent): {plan}" in err
     )
@@ -336,7 +343,9 @@ def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
     markdown = [output.data["text/markdown"] for output in outputs if "text/markdown" in output.get("data", {})]
     tables = [text for text in markdown if text.startswith("# Table 1.")]
     assert tables == [(out / "table1.md").read_text()]
-    assert sum("image/png" in output.get("data", {}) for output in outputs) == 3  # Figure 4, extra metrics, maps
+    # Figure 4, extra metrics, Figure 5 (a) and (b) of the planning output, the maps
+    assert sum("image/png" in output.get("data", {}) for output in outputs) == 5
+    assert any("1 hel-plan output(s) below" in output.get("text", "") for output in outputs)
 
 
 def test_notebook_fails_loudly_on_an_empty_directory(tmp_path, monkeypatch):
