@@ -8,9 +8,13 @@ paper where it names the quantity (K, N, α, γ, η), with the equation or algor
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from hel_torch.configtools import field_range
+
+# The explorers (hel_torch.agent.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
+Explorer = Literal["surprise_hel", "surprise", "ex2", "count", "random"]
+EXPLORER_NAMES = list(get_args(Explorer))
 
 
 @dataclass
@@ -125,7 +129,7 @@ class RunConfig:
 
 @dataclass
 class TrainConfig:
-    agent: Literal["surprise_hel", "surprise", "random", "ex2", "count"] = "surprise"
+    agent: Explorer = "surprise"
     seed: int = field_range(0, ge=0)
     env: EnvConfig = field(default_factory=EnvConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

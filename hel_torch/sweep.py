@@ -38,17 +38,16 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
-from hel_torch.config import TrainConfig
+from hel_torch.config import EXPLORER_NAMES, Explorer, TrainConfig
 from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
 from hel_torch.envs import MapError
 
-EXPLORER_NAMES = ["surprise_hel", "surprise", "ex2", "count", "random"]
 SWEEP_FILE = "sweep.yaml"
 
 
 @dataclass
 class SweepSpec:
-    explorers: list[Literal["surprise_hel", "surprise", "ex2", "count", "random"]] = field_range(
+    explorers: list[Explorer] = field_range(
         EXPLORER_NAMES, help="explorers to run, each with the same budget and shared settings"
     )
     domains: list[str] = field_range(["hel_torch/HouseholdExplore-10x10-v0"], help="env ids to run on")
