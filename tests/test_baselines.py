@@ -127,3 +127,17 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
     q_option = float(agent.option_q(option, torch.tensor([cell]), agent.state_rewards())(agent.values.all_values())[0])
     # V(s) = max over choices, up to what the last value-iteration sweep still moved
     assert math.isfinite(q_option) and q_option <= agent.values.all_values()[cell] + agent.planning_residual + 1e-6
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect: exemplars come only from the last ex2.window states, so a state not visited recently "
+    "keeps a stale bonus and the bonus does not follow the replay's frequencies on a real run",
+)
+def test_ex2_bonus_follows_replay_frequencies_on_a_real_run():
+    agent = trained("ex2", 3000).agent
+    r = agent.intrinsic_table()
+    replayed = np.bincount(agent.replay.next_cells[: len(agent.replay)], minlength=agent.world.n_cells)
+    seen = np.flatnonzero(replayed)
+    rare = seen[replayed[seen] <= np.quantile(replayed[seen], 0.1)]  # the least replayed tenth
+    assert r[int(replayed.argmax()), 0] < np.median(r[rare, 0])

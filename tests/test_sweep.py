@@ -51,7 +51,8 @@ def test_every_explorer_runs_a_smoke_sweep(smoke_sweep):
         assert list((out / name).glob("events.out.tfevents.*")), name
     options = {name.split("/")[1]: metrics.get("options/count") for name, metrics in done.items()}
     assert options["surprise"] is None and all(options[e] >= 1 for e in ("surprise_hel", "ex2", "count", "random"))
-    assert "10 runs" not in result.stderr and "FourRooms-v0 surprise_hel: 1 runs" in result.stderr
+    assert "hel-sweep: 5 runs in" in result.stderr and "0 done, 0 to resume, 5 new" in result.stderr
+    assert "FourRooms-v0 surprise_hel: 1 runs" in result.stderr
     assert (out / "sweep.yaml").is_file()
 
 
