@@ -193,7 +193,7 @@ class ExplorationAgent:
             e = self.config.ex2
             return Ex2Bonus(
                 self.features, n, N_ACTIONS, self.replay, self.config.seed + 3,
-                e.hidden, e.lr, e.batch_size, e.updates, e.every, e.window, self.config.intrinsic.floor,
+                e.hidden, e.lr, e.batch_size, e.updates, e.every, e.exemplars, e.window, self.config.intrinsic.floor,
             )  # fmt: skip
         return None
 

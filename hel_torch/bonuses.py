@@ -7,10 +7,10 @@ from the real transitions through ``observe(cell, action, next_cell)``.
 
 * :class:`CountBonus`: β / √n(s, a), the classic tabular count bonus; an untried pair gets β.
 * :class:`Ex2Bonus`: EX2 (Fu, Co-Reyes, Levine 2017), an amortised exemplar discriminator
-  D(x*, x) trained to tell an exemplar x* (a recently visited state) from replayed states x. With
-  one positive (x*, x*) and one negative (x*, x ~ replay) per exemplar, the optimal
-  D(x*, x*) = 1 / (1 + p(x*)), p the replay's state distribution, so the novelty bonus
-  −log((1 − D)/D) = logit D(x*, x*) estimates −log p(x*).
+  D(x*, x) trained to tell an exemplar x* from replayed states x. With one positive (x*, x*) and
+  one negative (x*, x ~ replay) per exemplar, the optimal D(x*, x*) = 1 / (1 + p(x*)), p the
+  replay's state distribution, whatever distribution the exemplars come from; so the novelty
+  bonus −log((1 − D)/D) = logit D(x*, x*) estimates −log p(x*).
 """
 
 from __future__ import annotations
@@ -59,8 +59,15 @@ class Ex2Bonus(nn.Module):
     """The EX2 novelty bonus of each state, for every action (it rewards being in s).
 
     Every ``every`` steps the discriminator takes ``updates`` Adam steps on ``batch_size``
-    exemplars drawn from the last ``window`` visited states, each with its positive (x*, x*) and
-    a negative (x*, x) with x a replayed next state; then the bonus of every cell is refreshed.
+    exemplars, each with its positive (x*, x*) and a negative (x*, x) with x a replayed next
+    state; then the bonus of every cell is refreshed. ``exemplars`` says where x* comes from:
+
+    * ``replayed`` (default, our reading): uniform over the distinct states the replay holds. The
+      bonus is read at every one of them (planning sweeps all replayed states), so each is
+      trained as an exemplar and its bonus follows the replay as the replay changes;
+    * ``recent``: the last ``window`` visited states, EX2's online form, where the bonus is only
+      needed for the current batch of states. Read as a table it goes stale: a state not visited
+      recently keeps whatever its bonus was when it last was.
     Scale (our reading, to share r_int's range): the bonus is divided by log |replay|, the bonus
     of a state seen once, and clipped to [floor, 1]; before the first fit every state reads 1,
     and so does every state the replay has never seen.
@@ -78,12 +85,16 @@ class Ex2Bonus(nn.Module):
         batch_size: int = 128,
         updates: int = 20,
         every: int = 100,
+        exemplars: str = "replayed",
         window: int = 1000,
         floor: float = 1e-6,
     ):
         super().__init__()
         self.features, self.n_cells, self.n_actions, self.replay = features, n_cells, n_actions, replay
+        if exemplars not in ("replayed", "recent"):
+            raise ValueError(f"exemplars must be 'replayed' or 'recent', got {exemplars!r}")
         self.batch_size, self.updates, self.every, self.floor = batch_size, updates, every, floor
+        self.exemplars = exemplars
         self.discriminator = ExemplarDiscriminator(features.dim, hidden)
         self.optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=lr)
         self.recent: deque[int] = deque(maxlen=window)
@@ -103,11 +114,14 @@ class Ex2Bonus(nn.Module):
 
     def fit(self) -> float:
         """``updates`` discriminator steps; returns the last minibatch's loss."""
-        recent = np.fromiter(self.recent, dtype=np.int64)
+        if self.exemplars == "replayed":
+            pool = self.replay.states().numpy()
+        else:
+            pool = np.fromiter(self.recent, dtype=np.int64)
         loss = torch.tensor(float("nan"))
         with torch.enable_grad():
             for _ in range(self.updates):
-                exemplars = torch.from_numpy(recent[self.rng.integers(len(recent), size=self.batch_size)])
+                exemplars = torch.from_numpy(pool[self.rng.integers(len(pool), size=self.batch_size)])
                 replayed = self.rng.integers(len(self.replay), size=self.batch_size)
                 negatives = torch.from_numpy(self.replay.next_cells[replayed])
                 x_star = self.features.encode(exemplars)

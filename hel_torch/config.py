@@ -101,7 +101,12 @@ class Ex2Config:
     )
     updates: int = field_range(20, ge=1, help="discriminator steps per fit")
     every: int = field_range(100, ge=1, help="fit the discriminator and refresh the bonus every this many steps")
-    window: int = field_range(1000, ge=1, help="exemplars are drawn from this many most recent states")
+    exemplars: Literal["replayed", "recent"] = field_range(
+        "replayed",
+        help="where exemplars x* come from: uniform over the distinct states the replay holds (every state the "
+        "bonus is read at gets trained), or the last ex2.window visited states (EX2's online form)",
+    )
+    window: int = field_range(1000, ge=1, help="with ex2.exemplars=recent: how many most recent states")
 
 
 @dataclass

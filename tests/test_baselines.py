@@ -5,6 +5,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+import scipy.stats
 import torch
 
 from hel_torch.agent import EXPLORERS, GreedyExplorer, HierarchicalExplorer, RandomExplorer
@@ -129,15 +130,14 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
     assert math.isfinite(q_option) and q_option <= agent.values.all_values()[cell] + agent.planning_residual + 1e-6
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: exemplars come only from the last ex2.window states, so a state not visited recently "
-    "keeps a stale bonus and the bonus does not follow the replay's frequencies on a real run",
-)
 def test_ex2_bonus_follows_replay_frequencies_on_a_real_run():
+    """After 3,000 steps the bonus table ranks the replayed states as −log of their replay counts
+    do. (With ``ex2.exemplars=recent`` it does not: a state not visited lately keeps a stale bonus;
+    on this run the rank correlation was −0.21 against 0.69.)"""
     agent = trained("ex2", 3000).agent
     r = agent.intrinsic_table()
     replayed = np.bincount(agent.replay.next_cells[: len(agent.replay)], minlength=agent.world.n_cells)
     seen = np.flatnonzero(replayed)
     rare = seen[replayed[seen] <= np.quantile(replayed[seen], 0.1)]  # the least replayed tenth
     assert r[int(replayed.argmax()), 0] < np.median(r[rare, 0])
+    assert scipy.stats.spearmanr(r[seen, 0], -np.log(replayed[seen])).statistic > 0.5
