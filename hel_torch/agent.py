@@ -201,11 +201,13 @@ class ExplorationAgent:
     @torch.no_grad()
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
         """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]``."""
-        return self._primitive_q(self.intrinsic(cells), self.model.probs_all_actions(cells))(self.values.all_values())
+        return self._primitive_q(cells)(self.values.all_values())
 
-    def _primitive_q(self, rewards: torch.Tensor, probs: torch.Tensor):
+    def _primitive_q(self, cells: torch.Tensor):
+        """Q_int(s, a) at a batch of cells as a function of V_all (the model's rows read once)."""
         gamma = self.config.planning.gamma
-        return lambda v_all: rewards + gamma * probs @ v_all
+        rewards, next_values = self.intrinsic(cells), self.model.next_values(cells)
+        return lambda v_all: rewards + gamma * next_values(v_all)
 
     def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
@@ -244,11 +246,11 @@ class ExplorationAgent:
         """Learn from one real transition; returns its surprise −log P(s'|s, a) under the model
         before it learned from it (SPEC item 2)."""
         s, a, s2 = torch.tensor([cell]), torch.tensor([action]), torch.tensor([next_cell])
-        surprise = -float(self.model.log_prob(s, a, s2)[0])
         self.replay.add(cell, action, next_cell)
         # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
         cells, actions, next_cells = self.replay.sample(self.config.model.batch_size - 1)
-        self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
+        log_likelihood = self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
+        surprise = -float(log_likelihood[0])  # the new transition's, before the model learned from it
         seen = self.seen_next.setdefault((cell, action), {})
         seen[next_cell] = seen.get(next_cell, 0) + 1
         if isinstance(self.intrinsic, IntrinsicReward):
@@ -276,7 +278,7 @@ class ExplorationAgent:
         primitives and (for explorers with options) the learned options available at each state."""
         p = self.config.planning
         states = self.replay.states()
-        primitive = self._primitive_q(self.intrinsic(states), self.model.probs_all_actions(states))
+        primitive = self._primitive_q(states)
         with_options = []
         state_reward = self.state_rewards()
         for option in self.options if self.uses_options else []:

@@ -5,17 +5,28 @@ softmax. It is trained to maximise the log-likelihood of replayed transitions, i
 the paper's loss ℓ(P; D) = −(1/|D|) Σ log P(s'|s, a) (§5.2). Logits start at zero (P uniform),
 so no next state ever has probability zero; reported log-probabilities are also floored at
 ``log(prob_floor)`` so that no loss, surprise or KL is ever infinite.
+
+With one-hot features the model also keeps each pair's *support*: the next states it has been
+trained towards. Every other next state of the pair has only ever been pushed down by its own
+softmax share, starting from the same zero logit, so all of them keep one shared logit: P(·|s, a)
+is its values on the support plus a uniform remainder. :meth:`next_values` uses that to compute
+E_P[V(s')] exactly in O(|support|) per pair instead of O(n_cells), which is what makes planning
+over every replayed state cheap.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import FeatureLinear, Features, OneHotFeatures
+
+# Below this many cells next_values() multiplies the dense rows: fewer operations than the support path.
+_DENSE_BELOW = 16
 
 
 class TransitionModel(nn.Module):
@@ -27,6 +38,9 @@ class TransitionModel(nn.Module):
         self.lr = lr
         self.log_floor = math.log(prob_floor)
         self.logits = FeatureLinear(features, n_actions * n_cells)
+        # One-hot only: row s·A + a lists the next states (s, a) was trained towards, −1 padded.
+        self.support = np.full((n_cells * n_actions, 4), -1, dtype=np.int64)
+        self.support_size = np.zeros(n_cells * n_actions, dtype=np.int64)
 
     @classmethod
     def exact(cls, world: World, lr: float = 1.0) -> TransitionModel:
@@ -37,7 +51,57 @@ class TransitionModel(nn.Module):
         q = torch.from_numpy(world.transition_matrix()).float()
         with torch.no_grad():
             model.logits.rows.view(n, N_ACTIONS, n).copy_(q.clamp(min=1e-30).log())
+        pairs, next_cells = np.nonzero(q.view(n * N_ACTIONS, n).numpy())  # every other logit is log 1e-30
+        model._add_support(pairs, next_cells)
         return model
+
+    def _add_support(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
+        """Put each (pair, next cell) in the support unless it is there already."""
+        known = (self.support[pairs] == next_cells[:, None]).any(1)
+        for pair, nxt in zip(pairs[~known].tolist(), next_cells[~known].tolist()):
+            size = self.support_size[pair]
+            if nxt in self.support[pair, :size]:
+                continue  # a duplicate within this batch
+            if size == self.support.shape[1]:
+                self.support = np.pad(self.support, ((0, 0), (0, size)), constant_values=-1)
+            self.support[pair, size] = nxt
+            self.support_size[pair] = size + 1
+
+    def next_values(self, cells: torch.Tensor):
+        """E_P[V(s')|s, a] for every action at a batch of cells, as a function of V over all
+        cells: ``v_all [n_cells] -> [B, n_actions]``. The rows of P are computed once, so the
+        function can be called for many V (the sweeps of value iteration).
+
+        With one-hot features and a large batch it reads P as its support plus the uniform
+        remainder (module doc); otherwise it is the dense product P @ V. Both are exact.
+        """
+        if not self.features.one_hot or len(cells) <= _DENSE_BELOW:
+            probs = self.probs_all_actions(cells)
+            return lambda v_all: probs @ v_all
+        pairs = cells.numpy()[:, None] * self.n_actions + np.arange(self.n_actions)  # [B, A]
+        size = self.support_size[pairs]
+        width = max(int(size.max()), 1)
+        support = self.support[pairs, :width]  # [B, A, k], −1 padded
+        # One off-support cell of each pair: the smallest cell not on it (one of 0..k is not).
+        candidates = np.arange(min(width + 1, self.n_cells))
+        other = (support[..., None] == candidates).any(-2).argmin(-1)  # [B, A]
+        rows = self.logits.rows.view(-1, self.n_cells)
+        pairs_t = torch.from_numpy(pairs)
+        on_support = torch.from_numpy(support >= 0)
+        index = torch.from_numpy(support).clamp(min=0)
+        z = rows[pairs_t[..., None], index].masked_fill(~on_support, -torch.inf)  # [B, A, k]
+        z_other = rows[pairs_t, torch.from_numpy(other)]  # the logit every off-support cell shares
+        off_support = torch.from_numpy(self.n_cells - size).to(z.dtype)
+        top = torch.maximum(z.max(-1).values, z_other)
+        log_normaliser = top + (torch.exp(z - top[..., None]).sum(-1) + off_support * torch.exp(z_other - top)).log()
+        p = torch.exp(z - log_normaliser[..., None])  # 0 off the support (z = −inf)
+        per_other = torch.exp(z_other - log_normaliser)
+
+        def expected(v_all: torch.Tensor) -> torch.Tensor:
+            v_support = v_all[index] * on_support
+            return (p * v_support).sum(-1) + per_other * (v_all.sum() - v_support.sum(-1))
+
+        return expected
 
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""
@@ -71,20 +135,22 @@ class TransitionModel(nn.Module):
         return probs @ self.features.table
 
     @torch.no_grad()
-    def learn(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> float:
-        """One SGD step on the minibatch's negative log-likelihood; returns the loss before it.
+    def learn(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
+        """One SGD step on the minibatch's negative log-likelihood. Returns each sample's
+        log P(s'|s, a) before the step, floored (``[B]``; the loss is minus its mean).
 
         The gradient of −log softmax(z)[s'] w.r.t. the block's logits z is softmax(z) − e_{s'}.
         It is averaged per (feature, action), as :meth:`FeatureLinear.sgd_step` does per feature.
         """
         logits = self._block_logits(cells, actions)
         log_p = torch.log_softmax(logits, -1)
-        loss = -log_p.gather(1, next_cells[:, None]).clamp(min=self.log_floor).mean()
+        log_likelihood = log_p.gather(1, next_cells[:, None])[:, 0].clamp(min=self.log_floor)
         grad = log_p.exp()
         grad[torch.arange(len(cells)), next_cells] -= 1.0
         blocks = self.logits.rows.view(-1, self.n_actions, self.n_cells)
         if self.features.one_hot:
             pair = cells * self.n_actions + actions
+            self._add_support(pair.numpy(), next_cells.numpy())
             per_sample = 1.0 / torch.bincount(pair)[pair]
             blocks.index_put_((cells, actions), grad * (-self.lr * per_sample)[:, None], accumulate=True)
         else:
@@ -94,4 +160,11 @@ class TransitionModel(nn.Module):
                 phi_a = phi[mask]
                 step = phi_a.t() @ grad[mask] / phi_a.sum(0).clamp(min=1.0)[:, None]
                 blocks[:, a, :] -= self.lr * step
-        return float(loss)
+        return log_likelihood
+
+    # What a checkpoint needs beyond the logits (nn.Module puts it in ``state_dict``).
+    def get_extra_state(self) -> dict:
+        return {"support": self.support.copy(), "support_size": self.support_size.copy()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.support, self.support_size = state["support"].copy(), state["support_size"].copy()

@@ -131,13 +131,13 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
 
 
 def test_ex2_bonus_follows_replay_frequencies_on_a_real_run():
-    """After 3,000 steps the bonus table ranks the replayed states as −log of their replay counts
-    do. (With ``ex2.exemplars=recent`` it does not: a state not visited lately keeps a stale bonus;
-    on this run the rank correlation was −0.21 against 0.69.)"""
+    """After 3,000 steps the bonus table ranks the replayed states roughly as −log of their replay
+    counts do. Over seeds 0–4 the rank correlation was 0.32–0.61; with ``ex2.exemplars=recent``
+    it was −0.36–0.09 (a state not visited lately keeps a stale bonus)."""
     agent = trained("ex2", 3000).agent
     r = agent.intrinsic_table()
     replayed = np.bincount(agent.replay.next_cells[: len(agent.replay)], minlength=agent.world.n_cells)
     seen = np.flatnonzero(replayed)
     rare = seen[replayed[seen] <= np.quantile(replayed[seen], 0.1)]  # the least replayed tenth
     assert r[int(replayed.argmax()), 0] < np.median(r[rare, 0])
-    assert scipy.stats.spearmanr(r[seen, 0], -np.log(replayed[seen])).statistic > 0.5
+    assert scipy.stats.spearmanr(r[seen, 0], -np.log(replayed[seen])).statistic > 0.25

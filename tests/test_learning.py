@@ -52,6 +52,29 @@ def test_compact_features(fourrooms):
     assert encoded[door, 26] == 1  # doorways use room slot 0
 
 
+def test_next_values_on_the_support_equal_the_dense_product(fourrooms):
+    """E_P[V(s')] from each pair's support plus the shared remainder equals P @ V computed densely,
+    for a model trained on random transitions (some pairs never tried), for the exact model, and
+    after a checkpoint round trip; the support is exactly the set of trained next states."""
+    n = fourrooms.n_cells
+    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
+    trained = set()
+    for step in range(200):
+        cells, actions, next_cells = random_batch(fourrooms, 8, seed=step)
+        model.learn(cells, actions, next_cells)
+        trained |= {(c * 4 + a, s2) for c, a, s2 in zip(cells.tolist(), actions.tolist(), next_cells.tolist())}
+    on_support = {(p, int(s2)) for p in range(n * 4) for s2 in model.support[p, : model.support_size[p]]}
+    assert on_support == trained and (model.support_size == 0).any()
+    restored = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
+    restored.load_state_dict(model.state_dict())
+    v = torch.randn(n, generator=torch.Generator().manual_seed(0)) * 50
+    cells = torch.arange(n)
+    for m in (model, restored, TransitionModel.exact(fourrooms)):
+        dense = m.probs_all_actions(cells) @ v
+        torch.testing.assert_close(m.next_values(cells)(v), dense, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(m.next_values(cells[:3])(v), dense[:3], rtol=1e-5, atol=1e-4)  # the dense path
+
+
 def test_gather_path_equals_dense_path(fourrooms):
     """One-hot models read and update by gathering; a dense matmul must give the same numbers."""
     n = fourrooms.n_cells
@@ -60,7 +83,7 @@ def test_gather_path_equals_dense_path(fourrooms):
     lins = [FeatureLinear(f, 5, bias=True, init=0.3) for f in (gather, dense)]
     for step in range(20):
         cells, actions, next_cells = random_batch(fourrooms, 32, seed=step)
-        losses = [m.learn(cells, actions, next_cells) for m in models]
+        losses = [-float(m.learn(cells, actions, next_cells).mean()) for m in models]
         assert losses[0] == pytest.approx(losses[1], abs=1e-6)
         grad = torch.randn(32, 5, generator=torch.Generator().manual_seed(step))
         for lin in lins:
@@ -109,7 +132,7 @@ def test_transition_model_learns_fourrooms(fourrooms, features):
     for c, a, s2 in zip(*(t.tolist() for t in random_batch(fourrooms, 20_000, seed=1))):
         replay.add(c, a, s2)
     kl_start = kl_true_vs_model(fourrooms, model)
-    losses = [model.learn(*replay.sample(32)) for _ in range(3000)]
+    losses = [-float(model.learn(*replay.sample(32)).mean()) for _ in range(3000)]
     kl_end = kl_true_vs_model(fourrooms, model)
     assert kl_start == pytest.approx(math.log(n) - 0.5, abs=0.3)
     assert losses[0] == pytest.approx(math.log(n), abs=1e-5)
