@@ -28,7 +28,7 @@ from hel_torch.bonuses import CountBonus, Ex2Bonus
 from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import make_features
-from hel_torch.intrinsic_reward import IntrinsicReward, log_mass_of_seen
+from hel_torch.intrinsic_reward import IntrinsicReward
 from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
 from hel_torch.replay import ReplayBuffer
 from hel_torch.transition_model import TransitionModel
@@ -245,16 +245,14 @@ class ExplorationAgent:
     def observe(self, cell: int, action: int, next_cell: int) -> float:
         """Learn from one real transition; returns its surprise −log P(s'|s, a) under the model
         before it learned from it (SPEC item 2)."""
-        s, a, s2 = torch.tensor([cell]), torch.tensor([action]), torch.tensor([next_cell])
         self.replay.add(cell, action, next_cell)
         # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
-        cells, actions, next_cells = self.replay.sample(self.config.model.batch_size - 1)
-        log_likelihood = self.model.learn(torch.cat([s, cells]), torch.cat([a, actions]), torch.cat([s2, next_cells]))
+        log_likelihood = self.model.learn(*self.replay.sample_with_newest(self.config.model.batch_size))
         surprise = -float(log_likelihood[0])  # the new transition's, before the model learned from it
         seen = self.seen_next.setdefault((cell, action), {})
         seen[next_cell] = seen.get(next_cell, 0) + 1
         if isinstance(self.intrinsic, IntrinsicReward):
-            self.intrinsic.update(cell, action, log_mass_of_seen(self.model.log_probs(s, a)[0], list(seen)))
+            self.intrinsic.update(cell, action, self.model.log_mass(cell, action, list(seen)))
         elif self.intrinsic is not None:
             self.intrinsic.observe(cell, action, next_cell)
         self.visits[next_cell] += 1

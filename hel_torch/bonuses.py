@@ -43,16 +43,30 @@ class CountBonus(nn.Module):
 class ExemplarDiscriminator(nn.Module):
     """logit D(x*, x): is x the exemplar x*? Both go through one shared encoder; the head sees
     the two codes and their product (which says "same state" whatever the state is, so the
-    net generalises to exemplars it was never trained on: never-seen states look novel)."""
+    net generalises to exemplars it was never trained on: never-seen states look novel).
 
-    def __init__(self, in_features: int, hidden: int):
+    It takes cells; with one-hot features the encoder's first layer reads its weight column of
+    each cell (the same numbers as multiplying by φ(s), without building φ)."""
+
+    def __init__(self, features: Features, hidden: int):
         super().__init__()
-        self.encoder = nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU())
+        self.features = features
+        self.first = nn.Linear(features.dim, hidden)
         self.head = nn.Sequential(nn.Linear(3 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
-    def forward(self, exemplars: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
-        e, q = self.encoder(exemplars), self.encoder(queries)
+    def encode(self, cells: torch.Tensor) -> torch.Tensor:
+        if self.features.one_hot:
+            pre = nn.functional.embedding(cells, self.first.weight.t()) + self.first.bias
+        else:
+            pre = self.first(self.features.encode(cells))
+        return torch.relu(pre)
+
+    def logits(self, exemplar_codes: torch.Tensor, query_codes: torch.Tensor) -> torch.Tensor:
+        e, q = exemplar_codes, query_codes
         return self.head(torch.cat([e, q, e * q], -1)).squeeze(-1)
+
+    def forward(self, exemplars: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        return self.logits(self.encode(exemplars), self.encode(queries))
 
 
 class Ex2Bonus(nn.Module):
@@ -95,12 +109,13 @@ class Ex2Bonus(nn.Module):
             raise ValueError(f"exemplars must be 'replayed' or 'recent', got {exemplars!r}")
         self.batch_size, self.updates, self.every, self.floor = batch_size, updates, every, floor
         self.exemplars = exemplars
-        self.discriminator = ExemplarDiscriminator(features.dim, hidden)
-        self.optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=lr)
+        self.discriminator = ExemplarDiscriminator(features, hidden)
+        self.optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=lr, foreach=True)
         self.recent: deque[int] = deque(maxlen=window)
         self.rng = np.random.default_rng(seed)
         self.steps = 0
         self.register_buffer("table", torch.ones(n_cells))
+        self.labels = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)])
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         return self.table[cells, None].expand(-1, self.n_actions)
@@ -124,10 +139,11 @@ class Ex2Bonus(nn.Module):
                 exemplars = torch.from_numpy(pool[self.rng.integers(len(pool), size=self.batch_size)])
                 replayed = self.rng.integers(len(self.replay), size=self.batch_size)
                 negatives = torch.from_numpy(self.replay.next_cells[replayed])
-                x_star = self.features.encode(exemplars)
-                queries = self.features.encode(torch.cat([exemplars, negatives]))
-                logits = self.discriminator(torch.cat([x_star, x_star]), queries)
-                labels = torch.cat([torch.ones(self.batch_size), torch.zeros(self.batch_size)])
+                codes = self.discriminator.encode(torch.cat([exemplars, negatives]))
+                x_star, x = codes[: self.batch_size], codes[self.batch_size :]
+                # positives (x*, x*), then negatives (x*, x): the exemplar's code serves both
+                logits = self.discriminator.logits(torch.cat([x_star, x_star]), torch.cat([x_star, x]))
+                labels = self.labels
                 loss = nn.functional.binary_cross_entropy_with_logits(logits, labels)
                 self.optimizer.zero_grad()
                 loss.backward()
@@ -137,8 +153,8 @@ class Ex2Bonus(nn.Module):
     @torch.no_grad()
     def novelty(self, cells: torch.Tensor) -> torch.Tensor:
         """−log((1 − D)/D) = logit D(x*, x*) of each cell as its own exemplar: ≈ −log p(x*)."""
-        phi = self.features.encode(cells)
-        return self.discriminator(phi, phi)
+        codes = self.discriminator.encode(cells)
+        return self.discriminator.logits(codes, codes)
 
     @torch.no_grad()
     def refresh(self) -> None:

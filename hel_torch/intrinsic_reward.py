@@ -67,12 +67,9 @@ class IntrinsicReward(nn.Module):
         r = float(self(cells)[0, action])
         a = alpha_rule(r, log_m, self.alpha, self.threshold, self.shrink)
         step = a * log_m
-        if step:
+        if step and self.features.one_hot:
+            self.table.rows[cell, action] += step  # φ(s) = e_s: the tabular rule
+        elif step:
             phi = self.features.encode(cells)[0]
             self.table.rows[:, action] += step * phi / phi.dot(phi)
         return min(r, max(r + step, self.floor)), a
-
-
-def log_mass_of_seen(log_probs: torch.Tensor, seen_next: list[int]) -> float:
-    """log m(s, a) = log Σ_{s' seen} P(s'|s, a), from the row ``log P(·|s, a)``."""
-    return float(torch.logsumexp(log_probs[seen_next], 0))

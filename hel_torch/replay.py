@@ -43,6 +43,19 @@ class ReplayBuffer:
             torch.from_numpy(self.next_cells[index]),
         )
 
+    def sample_with_newest(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Like :meth:`sample`, with the transition added last in front (the current experience
+        a learner sees together with ``batch_size − 1`` replayed ones)."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        newest = (self.cursor - 1) % self.capacity
+        index = np.concatenate([[newest], self.rng.integers(0, self.size, size=batch_size - 1)])
+        return (
+            torch.from_numpy(self.cells[index]),
+            torch.from_numpy(self.actions[index]),
+            torch.from_numpy(self.next_cells[index]),
+        )
+
     def states(self) -> torch.Tensor:
         """The distinct cells the buffer mentions, as states or next states (sorted)."""
         n = self.size

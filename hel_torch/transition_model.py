@@ -114,6 +114,11 @@ class TransitionModel(nn.Module):
         """log P(·|s, a): ``[B, n_cells]``, floored."""
         return torch.log_softmax(self._block_logits(cells, actions), -1).clamp(min=self.log_floor)
 
+    def log_mass(self, cell: int, action: int, next_cells: list[int]) -> float:
+        """log Σ_{s' in next_cells} P(s'|s, a) of one pair (Eq. 10's log m(s, a))."""
+        logits = self._block_logits(torch.tensor([cell]), torch.tensor([action]))[0]
+        return float(torch.logsumexp(logits[next_cells], 0) - torch.logsumexp(logits, 0))
+
     def log_prob(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
         """log P(s'|s, a): ``[B]``, floored."""
         return self.log_probs(cells, actions).gather(1, next_cells[:, None])[:, 0]
@@ -142,24 +147,33 @@ class TransitionModel(nn.Module):
         The gradient of −log softmax(z)[s'] w.r.t. the block's logits z is softmax(z) − e_{s'}.
         It is averaged per (feature, action), as :meth:`FeatureLinear.sgd_step` does per feature.
         """
-        logits = self._block_logits(cells, actions)
-        log_p = torch.log_softmax(logits, -1)
-        log_likelihood = log_p.gather(1, next_cells[:, None])[:, 0].clamp(min=self.log_floor)
-        grad = log_p.exp()
-        grad[torch.arange(len(cells)), next_cells] -= 1.0
-        blocks = self.logits.rows.view(-1, self.n_actions, self.n_cells)
         if self.features.one_hot:
-            pair = cells * self.n_actions + actions
-            self._add_support(pair.numpy(), next_cells.numpy())
-            per_sample = 1.0 / torch.bincount(pair)[pair]
-            blocks.index_put_((cells, actions), grad * (-self.lr * per_sample)[:, None], accumulate=True)
-        else:
-            phi = self.features.encode(cells)
-            for a in torch.unique(actions).tolist():
-                mask = actions == a
-                phi_a = phi[mask]
-                step = phi_a.t() @ grad[mask] / phi_a.sum(0).clamp(min=1.0)[:, None]
-                blocks[:, a, :] -= self.lr * step
+            return self._learn_one_hot(cells, actions, next_cells)
+        grad = torch.softmax(self._block_logits(cells, actions), -1)  # becomes softmax(z) − e_{s'} below
+        samples = torch.arange(len(cells))
+        log_likelihood = grad[samples, next_cells].log().clamp(min=self.log_floor)
+        grad[samples, next_cells] -= 1.0
+        blocks = self.logits.rows.view(-1, self.n_actions, self.n_cells)
+        phi = self.features.encode(cells)
+        for a in torch.unique(actions).tolist():
+            mask = actions == a
+            phi_a = phi[mask]
+            step = phi_a.t() @ grad[mask] / phi_a.sum(0).clamp(min=1.0)[:, None]
+            blocks[:, a, :] -= self.lr * step
+        return log_likelihood
+
+    def _learn_one_hot(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
+        """:meth:`learn` for one-hot features: only the batch's blocks are read and written."""
+        pair_np = cells.numpy() * self.n_actions + actions.numpy()
+        self._add_support(pair_np, next_cells.numpy())
+        pair = torch.from_numpy(pair_np)
+        blocks = self.logits.rows.view(-1, self.n_cells)  # row s·A + a: the logits of P(·|s, a)
+        grad = torch.softmax(blocks[pair], -1)  # becomes softmax(z) − e_{s'} below
+        samples = torch.arange(len(pair))
+        log_likelihood = grad[samples, next_cells].log().clamp(min=self.log_floor)
+        grad[samples, next_cells] -= 1.0
+        per_sample = torch.bincount(pair).to(grad.dtype)[pair]  # samples of the same pair share its step
+        blocks.index_add_(0, pair, grad / per_sample[:, None], alpha=-self.lr)
         return log_likelihood
 
     # What a checkpoint needs beyond the logits (nn.Module puts it in ``state_dict``).

@@ -8,7 +8,7 @@ import torch
 
 from hel_torch.envs import World
 from hel_torch.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
-from hel_torch.intrinsic_reward import IntrinsicReward, alpha_rule, log_mass_of_seen
+from hel_torch.intrinsic_reward import IntrinsicReward, alpha_rule
 from hel_torch.replay import ReplayBuffer
 from hel_torch.transition_model import TransitionModel
 from hel_torch.value_iteration import LinearValues
@@ -189,9 +189,12 @@ def test_intrinsic_reward_monotone_and_in_unit_interval(fourrooms, features):
     assert (after <= before + 1e-7).all() and (after > 0).all() and (after <= 1).all()
 
 
-def test_log_mass_of_seen():
-    log_p = torch.log(torch.tensor([0.5, 0.2, 0.2, 0.1]))
-    assert log_mass_of_seen(log_p, [0, 3]) == pytest.approx(math.log(0.6), abs=1e-6)
+def test_log_mass_of_the_seen_next_states():
+    model = TransitionModel(OneHotFeatures(4), 4, 4, lr=1.0)
+    with torch.no_grad():
+        model.logits.rows.view(4, 4, 4)[2, 1] = torch.log(torch.tensor([0.5, 0.2, 0.2, 0.1])) + 3.0  # any shift
+    assert model.log_mass(2, 1, [0, 3]) == pytest.approx(math.log(0.6), abs=1e-6)
+    assert model.log_mass(0, 0, [1]) == pytest.approx(math.log(0.25), abs=1e-6)  # untrained: uniform
 
 
 # -- gradient value iteration against exact dynamic programming -------------------------------------

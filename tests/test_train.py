@@ -15,7 +15,6 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
-from hel_torch.intrinsic_reward import log_mass_of_seen
 from hel_torch.train import Trainer, new_run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -238,6 +237,5 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     assert len(often) > 20
     masses = []
     for c, a in often:
-        log_p = agent.model.log_probs(torch.tensor([c]), torch.tensor([a]))[0]
-        masses.append(math.exp(log_mass_of_seen(log_p, list(agent.seen_next[(c, a)]))))
+        masses.append(math.exp(agent.model.log_mass(c, a, list(agent.seen_next[(c, a)]))))
     assert min(masses) > 0.8 and sum(masses) / len(masses) > 0.95
