@@ -91,7 +91,6 @@ class GreedyExplorer(RandomExplorer):
         super().__init__()
         self.reward, self.uses_options = reward, uses_options
 
-    @torch.no_grad()
     def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
         cells = torch.tensor([cell])
         q = agent.q_values(cells)[0].tolist()
@@ -198,7 +197,6 @@ class ExplorationAgent:
         return None
 
     # -- acting --------------------------------------------------------------------------------
-    @torch.no_grad()
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
         """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]``."""
         return self._primitive_q(cells)(self.values.all_values())
@@ -241,7 +239,6 @@ class ExplorationAgent:
         return self.explorer.act(self, cell)
 
     # -- learning ------------------------------------------------------------------------------
-    @torch.no_grad()
     def observe(self, cell: int, action: int, next_cell: int) -> float:
         """Learn from one real transition; returns its surprise −log P(s'|s, a) under the model
         before it learned from it (SPEC item 2)."""

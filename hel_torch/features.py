@@ -10,6 +10,9 @@ Two feature maps share one interface:
 :class:`FeatureLinear` is an ``nn.Linear`` on φ(s) indexed by cells. Its weight is stored
 input-major (``weight.t()`` is contiguous), so with one-hot features the column of a state is
 one contiguous row in memory, and its SGD step touches only the columns of the batch's states.
+Its parameters do not require gradients: every model built on it is updated by an explicit
+rule (a TD or log-likelihood step), so no autograd graph is ever recorded, with or without
+``torch.no_grad``.
 """
 
 from __future__ import annotations
@@ -92,15 +95,17 @@ class FeatureLinear(nn.Module):
         self.linear = nn.Linear(features.dim, out_features, bias=bias)
         weight = torch.zeros(features.dim, out_features)  # input-major storage, see module doc
         self.linear.weight = nn.Parameter(weight.t(), requires_grad=False)
+        self.rows = weight  # the weight as [in_features, out_features] (contiguous): row s is W φ(e_s)
         if bias:
             self.linear.bias = nn.Parameter(torch.full((out_features,), float(init)), requires_grad=False)
         elif init:
             raise ValueError("a non-zero init needs bias=True")
 
-    @property
-    def rows(self) -> torch.Tensor:
-        """The weight as ``[in_features, out_features]`` (contiguous): row s is W φ(e_s)."""
-        return self.linear.weight.t()
+    def _apply(self, fn, recurse=True):
+        """Keep ``rows`` the weight's view if a conversion replaces the parameter's tensor."""
+        out = super()._apply(fn, recurse)
+        self.rows = self.linear.weight.t()
+        return out
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         if self.features.one_hot:
@@ -112,7 +117,6 @@ class FeatureLinear(nn.Module):
         """The same numbers by an explicit matmul with φ (the reference for the gather path)."""
         return self.linear(self.features.encode(cells))
 
-    @torch.no_grad()
     def sgd_step(self, cells: torch.Tensor, grad_out: torch.Tensor, lr: float) -> None:
         if self.features.one_hot:
             per_sample = 1.0 / self.features.counts(cells)[cells]

@@ -59,7 +59,6 @@ class IntrinsicReward(nn.Module):
         """r_int(s, ·) for a batch of cells: ``[B, n_actions]``."""
         return self.table(cells).clamp(self.floor, self.initial)
 
-    @torch.no_grad()
     def update(self, cell: int, action: int, log_m: float) -> tuple[float, float]:
         """Apply Eq. 10 at (s, a); returns (new r_int(s, a), α used)."""
         log_m = min(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward

@@ -13,6 +13,13 @@ and a plain SGD step U ← U + η (target − U φ(s_t)) φ(s_t)ᵀ is exactly t
 option c (call-and-return): the occupancy of the step is U^c φ(s_t) instead of φ(s_t), and its
 successors s' are weighted by [P^c φ(s_t)]_{s'} (which already carries γᵏ) instead of γ.
 Weights over several successors give the expected target under a model (a simulated backup).
+Options use local one-hot features, so with w(s') the weight of successor s' the targets of a
+batch of steps are matrix products with the rows of U and P:
+
+    U:  occupancy + C U,        P:  C P + B,
+    C = Σ_{s'} w(s') (1 − β(s')) φ(s')ᵀ  (going on from s'),   B = Σ_{s'} w(s') β(s') φ(s')ᵀ  (stopping there),
+
+one row per step; C has a few non-zeros per row, so it may be a sparse tensor.
 """
 
 from __future__ import annotations
@@ -21,27 +28,25 @@ import torch
 
 
 def uom_targets(
-    occupancy_t: torch.Tensor,
-    weights_tp1: torch.Tensor,
-    beta_tp1: torch.Tensor,
-    u_tp1: torch.Tensor,
-    p_tp1: torch.Tensor,
-    phi_tp1: torch.Tensor,
+    occupancy: torch.Tensor,
+    continues: torch.Tensor,
+    stops: torch.Tensor,
+    u_rows: torch.Tensor,
+    p_rows: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """TD targets for U φ(s_t) and P φ(s_t): both ``[B, d]``.
+    """TD targets for U φ(s_t) and P φ(s_t) of a batch of steps: both ``[B, d]``.
 
     Args:
-        occupancy_t: ``[B, d]`` discounted occupancy of the step: φ(s_t) for a primitive.
-        weights_tp1: ``[B, K]`` weight of each successor: γ·P(s'|s_t, a) for a primitive
-            (γ for one sampled s', as in Eqs. 19–20).
-        beta_tp1: ``[B, K]`` termination probability β(s') of the option being modelled.
-        u_tp1, p_tp1: ``[B, K, d]`` current U φ(s') and P φ(s') (detached).
-        phi_tp1: ``[B, K, d]`` φ(s').
+        occupancy: ``[B, d]`` discounted occupancy of the step: φ(s_t) for a primitive.
+        continues: ``[B, d]`` C, dense or sparse COO: row b holds w(s')(1 − β(s')) at each
+            successor s' (w = γ·P(s'|s_t, a) for a primitive; γ for one sampled s', as in
+            Eqs. 19–20).
+        stops: ``[B, d]`` B: w(s') β(s') at each successor s'.
+        u_rows, p_rows: ``[d, d]`` current U φ(s') and P φ(s') for every s' (detached).
     """
-    if occupancy_t.ndim != 2 or weights_tp1.shape != beta_tp1.shape or u_tp1.shape != phi_tp1.shape:
-        raise ValueError("uom_targets: shapes must be [B, d], [B, K], [B, K] and [B, K, d]")
-    continues = (weights_tp1 * (1.0 - beta_tp1)).unsqueeze(1)  # [B, 1, K]: sums over K as batched matmuls
-    stops = (weights_tp1 * beta_tp1).unsqueeze(1)
-    u_target = occupancy_t + (continues @ u_tp1).squeeze(1)
-    p_target = (continues @ p_tp1 + stops @ phi_tp1).squeeze(1)
+    d = u_rows.shape[1]
+    if occupancy.shape[1] != d or continues.shape != stops.shape or p_rows.shape != u_rows.shape:
+        raise ValueError("uom_targets: shapes must be [B, d], [B, d], [B, d], [d, d] and [d, d]")
+    u_target = occupancy + continues @ u_rows
+    p_target = continues @ p_rows + stops
     return u_target.detach(), p_target.detach()

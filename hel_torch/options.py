@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
 
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import FeatureLinear, OneHotFeatures
@@ -83,6 +84,19 @@ class Successors:
     weights: torch.Tensor  # [S, K]
     available: torch.Tensor  # [S] bool
     occupancy: torch.Tensor | None = None  # [S, |L|]
+
+
+def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The successors of all choices as ``[S, C, K]`` cells and weights (zero-weight padding
+    where a choice keeps fewer than K) and ``[S, C]`` availability."""
+    k = max(succ.cells.shape[1] for succ in choices)
+
+    def pad(t: torch.Tensor) -> torch.Tensor:
+        return nn.functional.pad(t, (0, k - t.shape[1]))
+
+    cells = torch.stack([pad(succ.cells) for succ in choices], 1)
+    weights = torch.stack([pad(succ.weights) for succ in choices], 1)
+    return cells, weights, torch.stack([succ.available for succ in choices], 1)
 
 
 class Option:
@@ -308,23 +322,21 @@ class OptionSet:
         so it is not launched from states its model cannot navigate; once running it acts
         everywhere in I^o."""
         states = option.states
+        stacked = _stack(choices)
         for _ in range(self.iterations):
-            delta = self._choice_values(option, choices).max(1).values - option.values.rows[states, 0]
+            delta = self._choice_values(option, stacked).max(1).values - option.values.rows[states, 0]
             option.values.sgd_step(states, -delta[:, None], self.lr)
         knows_a_way = (option.values.rows[states, 0] >= self.min_value).numpy()
         option.startable[:] = False
         option.startable[states.numpy()[knows_a_way]] = True
-        option.policy[states.numpy()] = self._choice_values(option, choices).argmax(1).numpy()
+        option.policy[states.numpy()] = self._choice_values(option, stacked).argmax(1).numpy()
 
     @staticmethod
-    def _choice_values(option: Option, choices: list[Successors]) -> torch.Tensor:
-        """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice: ``[S, C]``."""
-        v = option.values.rows[:, 0]
-        columns = []
-        for succ in choices:
-            q = (succ.weights * v[succ.cells]).sum(1)
-            columns.append(q.masked_fill(~succ.available, -torch.inf))
-        return torch.stack(columns, 1)
+    def _choice_values(option: Option, stacked: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice: ``[S, C]``
+        (``stacked`` is :func:`_stack` of the choices)."""
+        cells, weights, available = stacked
+        return (weights * option.values.rows[:, 0][cells]).sum(-1).masked_fill(~available, -torch.inf)
 
     def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy, expected over successors."""
@@ -332,24 +344,24 @@ class OptionSet:
         chosen = torch.from_numpy(option.policy[states.numpy()])
         eye = torch.eye(option.size)
         rows = torch.arange(len(states))
-        cells = torch.stack([succ.cells for succ in choices], 1)[rows, chosen]  # [S, K]
-        weights = torch.stack([succ.weights for succ in choices], 1)[rows, chosen]
-        occupancy = eye[states].clone()
+        all_cells, all_weights, _ = _stack(choices)
+        cells, weights = all_cells[rows, chosen], all_weights[rows, chosen]  # [S, K]
+        occupancy = eye[states]
         for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
             calls = chosen == j
             occupancy[calls] = succ.occupancy[calls]
         beta = option.beta[cells]
-        parts = [slice(start, start + _CHUNK) for start in range(0, len(states), _CHUNK)]
-        phi_next = [eye[cells[part]] for part in parts]
+        steps = rows.repeat_interleave(cells.shape[1])
+        where = torch.stack([steps, cells.flatten()])
+        shape = (len(states), option.size)
+        continues = torch.sparse_coo_tensor(
+            where, (weights * (1 - beta)).flatten(), shape, check_invariants=True
+        ).coalesce()
+        stops = torch.zeros(shape).index_put_(tuple(where), (weights * beta).flatten(), accumulate=True)
         for _ in range(self.model_iterations):
-            for part, phi in zip(parts, phi_next):
-                nxt = cells[part]
-                u_target, p_target = uom_targets(
-                    occupancy[part], weights[part], beta[part], option.u.rows[nxt], option.p.rows[nxt], phi
-                )
-                s = states[part]
-                option.u.sgd_step(s, option.u.rows[s] - u_target, self.lr)
-                option.p.sgd_step(s, option.p.rows[s] - p_target, self.lr)
+            u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows)
+            option.u.sgd_step(states, option.u.rows[states] - u_target, self.lr)
+            option.p.sgd_step(states, option.p.rows[states] - p_target, self.lr)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:

@@ -106,7 +106,7 @@ class TransitionModel(nn.Module):
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""
         if self.features.one_hot:
-            return self.logits.rows.view(-1, self.n_actions, self.n_cells)[cells, actions]
+            return self.logits.rows.view(-1, self.n_cells).index_select(0, cells * self.n_actions + actions)
         all_logits = self.logits(cells).view(-1, self.n_actions, self.n_cells)
         return all_logits[torch.arange(len(cells)), actions]
 
@@ -139,7 +139,6 @@ class TransitionModel(nn.Module):
             return probs
         return probs @ self.features.table
 
-    @torch.no_grad()
     def learn(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
         """One SGD step on the minibatch's negative log-likelihood. Returns each sample's
         log P(s'|s, a) before the step, floored (``[B]``; the loss is minus its mean).
@@ -168,11 +167,11 @@ class TransitionModel(nn.Module):
         self._add_support(pair_np, next_cells.numpy())
         pair = torch.from_numpy(pair_np)
         blocks = self.logits.rows.view(-1, self.n_cells)  # row s·A + a: the logits of P(·|s, a)
-        grad = torch.softmax(blocks[pair], -1)  # becomes softmax(z) − e_{s'} below
-        samples = torch.arange(len(pair))
-        log_likelihood = grad[samples, next_cells].log().clamp(min=self.log_floor)
-        grad[samples, next_cells] -= 1.0
-        per_sample = torch.bincount(pair).to(grad.dtype)[pair]  # samples of the same pair share its step
+        grad = torch.softmax(blocks.index_select(0, pair), -1)  # becomes softmax(z) − e_{s'} below
+        target = next_cells[:, None]
+        log_likelihood = grad.gather(1, target)[:, 0].log().clamp(min=self.log_floor)
+        grad.scatter_add_(1, target, torch.full(target.shape, -1.0))
+        per_sample = torch.bincount(pair).to(grad.dtype).index_select(0, pair)  # a pair's samples share its step
         blocks.index_add_(0, pair, grad / per_sample[:, None], alpha=-self.lr)
         return log_likelihood
 
