@@ -1,6 +1,7 @@
 """Throughput, memory and exploration quality of the exploring agents, each measured for real.
 
-Run: ``python benchmarks/bench_agent.py`` (about 10 minutes) or ``--quick`` (a smoke version).
+Run: ``python benchmarks/bench_agent.py`` (about 10 minutes), ``--throughput-only`` (table 1) or
+``--quick`` (a smoke version).
 
 1. Agent steps/s with all learning on (model update every step, intrinsic reward, re-planning
    every K steps; for surprise_hel also option discovery, option updates every T steps and the
@@ -183,6 +184,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="a fast smoke version with few steps and seeds")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="seeds of table 2")
     parser.add_argument("--explore-steps", type=int, default=20_000, help="steps per run of table 2")
+    parser.add_argument("--throughput-only", action="store_true", help="table 1 only (about 3 minutes)")
     parser.add_argument(
         "--one", nargs=6, metavar=("SIZE", "AGENT", "FEATURES", "STEPS", "WARMUP", "CPU"), help=argparse.SUPPRESS
     )  # internal: one configuration of table 1, as a JSON line
@@ -211,8 +213,9 @@ def main() -> None:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
     throughput_table(steps, warmup, cpus[0])
     print()
-    comparison_table(args.seeds, args.explore_steps, cpus)
-    print()
+    if not args.throughput_only:
+        comparison_table(args.seeds, args.explore_steps, cpus)
+        print()
     print(f"3. Total wall time: {time.perf_counter() - start:.1f} s")
 
 

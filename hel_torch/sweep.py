@@ -335,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, MapError, SweepError) as err:
         print(f"hel-sweep: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        minutes = (time.perf_counter() - clock) / 60
+        print(f"\nhel-sweep: interrupted after {minutes:.1f} min; the same command resumes", file=sys.stderr)
+        return 130
     minutes = (time.perf_counter() - clock) / 60
     print(f"hel-sweep: finished in {minutes:.1f} min\n{summary(plan_runs(config))}", file=sys.stderr)
     for run_dir, error in failures.items():

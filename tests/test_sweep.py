@@ -135,3 +135,16 @@ def test_a_directory_holding_other_settings_is_refused(tmp_path):
         status(run)
     result = hel_sweep("--config", SMOKE_SWEEP, *tiny, "train.model.lr=0.5", check=False)
     assert result.returncode == 2 and result.stderr.count("\n") == 1 and "other settings (model.lr)" in result.stderr
+
+
+def test_an_interrupted_sweep_says_so_in_one_line(monkeypatch, capsys):
+    import hel_torch.sweep as sweep
+
+    def interrupted(config, progress):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "run_sweep", interrupted)
+    assert sweep.main(["--config", "configs/smoke_sweep.yaml"]) == 130
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hel-sweep: interrupted after") and err.endswith("the same command resumes")
+    assert "Traceback" not in err
