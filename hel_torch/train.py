@@ -219,6 +219,8 @@ class Trainer:
     def train(self, on_eval: Callable[[int], None] | None = None) -> dict[str, float]:
         """Run to ``run.total_steps``; ``on_eval(step)`` is called after each evaluation (a sweep's
         progress display listens there)."""
+        if self.run_dir is None:
+            raise ValueError("Trainer.train writes a run: give Trainer a run_dir, or use start_run(config)")
         cfg = self.config.run
         resumed = self.step > 0
         # Events after the checkpoint's step were written by the killed process after it saved;

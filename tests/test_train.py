@@ -239,3 +239,11 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     for c, a in often:
         masses.append(math.exp(agent.model.log_mass(c, a, list(agent.seen_next[(c, a)]))))
     assert min(masses) > 0.8 and sum(masses) / len(masses) > 0.95
+
+
+def test_train_without_a_run_directory_says_so_and_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    trainer = Trainer(load_config(TrainConfig, SMOKE, ["run.total_steps=10", "run.progress=false"]))
+    with pytest.raises(ValueError, match="give Trainer a run_dir, or use start_run"):
+        trainer.train()
+    assert list(tmp_path.iterdir()) == []
