@@ -115,7 +115,7 @@ class Ex2Bonus(nn.Module):
         self.rng = np.random.default_rng(seed)
         self.steps = 0
         self.register_buffer("table", torch.ones(n_cells))
-        self.labels = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)])
+        self.labels = torch.cat([torch.ones(batch_size), torch.zeros(batch_size)])  # positives, then negatives
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         return self.table[cells, None].expand(-1, self.n_actions)
@@ -143,8 +143,7 @@ class Ex2Bonus(nn.Module):
                 x_star, x = codes[: self.batch_size], codes[self.batch_size :]
                 # positives (x*, x*), then negatives (x*, x): the exemplar's code serves both
                 logits = self.discriminator.logits(torch.cat([x_star, x_star]), torch.cat([x_star, x]))
-                labels = self.labels
-                loss = nn.functional.binary_cross_entropy_with_logits(logits, labels)
+                loss = nn.functional.binary_cross_entropy_with_logits(logits, self.labels)
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()

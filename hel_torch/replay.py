@@ -34,22 +34,20 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A uniform minibatch (with replacement) of (cells, actions, next_cells) tensors."""
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        index = self.rng.integers(0, self.size, size=batch_size)
-        return (
-            torch.from_numpy(self.cells[index]),
-            torch.from_numpy(self.actions[index]),
-            torch.from_numpy(self.next_cells[index]),
-        )
+        return self._at(self._draw(batch_size))
 
     def sample_with_newest(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Like :meth:`sample`, with the transition added last in front (the current experience
         a learner sees together with ``batch_size − 1`` replayed ones)."""
+        newest = (self.cursor - 1) % self.capacity
+        return self._at(np.concatenate([[newest], self._draw(batch_size - 1)]))
+
+    def _draw(self, batch_size: int) -> np.ndarray:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        newest = (self.cursor - 1) % self.capacity
-        index = np.concatenate([[newest], self.rng.integers(0, self.size, size=batch_size - 1)])
+        return self.rng.integers(0, self.size, size=batch_size)
+
+    def _at(self, index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return (
             torch.from_numpy(self.cells[index]),
             torch.from_numpy(self.actions[index]),

@@ -146,12 +146,16 @@ class TransitionModel(nn.Module):
         The gradient of −log softmax(z)[s'] w.r.t. the block's logits z is softmax(z) − e_{s'}.
         It is averaged per (feature, action), as :meth:`FeatureLinear.sgd_step` does per feature.
         """
-        if self.features.one_hot:
-            return self._learn_one_hot(cells, actions, next_cells)
         grad = torch.softmax(self._block_logits(cells, actions), -1)  # becomes softmax(z) − e_{s'} below
-        samples = torch.arange(len(cells))
-        log_likelihood = grad[samples, next_cells].log().clamp(min=self.log_floor)
-        grad[samples, next_cells] -= 1.0
+        target = next_cells[:, None]
+        log_likelihood = grad.gather(1, target)[:, 0].log().clamp(min=self.log_floor)
+        grad.scatter_add_(1, target, torch.full(target.shape, -1.0))
+        if self.features.one_hot:  # only the batch's blocks are written
+            pair = cells * self.n_actions + actions
+            self._add_support(pair.numpy(), next_cells.numpy())
+            per_sample = torch.bincount(pair).to(grad.dtype).index_select(0, pair)  # a pair's samples share its step
+            self.logits.rows.view(-1, self.n_cells).index_add_(0, pair, grad / per_sample[:, None], alpha=-self.lr)
+            return log_likelihood
         blocks = self.logits.rows.view(-1, self.n_actions, self.n_cells)
         phi = self.features.encode(cells)
         for a in torch.unique(actions).tolist():
@@ -159,20 +163,6 @@ class TransitionModel(nn.Module):
             phi_a = phi[mask]
             step = phi_a.t() @ grad[mask] / phi_a.sum(0).clamp(min=1.0)[:, None]
             blocks[:, a, :] -= self.lr * step
-        return log_likelihood
-
-    def _learn_one_hot(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
-        """:meth:`learn` for one-hot features: only the batch's blocks are read and written."""
-        pair_np = cells.numpy() * self.n_actions + actions.numpy()
-        self._add_support(pair_np, next_cells.numpy())
-        pair = torch.from_numpy(pair_np)
-        blocks = self.logits.rows.view(-1, self.n_cells)  # row s·A + a: the logits of P(·|s, a)
-        grad = torch.softmax(blocks.index_select(0, pair), -1)  # becomes softmax(z) − e_{s'} below
-        target = next_cells[:, None]
-        log_likelihood = grad.gather(1, target)[:, 0].log().clamp(min=self.log_floor)
-        grad.scatter_add_(1, target, torch.full(target.shape, -1.0))
-        per_sample = torch.bincount(pair).to(grad.dtype).index_select(0, pair)  # a pair's samples share its step
-        blocks.index_add_(0, pair, grad / per_sample[:, None], alpha=-self.lr)
         return log_likelihood
 
     # What a checkpoint needs beyond the logits (nn.Module puts it in ``state_dict``).
