@@ -49,6 +49,7 @@ class RandomExplorer:
     uses_options = True  # whether the agent discovers and learns options for this explorer
     reward: str | None = None  # the exploration reward the agent learns: surprise, count, ex2
     plans = False  # whether the agent re-plans Q_int every K steps
+    generative = False  # whether it draws its transitions from a generative model instead of walking
 
     def __init__(self) -> None:
         self.stack: list[Frame] = []
@@ -67,11 +68,16 @@ class RandomExplorer:
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
         for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
             stats = frame.option.stats
             stats.executions += 1
             stats.steps += frame.steps
             stats.successes += int(next_cell == frame.option.goal)
+            if not frame.option.terminates(next_cell):
+                stats.capped_steps += frame.steps
+                capped = frame.steps
+        agent.capped_steps += capped
         if self.plans and agent.steps % agent.config.planning.every == 0:
             agent.plan()
 
@@ -116,34 +122,71 @@ class HierarchicalExplorer(GreedyExplorer):
     this rule the robot steps off a goal and the override sends it straight back).
     """
 
-    def __init__(self) -> None:
-        super().__init__(reward="surprise", uses_options=True)
+    def __init__(self, reward: str = "surprise") -> None:
+        super().__init__(reward=reward, uses_options=True)
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
         choice = self.greedy(agent, cell, options)
-        surprise = agent.area_surprise(cell if isinstance(choice, int) else choice.goal)
         here = agent.world.cell_rc[cell]
-        for option in options:
-            if np.abs(agent.world.cell_rc[option.goal] - here).sum() <= agent.config.options.area_radius:
-                continue  # its goal area is where the robot already is: nothing to go and see
-            option_surprise = agent.area_surprise(option.goal)
-            if option_surprise > surprise:
-                choice, surprise = option, option_surprise
-        return choice
+        radius = agent.config.options.area_radius
+        # An option whose goal area is where the robot already is shows nothing new: not a candidate.
+        candidates = [o for o in options if np.abs(agent.world.cell_rc[o.goal] - here).sum() > radius]
+        if not candidates:
+            return choice
+        current = cell if isinstance(choice, int) else choice.goal
+        surprise = agent.area_surprise([current] + [o.goal for o in candidates])
+        best = int(np.argmax(surprise[1:]))
+        return candidates[best] if surprise[1 + best] > surprise[0] else choice
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         super().after_step(agent, next_cell)
-        if agent.steps % agent.config.planning.every == 0:
+        if agent.steps % agent.config.planning.every == 0 and agent.config.options.area_measure != "reward":
             agent.refresh_area_surprise()
 
 
+class OracleExplorer(RandomExplorer):
+    """The limit of every explorer: not an explorer that walks but a generative model that
+    samples the state–action pairs in turn (each pass over all pairs in a fresh random order),
+    one per step, s' from the true dynamics. The agent learns from what it draws exactly as it
+    learns from a walk, so at equal steps no explorer can feed the learner better data."""
+
+    uses_options = False
+    generative = True  # the trainer puts the robot at ``cell`` before each step
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.order = np.zeros(0, dtype=np.int64)  # the current pass over the pairs: s·A + a
+        self.drawn = 0
+        self.cell = -1
+
+    def act(self, agent: ExplorationAgent, cell: int) -> int:
+        if self.drawn == len(self.order):
+            self.order, self.drawn = agent.rng.permutation(agent.world.n_cells * N_ACTIONS), 0
+        self.cell, action = divmod(int(self.order[self.drawn]), N_ACTIONS)
+        self.drawn += 1
+        agent.visits[self.cell] += 1  # it stood there
+        return action
+
+    def state_dict(self) -> dict:
+        return {"order": self.order.copy(), "drawn": self.drawn, "cell": self.cell}
+
+    def load_state_dict(self, state: dict, options: OptionSet) -> None:
+        self.order, self.drawn, self.cell = state["order"].copy(), int(state["drawn"]), int(state["cell"])
+
+
+# What each explorer name of config.Explorer builds. Ablations of Surprise-HEL: ``surprise_options``
+# drops the override (greedy over primitives and options), ``surprise`` the options too;
+# ``count_hel`` is Surprise-HEL's hierarchy driven by the count bonus instead of r_int.
 EXPLORERS = {
     "surprise_hel": HierarchicalExplorer,
+    "surprise_options": lambda: GreedyExplorer(reward="surprise", uses_options=True),
     "surprise": lambda: GreedyExplorer(reward="surprise", uses_options=False),
+    "count_hel": lambda: HierarchicalExplorer(reward="count"),
     "ex2": lambda: GreedyExplorer(reward="ex2", uses_options=True),
     "count": lambda: GreedyExplorer(reward="count", uses_options=True),
     "random": RandomExplorer,
+    "oracle": OracleExplorer,
 }
 
 
@@ -169,11 +212,10 @@ class ExplorationAgent:
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
+        self.capped_steps = 0  # environment steps spent in option executions stopped by options.max_steps
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         oc = config.options
-        self.options = OptionSet(
-            world, oc.radius, p.gamma, oc.successors, oc.iterations, oc.model_iterations, oc.lr, oc.min_value
-        )
+        self.options = OptionSet.from_config(world, oc, p.gamma)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
         self.area_surprise_sum = np.zeros(n)
@@ -185,7 +227,10 @@ class ExplorationAgent:
         n = self.world.n_cells
         if kind == "surprise":
             ic = self.config.intrinsic
-            return IntrinsicReward(self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor)
+            decay = ic.decay if ic.rule == "visits" else 0.0
+            return IntrinsicReward(
+                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay
+            )
         if kind == "count":
             return CountBonus(n, N_ACTIONS, self.config.count.beta)
         if kind == "ex2":
@@ -223,17 +268,36 @@ class ExplorationAgent:
     def available_options(self, cell: int) -> list[Option]:
         return [o for o in self.options if o.available(cell)] if self.uses_options else []
 
-    def area_surprise(self, cell: int) -> float:
-        """Mean surprise of the replay sample's transitions from cells near ``cell`` (Alg. 2 l. 4).
+    def area_surprise(self, cells: list[int]) -> np.ndarray:
+        """How little the model knows the area around each of ``cells`` (Alg. 2 l. 4): the cells
+        within ``options.area_radius`` steps, measured as ``options.area_measure`` says.
 
-        A cell never visited has no transition to measure; the model knows it least of all, so it
-        counts as one transition with the surprise of the untrained model, log n_cells.
+        * ``reward`` (default): the mean exploration reward r_int(s, a) over the area's pairs,
+          read live. r_int is the method's own record of what the model still gets wrong about
+          each pair (Eqs. 6–11); an untried pair reads its initial value. Exact: no sampling,
+          so a small area far from the robot is not rated by the few transitions that a replay
+          sample happens to hold there;
+        * ``kl`` and ``surprise``: the mean over a replay sample's transitions from the area
+          (:meth:`refresh_area_surprise`). A cell never visited has no transition to measure;
+          the model knows it least of all, so it counts as one transition with the surprise of
+          the untrained model, log n_cells; an area with no sampled transition reads that too.
         """
-        near = np.abs(self.world.cell_rc - self.world.cell_rc[cell]).sum(1) <= self.config.options.area_radius
-        unvisited = int((self.visits[near] == 0).sum())
-        count = self.area_surprise_count[near].sum() + unvisited
-        total = self.area_surprise_sum[near].sum() + unvisited * self.unknown_surprise
-        return float(total / count) if count else self.unknown_surprise
+        if self.config.options.area_measure == "reward":
+            per_cell, weight = self.state_rewards().numpy(), None
+        else:
+            unvisited = self.visits == 0
+            per_cell = self.area_surprise_sum + unvisited * self.unknown_surprise
+            weight = self.area_surprise_count + unvisited
+        rc = self.world.cell_rc
+        out = np.empty(len(cells))
+        for i, cell in enumerate(cells):
+            near = np.abs(rc - rc[cell]).sum(1) <= self.config.options.area_radius
+            if weight is None:
+                out[i] = per_cell[near].mean()
+            else:
+                count = weight[near].sum()
+                out[i] = per_cell[near].sum() / count if count else self.unknown_surprise
+        return out
 
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
@@ -319,6 +383,10 @@ class ExplorationAgent:
     def visited_states(self) -> int:
         return int((self.visits > 0).sum())
 
+    def untried_pairs(self) -> int:
+        """State–action pairs of the world never taken (pairs at unvisited cells included)."""
+        return self.world.n_cells * N_ACTIONS - len(self.seen_next)
+
     @torch.no_grad()
     def intrinsic_table(self) -> np.ndarray | None:
         """r_int(s, a) for every pair, ``[n_cells, 4]``; None for an explorer without one."""
@@ -342,6 +410,7 @@ class ExplorationAgent:
             "surprise_sum": self.surprise_sum.copy(),
             "surprise_count": self.surprise_count.copy(),
             "steps": self.steps,
+            "capped_steps": self.capped_steps,
             "planning_residual": self.planning_residual,
             "options": self.options.state_dict(),
             "explorer": self.explorer.state_dict(),
@@ -360,6 +429,7 @@ class ExplorationAgent:
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])
+        self.capped_steps = int(state.get("capped_steps", 0))
         self.planning_residual = float(state["planning_residual"])
         self.options.load_state_dict(state["options"])
         self.explorer.load_state_dict(state["explorer"], self.options)

@@ -13,7 +13,7 @@ from typing import Literal, get_args
 from hel_torch.configtools import field_range
 
 # The explorers (hel_torch.agent.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
-Explorer = Literal["surprise_hel", "surprise", "ex2", "count", "random"]
+Explorer = Literal["surprise_hel", "surprise_options", "surprise", "count_hel", "ex2", "count", "random", "oracle"]
 EXPLORER_NAMES = list(get_args(Explorer))
 
 
@@ -40,7 +40,13 @@ class IntrinsicConfig:
     alpha: float = field_range(0.05, gt=0.0, lt=1.0, help="α of Eq. 11 while r_int > threshold")
     threshold: float = field_range(0.1, gt=0.0, lt=1.0, help="r_int below which α shrinks (Eq. 11)")
     shrink: float = field_range(0.5, gt=0.0, lt=1.0, help="largest fraction of r_int one update may remove")
-    floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read (compact features only reach it)")
+    floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read")
+    rule: Literal["paper", "visits"] = field_range(
+        "visits",
+        help="paper: Eq. 10 with Eq. 11's alpha (r_int stops falling once m -> 1); visits: also "
+        "r_int <- (1 - decay) r_int at every visit, so it keeps falling where the model is right",
+    )
+    decay: float = field_range(0.1, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes")
 
 
 @dataclass
@@ -71,13 +77,18 @@ class OptionsConfig:
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(
-        0.05, ge=0.0, lt=1.0, help="an option acts only where its value V_o (discounted success) is at least this"
+        0.05, ge=0.0, lt=1.0, help="an option starts only where its value V_o (discounted success) is at least this"
+    )
+    stop_where_lost: bool = field_range(
+        True, help="an option also ends (hands the decision back) where V_o < min_value, instead of acting there"
     )
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
-    area_measure: Literal["kl", "surprise"] = field_range(
-        "kl", help="how an area's surprise is measured (Alg. 2 l. 4): sampled KL(Q||P) or -log P"
+    area_measure: Literal["reward", "kl", "surprise"] = field_range(
+        "reward",
+        help="how an area's surprise is measured (Alg. 2 l. 4): its mean r_int (exact), or over a replay sample "
+        "the sampled KL(Q||P) or -log P",
     )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
     max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hel_torch.config import OptionsConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import FeatureLinear, OneHotFeatures
 from hel_torch.option_model import uom_targets
@@ -72,6 +73,7 @@ class OptionStats:
     executions: int = 0
     steps: int = 0
     successes: int = 0
+    capped_steps: int = 0  # steps of the executions stopped by options.max_steps (not by β^o)
 
 
 @dataclass
@@ -113,10 +115,14 @@ class Option:
         terminal = ~self.initiation[self.cells]
         terminal[self.local[self.goal]] = True
         self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells where o acts: I^o minus the goal
-        self.beta = torch.from_numpy(terminal.astype(np.float32))  # β^o over L^o
-        # Where the option may start: the states of I^o from which its value says the goal can be
-        # reached (V_o >= min_value, see _plan); none until it has learned.
+        # Where the option may start and go on: the states of I^o from which its value says the goal
+        # can be reached (V_o >= min_value, see OptionSet._plan); none until it has learned.
         self.startable = np.zeros(self.size, dtype=bool)
+        # β^o over L^o: 1 at the goal, outside I^o, and (options.stop_where_lost) wherever the option
+        # knows no way to its goal, where it hands the decision back; the one source of termination
+        # for execution, for the option's model and for the DP check.
+        self.beta = torch.from_numpy(terminal.astype(np.float32))
+        self.outside = torch.from_numpy(terminal)  # the fixed part of β: the goal and outside I^o
         features = OneHotFeatures(self.size)
         self.u = FeatureLinear(features, self.size)  # U^o, Eq. 19
         self.p = FeatureLinear(features, self.size)  # P^o, Eq. 20
@@ -140,8 +146,17 @@ class Option:
         return (local >= 0) & self.startable[local.clip(min=0)]
 
     def terminates(self, cell: int) -> bool:
-        """β^o(cell) = 1: at the goal or outside I^o."""
-        return cell == self.goal or not self.initiation[cell]
+        """β^o(cell) = 1: at the goal, outside I^o, or where the option knows no way to its goal."""
+        local = self.local[cell]
+        return bool(local < 0 or self.beta[local] > 0)
+
+    def set_startable(self, startable: np.ndarray, stop_where_lost: bool) -> None:
+        """Where the option may start; with ``stop_where_lost`` it also ends wherever it may not."""
+        self.startable[:] = startable
+        beta = self.outside.clone()
+        if stop_where_lost:
+            beta[self.states] |= torch.from_numpy(~startable[self.states.numpy()])
+        self.beta = beta.float()
 
     def choice(self, cell: int) -> int:
         """π_o(cell): 0..3 a primitive, N_ACTIONS + j the inner option ``inner[j]``."""
@@ -158,6 +173,7 @@ class Option:
             "values": self.values.state_dict(),
             "policy": self.policy.copy(),
             "startable": self.startable.copy(),
+            "beta": self.beta.clone(),
             "inner": list(self.inner),
             "learned": self.learned,
             "stats": vars(self.stats).copy(),
@@ -169,6 +185,8 @@ class Option:
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
         self.startable[:] = state["startable"]
+        # Checkpoints from before options.stop_where_lost end only at the goal and outside I^o.
+        self.beta = state["beta"].clone() if "beta" in state else self.outside.float()
         self.inner = list(state["inner"])
         self.learned = bool(state["learned"])
         self.stats = OptionStats(**state["stats"])
@@ -195,7 +213,7 @@ def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) ->
 
 def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]:
     """After a primitive step to ``cell``: count it for every running option, then end options
-    innermost first while they terminate (at their goal, outside I^o, or after ``max_steps``);
+    innermost first while they terminate (β^o(cell) = 1, or after ``max_steps``, a safety cap);
     an option whose inner option ended only then checks its own termination. Returns the ended
     frames, innermost first."""
     for frame in stack:
@@ -232,6 +250,7 @@ class OptionSet:
         model_iterations: int,
         lr: float,
         min_value: float,
+        stop_where_lost: bool = True,
     ):
         self.world = world
         self.radius = radius
@@ -241,7 +260,15 @@ class OptionSet:
         self.model_iterations = model_iterations
         self.lr = lr
         self.min_value = min_value
+        self.stop_where_lost = stop_where_lost
         self.options: dict[str, Option] = {}
+
+    @classmethod
+    def from_config(cls, world: World, config: OptionsConfig, gamma: float) -> OptionSet:
+        c = config
+        return cls(
+            world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value, c.stop_where_lost
+        )
 
     def __len__(self) -> int:
         return len(self.options)
@@ -319,16 +346,17 @@ class OptionSet:
     def _plan(self, option: Option, choices: list[Successors]) -> None:
         """Gradient value iteration over I^o (minus the goal) with the termination values fixed.
         The option may then start only where V_o ≥ ``min_value`` (a route to the goal is known),
-        so it is not launched from states its model cannot navigate; once running it acts
-        everywhere in I^o."""
+        so it is not launched from states its model cannot navigate; with ``stop_where_lost`` it
+        also ends where V_o < ``min_value`` instead of acting there (every choice scores about 0
+        there, so its argmax is arbitrary: the robot would bump a wall until the step cap)."""
         states = option.states
         stacked = _stack(choices)
         for _ in range(self.iterations):
             delta = self._choice_values(option, stacked).max(1).values - option.values.rows[states, 0]
             option.values.sgd_step(states, -delta[:, None], self.lr)
-        knows_a_way = (option.values.rows[states, 0] >= self.min_value).numpy()
-        option.startable[:] = False
-        option.startable[states.numpy()[knows_a_way]] = True
+        startable = np.zeros(option.size, dtype=bool)
+        startable[states.numpy()] = (option.values.rows[states, 0] >= self.min_value).numpy()
+        option.set_startable(startable, self.stop_where_lost)
         option.policy[states.numpy()] = self._choice_values(option, stacked).argmax(1).numpy()
 
     @staticmethod

@@ -167,16 +167,7 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
     except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
         raise ConfigError(f"{where}: cannot read the options in checkpoint.pt ({type(err).__name__}: {err})") from err
     oc = run_config.options
-    option_set = OptionSet(
-        world,
-        oc.radius,
-        run_config.planning.gamma,
-        oc.successors,
-        oc.iterations,
-        oc.model_iterations,
-        oc.lr,
-        oc.min_value,
-    )
+    option_set = OptionSet.from_config(world, oc, run_config.planning.gamma)
     option_set.load_state_dict(state)
     if not any(o.learned for o in option_set):
         raise ConfigError(f"{where}: the run (agent {run_config.agent}) has no learned options")

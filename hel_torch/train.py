@@ -173,6 +173,7 @@ class Trainer:
             "model/kl": model["kl"],
             "explore/visited_states": float(visited),
             "explore/visited_fraction": visited / self.world.n_cells,
+            "explore/untried_pairs": float(self.agent.untried_pairs()),
             "intrinsic/surprise": self.window_surprise / max(self.window_steps, 1),
             "replay/size": float(len(self.agent.replay)),
         }
@@ -183,6 +184,7 @@ class Trainer:
             metrics["planning/residual"] = self.agent.planning_residual
         if self.agent.uses_options:
             metrics["options/count"] = float(len(self.agent.options))
+            metrics["options/capped_steps"] = float(self.agent.capped_steps)
             for option in self.agent.options:
                 stats = option.stats
                 metrics[f"options/{option.name}/executions"] = float(stats.executions)
@@ -241,6 +243,8 @@ class Trainer:
         metrics: dict[str, float] = {}
         while self.step < cfg.total_steps:
             action = self.agent.act(self.cell)
+            if self.agent.explorer.generative:  # the oracle: the pair it drew, wherever the robot was
+                self.cell = self.env.unwrapped.cell = self.agent.explorer.cell
             next_cell, *_ = self.env.step(action)
             self.window_surprise += self.agent.observe(self.cell, action, next_cell)
             self.window_steps += 1

@@ -61,13 +61,17 @@ def test_each_explorer_says_what_drives_it():
     made = {name: make() for name, make in EXPLORERS.items()}
     assert isinstance(made["surprise_hel"], HierarchicalExplorer)
     assert isinstance(made["random"], RandomExplorer) and not isinstance(made["random"], GreedyExplorer)
-    drives = {name: (e.reward, e.uses_options, e.plans) for name, e in made.items()}
+    assert isinstance(made["count_hel"], HierarchicalExplorer)
+    drives = {name: (e.reward, e.uses_options, e.plans, e.generative) for name, e in made.items()}
     assert drives == {
-        "surprise_hel": ("surprise", True, True),
-        "surprise": ("surprise", False, True),
-        "ex2": ("ex2", True, True),
-        "count": ("count", True, True),
-        "random": (None, True, False),
+        "surprise_hel": ("surprise", True, True, False),
+        "surprise_options": ("surprise", True, True, False),
+        "surprise": ("surprise", False, True, False),
+        "count_hel": ("count", True, True, False),
+        "ex2": ("ex2", True, True, False),
+        "count": ("count", True, True, False),
+        "random": (None, True, False, False),
+        "oracle": (None, False, False, True),
     }
 
 

@@ -111,7 +111,9 @@ def test_surprise_hel_logs_options(tmp_path):
     scalar_tags, image_tags = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
     counts = [e.value for e in acc.Scalars("options/count")]
     assert counts == sorted(counts) and counts[-1] >= 1
-    names = {tag.split("/")[1] for tag in scalar_tags if tag.startswith("options/") and tag != "options/count"}
+    totals = {"options/count", "options/capped_steps"}
+    assert totals <= scalar_tags and "explore/untried_pairs" in scalar_tags
+    names = {tag.split("/")[1] for tag in scalar_tags if tag.startswith("options/") and tag not in totals}
     assert names <= {"H1", "H2", "H3", "H4"} and len(names) == counts[-1]
     assert any(f"options/{n}/policy" in image_tags for n in names)
     assert any(f"options/{n}/success_rate" in scalar_tags for n in names)

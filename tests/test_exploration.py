@@ -1,0 +1,259 @@
+"""Surprise-HEL's exploration by hand-made cases: the r_int rules, the area measures, the override
+of Alg. 2 (HierarchicalExplorer.decide), options that hand the decision back where they know no
+way, and an option execution by every explorer that says it uses options."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hel_torch.agent import EXPLORERS, ExplorationAgent, HierarchicalExplorer
+from hel_torch.bonuses import CountBonus
+from hel_torch.config import TrainConfig
+from hel_torch.envs import World
+from hel_torch.features import OneHotFeatures
+from hel_torch.intrinsic_reward import IntrinsicReward
+from hel_torch.options import OptionSet, simulate_option
+from hel_torch.transition_model import TransitionModel
+
+
+@pytest.fixture(scope="module")
+def house():
+    return World.from_map("household_2x2")
+
+
+def make_agent(world: World, explorer: str = "surprise_hel", **options) -> ExplorationAgent:
+    config = TrainConfig(agent=explorer)
+    for key, value in options.items():
+        setattr(config.options, key, value)
+    return ExplorationAgent(config, world)
+
+
+def set_r_int(agent: ExplorationAgent, cells, value: float) -> None:
+    """Make the exploration reward read ``value`` at ``cells``: r_int's one-hot table holds offsets
+    from its bias; the count bonus β/√n needs n = (β/value)² visits."""
+    reward = agent.intrinsic
+    if isinstance(reward, CountBonus):
+        reward.counts[cells] = round((reward.beta / value) ** 2)
+        return
+    with torch.no_grad():
+        reward.table.rows[cells] = value - reward.table.linear.bias
+
+
+# -- r_int: the two readings of Eqs. 9–11 by hand -------------------------------------------------------
+def test_visits_rule_by_hand():
+    """δ = 0.1: r ← 0.9 (r + α log m). From 1 with m = 0.5: 0.9 (1 + 0.05 log 0.5) = 0.868809;
+    then m = 1 (the model knows the pair): 0.9 · 0.868809 = 0.781928, and it keeps falling."""
+    reward = IntrinsicReward(OneHotFeatures(3), 4, decay=0.1)
+    first, alpha = reward.update(1, 2, math.log(0.5))
+    assert alpha == 0.05 and first == pytest.approx(0.9 * (1 + 0.05 * math.log(0.5)), abs=1e-6)
+    assert first == pytest.approx(0.868809, abs=1e-6)
+    second, _ = reward.update(1, 2, 0.0)
+    assert second == pytest.approx(0.781928, abs=1e-6)
+    for _ in range(200):
+        last, _ = reward.update(1, 2, 0.0)
+    assert last == pytest.approx(max(0.781928 * 0.9**200, reward.floor), rel=1e-3)
+    table = reward(torch.arange(3))
+    assert float(table[1, 2]) == pytest.approx(last, rel=1e-3) and (table[[0, 2]] == 1).all()
+
+
+def test_paper_rule_stops_falling_where_the_model_is_right():
+    reward = IntrinsicReward(OneHotFeatures(3), 4)  # δ = 0: Eq. 10 to the letter
+    first, _ = reward.update(0, 0, math.log(0.5))
+    for _ in range(100):
+        again, _ = reward.update(0, 0, 0.0)  # m = 1
+    assert again == pytest.approx(first, abs=1e-7) == pytest.approx(1 + 0.05 * math.log(0.5), abs=1e-6)
+
+
+def test_the_rule_is_chosen_by_config(house):
+    config = TrainConfig(agent="surprise")
+    assert config.intrinsic.rule == "visits"
+    assert ExplorationAgent(config, house).intrinsic.decay == config.intrinsic.decay > 0
+    config.intrinsic.rule = "paper"
+    assert ExplorationAgent(config, house).intrinsic.decay == 0.0
+
+
+# -- the area measures ----------------------------------------------------------------------------------
+def test_area_surprise_reward_is_the_mean_r_int_around_a_cell(house):
+    agent = make_agent(house, area_radius=1, area_measure="reward")
+    cell = house.cell(2, 2)
+    set_r_int(agent, cell, torch.tensor([0.2, 0.4, 0.6, 0.0]))  # mean 0.3
+    around = [c for c in range(house.n_cells) if np.abs(house.cell_rc[c] - house.cell_rc[cell]).sum() <= 1]
+    assert len(around) == 5  # the cell and its four free neighbours
+    expected = (0.3 + 4 * 1.0) / 5  # untried pairs read r_int = 1
+    far = house.cell(8, 8)
+    assert agent.area_surprise([cell, far]) == pytest.approx([expected, 1.0])
+
+
+def test_area_surprise_from_the_replay_sample_and_unvisited_cells(house):
+    """kl/surprise measures: Σ of the sample's surprises over the area, each unvisited cell one more
+    transition at log n; an area the sample missed whose cells are all visited reads log n too."""
+    agent = make_agent(house, area_radius=0, area_measure="kl")
+    a, b, c = house.cell(1, 1), house.cell(1, 2), house.cell(1, 3)
+    agent.visits[[a, b]] = 3
+    agent.area_surprise_sum[a], agent.area_surprise_count[a] = 1.5, 3
+    log_n = math.log(house.n_cells)
+    assert agent.area_surprise([a, b, c]) == pytest.approx([0.5, log_n, log_n])
+    agent.config.options.area_radius = 1  # a and b together (plus their other neighbours)
+    around_a = [x for x in range(house.n_cells) if np.abs(house.cell_rc[x] - house.cell_rc[a]).sum() <= 1]
+    unvisited = sum(agent.visits[x] == 0 for x in around_a)
+    expected = (1.5 + unvisited * log_n) / (3 + unvisited)
+    assert agent.area_surprise([a])[0] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("measure", ["kl", "surprise"])
+def test_refresh_area_surprise_sums_the_replay_sample_by_cell(house, measure):
+    """A replay of hand-made transitions under a model with known P: per-cell sums of −log P (or of
+    log Q̂ − log P with Q̂ the agent's empirical frequencies) and per-cell counts."""
+    agent = make_agent(house, area_measure=measure, area_samples=4000)
+    agent.model = TransitionModel.exact(house)
+    cell = house.cell(2, 2)
+    up, slip_left = house.cell(1, 2), house.cell(2, 1)
+    for nxt in [up, up, up, slip_left]:
+        agent.replay.add(cell, 0, nxt)
+        seen = agent.seen_next.setdefault((cell, 0), {})
+        seen[nxt] = seen.get(nxt, 0) + 1
+    agent.refresh_area_surprise()
+    sampled = agent.area_surprise_count[cell]
+    assert sampled == 4000 and agent.area_surprise_count.sum() == 4000
+    q_up, q_left = 0.8, 0.1
+    per_up, per_left = -math.log(q_up), -math.log(q_left)
+    if measure == "kl":
+        per_up, per_left = per_up + math.log(0.75), per_left + math.log(0.25)
+    mean = agent.area_surprise_sum[cell] / sampled  # the sample holds about 3/4 "up" transitions
+    share_up = (mean - per_left) / (per_up - per_left)
+    assert 0.7 < share_up < 0.8
+
+
+# -- options that hand the decision back ----------------------------------------------------------------
+def partly_known_model(world: World, known_cells: np.ndarray) -> TransitionModel:
+    """The true dynamics at ``known_cells``; elsewhere every action seems to bump (P(s|s, a) ≈ 1),
+    so from there the model knows no way anywhere."""
+    model = TransitionModel.exact(world)
+    rows = model.logits.rows.view(world.n_cells, 4, -1)
+    unknown = np.setdiff1d(np.arange(world.n_cells), known_cells)
+    with torch.no_grad():
+        rows[unknown] = -30.0
+        rows[unknown, :, unknown] = 0.0
+    return model
+
+
+@pytest.mark.parametrize("stop_where_lost", [True, False])
+def test_an_option_ends_where_it_knows_no_way(house, stop_where_lost):
+    """g1's option on a model that knows only room 1: its value is ~0 in the other rooms of I^o
+    (every choice scores about 0 there); it may start only in room 1, and it ends wherever it may
+    not start — so every execution ends at the goal or where β^o = 1, never at the step cap."""
+    options = OptionSet(house, 6, 0.99, 6, 60, 40, 1.0, 0.05, stop_where_lost)
+    options.discover(house.subgoals["g1"])
+    option = options.options["g1"]
+    room1 = np.flatnonzero(house.cell_room == house.room(house.subgoals["g1"]))
+    options.update(partly_known_model(house, room1))
+    lost = [c for c in np.flatnonzero(option.initiation) if house.cell_room[c] != house.cell_room[room1[0]]]
+    assert lost and not any(option.available(c) for c in lost)
+    assert all(option.available(c) for c in room1 if c != option.goal)
+    assert all(option.terminates(c) for c in lost) == stop_where_lost
+    if not stop_where_lost:
+        return
+    rng = np.random.default_rng(0)
+    for start in [c for c in room1 if c != option.goal][:8]:
+        for _ in range(5):
+            end, steps = simulate_option(option, int(start), options.options, house, rng, 400)
+            assert option.terminates(end) and steps < 400
+
+
+# -- the override of Alg. 2 -----------------------------------------------------------------------------
+def learned_agent(world: World, explorer: str) -> ExplorationAgent:
+    """An agent with the true model and every option discovered and learned on it."""
+    agent = make_agent(world, explorer)
+    agent.model = TransitionModel.exact(world)
+    for cell in world.subgoals.values():
+        agent.options.discover(cell)
+    agent.options.update(agent.model)
+    agent.options.update(agent.model)
+    return agent
+
+
+def test_override_takes_the_option_whose_goal_area_is_least_known(house):
+    agent = learned_agent(house, "surprise_hel")
+    cell = house.cell(1, 2)  # room 1, next to the start; g1 at (3, 2) is within the area radius
+    options = {o.name: o for o in agent.available_options(cell)}
+    assert {"g1", "g2", "D1"} <= set(options)
+    set_r_int(agent, slice(None), 0.1)  # everything known alike: the greedy choice stands
+    explorer = agent.explorer
+    choice = explorer.decide(agent, cell)
+    assert isinstance(choice, int)
+    g2 = house.subgoals["g2"]
+    around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
+    set_r_int(agent, torch.from_numpy(around_g2), 0.3)  # g2's area is the least known
+    assert explorer.decide(agent, cell) is options["g2"]
+    g1 = house.subgoals["g1"]
+    radius = agent.config.options.area_radius
+    around_g1 = np.abs(house.cell_rc - house.cell_rc[g1]).sum(1) <= radius
+    around_robot = np.abs(house.cell_rc - house.cell_rc[cell]).sum(1) <= radius
+    set_r_int(agent, torch.from_numpy(around_g1 & ~around_robot), 1.0)
+    areas = dict(zip(options, agent.area_surprise([o.goal for o in options.values()])))
+    assert max(areas, key=areas.get) == "g1"  # g1's area is now the least known, but it is where the robot is,
+    far = [name for name, o in options.items() if np.abs(house.cell_rc[o.goal] - house.cell_rc[cell]).sum() > radius]
+    assert "g1" not in far  # so it is no candidate: the best of the others is taken
+    assert explorer.decide(agent, cell).name == max(far, key=areas.get)
+    set_r_int(agent, slice(None), 0.1)
+    set_r_int(agent, torch.from_numpy(around_robot), 1.0)  # the robot's own area is the least known
+    assert isinstance(explorer.decide(agent, cell), int)
+
+
+@pytest.mark.parametrize("explorer", [name for name, make in EXPLORERS.items() if make().uses_options])
+def test_every_explorer_that_uses_options_runs_one(house, explorer):
+    """Where an option is worth it, each explorer that claims options starts one and runs it to its
+    end: the greedy ones when its Q is highest (here V is made large at D1's goal only, which the
+    option reaches in a few steps and no primitive does in one), Surprise-HEL's override when its
+    goal area is the least known, random by its draw."""
+    agent = learned_agent(house, explorer)
+    cell = house.cell(2, 3)
+    door = agent.options.options["D1"]
+    assert door.available(cell)
+    with torch.no_grad():
+        agent.values.theta.rows.zero_()
+        agent.values.theta.rows[door.goal] = 1e4
+        if isinstance(agent.explorer, HierarchicalExplorer):
+            set_r_int(agent, slice(None), 0.05)
+            near_door = np.abs(house.cell_rc - house.cell_rc[door.goal]).sum(1) <= agent.config.options.area_radius
+            near_door &= house.cell_room != house.cell_room[cell]
+            set_r_int(agent, torch.from_numpy(near_door), 1.0)
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # random draws the option now and then; the others at once
+        action = agent.act(cell)
+        if agent.explorer.stack:
+            break
+        cell = house.step_cell(cell, action, rng)
+    assert agent.explorer.stack, f"{explorer} never started an option"
+    started = agent.explorer.stack[0].option
+    while agent.explorer.stack:
+        cell = house.step_cell(cell, agent.explorer.act(agent, cell), rng)
+        agent.steps += 1
+        agent.explorer.after_step(agent, cell)
+    assert started.stats.executions == 1 and started.stats.capped_steps == 0 and agent.capped_steps == 0
+
+
+# -- the oracle: the limit every figure is drawn against --------------------------------------------------
+def test_the_oracle_samples_every_pair_in_turn(tmp_path):
+    """Two passes on the 68-cell house: every state–action pair drawn exactly twice, each s' from
+    the true dynamics; the same learner as the explorers', so its KL is the walk-free limit."""
+    from hel_torch.configtools import load_config
+    from hel_torch.train import Trainer
+
+    world = World.from_map("household_2x2")
+    pairs = world.n_cells * 4
+    config = load_config(
+        TrainConfig,
+        None,
+        ["agent=oracle", "env.map_file=household_2x2", f"run.total_steps={2 * pairs}", "eval.images=false",
+         "run.progress=false", f"eval.every={pairs}"],
+    )  # fmt: skip
+    trainer = Trainer(config, tmp_path)
+    metrics = trainer.train()
+    agent = trainer.agent
+    assert sorted(sum(seen.values()) for seen in agent.seen_next.values()) == [2] * pairs
+    q = world.transition_matrix()
+    assert all(q[s, a, nxt] > 0 for (s, a), seen in agent.seen_next.items() for nxt in seen)
+    assert metrics["explore/untried_pairs"] == 0 and metrics["explore/visited_states"] == world.n_cells
