@@ -207,12 +207,21 @@ def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]
 
 
 def simulate_option(
-    option: Option, cell: int, options: dict[str, Option], world: World, rng: np.random.Generator, max_steps: int
+    option: Option,
+    cell: int,
+    options: dict[str, Option],
+    world: World,
+    rng: np.random.Generator,
+    max_steps: int,
+    visited: list[int] | None = None,
 ) -> tuple[int, int]:
     """Run ``option`` from ``cell`` in the true dynamics to its termination, nested options
-    included; returns (final cell, primitive steps)."""
+    included; returns (final cell, primitive steps). ``visited``, if given, receives the cell
+    before each primitive step (what a Monte Carlo estimate of the option's occupancy counts)."""
     stack = [Frame(option)]
     while stack:
+        if visited is not None:
+            visited.append(cell)
         cell = world.step_cell(cell, next_primitive(stack, cell, options), rng)
         steps = stack[0].steps + 1
         pop_terminated(stack, cell, max_steps)

@@ -144,13 +144,16 @@ def _run_world(run_config: TrainConfig, where: str) -> World:
     return World.from_map(ENV_IDS[run_config.env.id][1], slip=run_config.env.slip)
 
 
-def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
-    """The options learned by the ``hel-train`` run in ``run_dir``, rebuilt on the task's world.
+def load_option_set(
+    run_dir: Path, world: World | None = None, where: str | None = None
+) -> tuple[OptionSet, TrainConfig]:
+    """The options learned by the ``hel-train`` run in ``run_dir``, rebuilt on ``world`` (by default
+    the run's own world: its map and slip), with the run's config.
 
-    Returns all the run's options (an option's policy may call any of them) and the run's
-    ``options.max_steps``. The run must have explored the task's map (same walls and subgoals).
+    The run must have explored ``world``'s map (same walls and subgoals) and learned at least one
+    option. ``where`` starts the error messages (default ``--options RUN_DIR``, as hel-plan names it).
     """
-    where = f"--options {run_dir}"
+    where = where or f"--options {run_dir}"
     config_path, checkpoint = run_dir / "config.yaml", run_dir / "checkpoint.pt"
     if not config_path.is_file():
         raise ConfigError(f"{where}: not a hel-train run directory (no config.yaml)")
@@ -158,6 +161,7 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
         raise ConfigError(f"{where}: the run has no checkpoint.pt yet")
     run_config = load_config(TrainConfig, config_path)
     run_world = _run_world(run_config, where)
+    world = world or run_world
     if not np.array_equal(run_world.map.walls, world.map.walls) or run_world.subgoals != world.subgoals:
         raise ConfigError(
             f"{where}: its options were learned on map {run_world.map.name}, the task is on {world.map.name}"
@@ -180,7 +184,18 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
     option_set.load_state_dict(state)
     if not any(o.learned for o in option_set):
         raise ConfigError(f"{where}: the run (agent {run_config.agent}) has no learned options")
-    return list(option_set), oc.max_steps
+    return option_set, run_config
+
+
+def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
+    """The options learned by the ``hel-train`` run in ``run_dir``, rebuilt on the task's world
+    (:func:`load_option_set`).
+
+    Returns all the run's options (an option's policy may call any of them) and the run's
+    ``options.max_steps``. The run must have explored the task's map (same walls and subgoals).
+    """
+    option_set, run_config = load_option_set(run_dir, world)
+    return list(option_set), run_config.options.max_steps
 
 
 def new_out_dir(config: PlanConfig) -> Path:
