@@ -209,6 +209,7 @@ class ExplorationAgent:
         # m(s, a); its frequencies are the empirical Q̂ that the area KL of Alg. 2 line 4 uses.
         self.seen_next: dict[tuple[int, int], dict[int, int]] = {}
         self.visits = np.zeros(n, dtype=np.int64)
+        self.tries = np.zeros((n, N_ACTIONS), dtype=np.int64)  # how often each pair was taken
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
@@ -317,13 +318,14 @@ class ExplorationAgent:
         elif self.intrinsic is not None:
             self.intrinsic.observe(cell, action, next_cell)
         self.visits[next_cell] += 1
+        self.tries[cell, action] += 1
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
         self.steps += 1
         if self.uses_options:
             self.options.discover(next_cell)
             if self.steps % self.config.options.every == 0:
-                self.options.update(self.model)
+                self.options.update(self.model, self.tries)
         self.explorer.after_step(self, next_cell)
         return surprise
 
@@ -385,7 +387,7 @@ class ExplorationAgent:
 
     def untried_pairs(self) -> int:
         """State–action pairs of the world never taken (pairs at unvisited cells included)."""
-        return self.world.n_cells * N_ACTIONS - len(self.seen_next)
+        return int((self.tries == 0).sum())
 
     @torch.no_grad()
     def intrinsic_table(self) -> np.ndarray | None:
@@ -407,6 +409,7 @@ class ExplorationAgent:
             "rng": self.rng.bit_generator.state,
             "seen_next": {f"{s},{a}": dict(nxt) for (s, a), nxt in self.seen_next.items()},
             "visits": self.visits.copy(),
+            "tries": self.tries.copy(),
             "surprise_sum": self.surprise_sum.copy(),
             "surprise_count": self.surprise_count.copy(),
             "steps": self.steps,
@@ -426,6 +429,7 @@ class ExplorationAgent:
         self.rng.bit_generator.state = state["rng"]
         self.seen_next = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
         self.visits[:] = state["visits"]
+        self.tries[:] = state["tries"]
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])

@@ -76,16 +76,25 @@ EXPLORER_LABELS = {
     "random": "random",
     "count": "count",
     "surprise": "surprise (flat)",
+    "surprise_options": "Surprise-HEL without override",
+    "count_hel": "HEL driven by count",
+    "oracle": "oracle (limit)",
 }
-# Surprise-HEL first, then the paper's baselines in its order (EX2, random), then ours; others alphabetically.
-EXPLORER_ORDER = ("surprise_hel", "ex2", "random", "count", "surprise")
+# Surprise-HEL first, then the paper's baselines in its order (EX2, random), then ours, the ablations and the
+# limit; others alphabetically.
+EXPLORER_ORDER = ("surprise_hel", "ex2", "random", "count", "surprise", "surprise_options", "count_hel", "oracle")
 EXPLORER_COLORS = {
     "surprise_hel": "tab:red",
     "ex2": "tab:blue",
     "random": "tab:gray",
     "count": "tab:green",
     "surprise": "tab:orange",
+    "surprise_options": "tab:purple",
+    "count_hel": "tab:olive",
+    "oracle": "black",
 }
+# Explorers that are no baseline for Table 1: the oracle is the limit every explorer is drawn against.
+NOT_BASELINES = ("oracle",)
 MAP_TAGS = ("maps/visits", "maps/intrinsic_reward", "maps/surprise")
 OPTION_POLICY_TAG = re.compile(r"options/(?P<name>[^/]+)/policy")
 
@@ -209,6 +218,7 @@ class Table1Cell:
     n_hel: int
     n_baseline: int
     n_steps: int
+    first_option_update: int  # T of Surprise-HEL's runs: a maximum before it owes nothing to the hierarchy
 
 
 # -- finding and loading runs --------------------------------------------------------------------------------
@@ -682,7 +692,7 @@ def table1(
             if hel_group is None:
                 continue
             for baseline in explorers_of(r for r in runs if r.domain == domain):
-                if baseline == HEL:
+                if baseline == HEL or baseline in NOT_BASELINES:
                     continue
                 base_group = groups[domain, baseline]
                 steps, hel_at, base_at = np.intersect1d(hel_group.steps, base_group.steps, return_indices=True)
@@ -718,12 +728,18 @@ def table1(
                         n_hel=hel.shape[0],
                         n_baseline=base.shape[0],
                         n_steps=int(steps.size),
+                        first_option_update=first_option_update(runs, domain),
                     )
                 )
     if not cells:
         have = ", ".join(f"{explorer} on {domain}" for domain, explorer in _groups(runs)) or "nothing"
         raise AnalysisError(f"Table 1 needs {HEL} runs and runs of a baseline on the same domain; found {have}")
     return cells
+
+
+def first_option_update(runs: Sequence[Run], domain: str) -> int:
+    """T (``options.every``) of the Surprise-HEL runs on ``domain``: the step of the first option update."""
+    return min(int(r.config.get("options", {}).get("every", 1000)) for r in runs if r.domain == domain and r.explorer == HEL)
 
 
 TABLE1_FIELDS = (
@@ -742,6 +758,7 @@ TABLE1_FIELDS = (
     "n_hel",
     "n_baseline",
     "n_steps",
+    "first_option_update",
 )
 
 
@@ -787,8 +804,16 @@ def table1_markdown(cells: Sequence[Table1Cell], *, confidence: float = CONFIDEN
                 if cell is None:
                     row += ["—", "—"]
                     continue
-                row.append(f"{cell.difference:.2f}{_interval(cell.difference_low, cell.difference_high)}")
-                row.append(f"{cell.increase_pct:.2f}%{_interval(cell.increase_low, cell.increase_high, '%')}")
+                early = {step: " †" if step < cell.first_option_update else "" for step in (cell.difference_step,
+                                                                                          cell.increase_step)}
+                row.append(
+                    f"{cell.difference:.2f}{_interval(cell.difference_low, cell.difference_high)}"
+                    f" at {cell.difference_step:,}{early[cell.difference_step]}"
+                )
+                row.append(
+                    f"{cell.increase_pct:.2f}%{_interval(cell.increase_low, cell.increase_high, '%')}"
+                    f" at {cell.increase_step:,}{early[cell.increase_step]}"
+                )
             lines.append("| " + " | ".join(row) + " |")
     counts: dict[str, dict[str, int]] = {}
     for cell in cells:
@@ -801,6 +826,13 @@ def table1_markdown(cells: Sequence[Table1Cell], *, confidence: float = CONFIDEN
         )
     runs_line = "; ".join(summaries)
     lines += ["", f"Runs: {runs_line}."]
+    if any(min(c.difference_step, c.increase_step) < c.first_option_update for c in cells):
+        lines += [
+            "",
+            "† The maximum falls before Surprise-HEL's first option update (step "
+            f"{min(c.first_option_update for c in cells):,}): it owes nothing to the hierarchy. The gains at "
+            "equal steps (gains_at_equal_steps.md) show the rest of the run.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -886,7 +918,8 @@ def plot_bands(
                     continue
                 color = EXPLORER_COLORS.get(explorer)
                 label = f"{explorer_label(explorer)} (n={band.n_runs})"
-                ax.plot(band.steps, band.mean, color=color, label=label, linewidth=1.6)
+                style = "--" if explorer in NOT_BASELINES else "-"
+                ax.plot(band.steps, band.mean, style, color=color, label=label, linewidth=1.6)
                 if not np.all(np.isnan(band.low)):
                     ax.fill_between(band.steps, band.low, band.high, color=color, alpha=0.25, linewidth=0)
             letter = f"({chr(ord('a') + row * len(domains) + column)}) " if panel_letters else ""

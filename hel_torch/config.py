@@ -82,6 +82,12 @@ class OptionsConfig:
     stop_where_lost: bool = field_range(
         True, help="an option also ends (hands the decision back) where V_o < min_value, instead of acting there"
     )
+    trust_visits: float = field_range(
+        1.0,
+        ge=0.0,
+        help="κ: intra-option planning weighs a pair's model by n/(n + κ), n its tries, so that skills do not count "
+        "on pairs seen once (0 trusts the model fully)",
+    )
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")

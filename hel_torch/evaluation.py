@@ -34,6 +34,11 @@ class ModelEvaluator:
         self.q_probs = torch.from_numpy(probs)
         self.q_log = torch.where(self.q_probs > 0, self.q_probs.log(), torch.zeros(()))
         self.chunk = chunk
+        # The accuracy of the true model on D: what no learner can beat on average (Σ Q² per pair, up to
+        # D's sampling). Accuracy rewards over-confidence (always predicting the likeliest outcome scores
+        # more), so explorers are ranked by the exact KL too.
+        q_at_eval = (self.q_probs[:, :, None, :] * (self.q_next[:, :, None, :] == self.eval_next[..., None])).sum(-1)
+        self.accuracy_ceiling = float(q_at_eval.double().mean())
 
     @torch.no_grad()
     def __call__(self, model: TransitionModel) -> dict[str, float]:
@@ -51,4 +56,9 @@ class ModelEvaluator:
             q = self.q_probs[cells]
             kl += float((q * (self.q_log[cells] - at_q)).sum())
         size = n * N_ACTIONS * self.samples_per_pair
-        return {"loss": -log_lik / size, "accuracy": lik / size, "kl": kl / (n * N_ACTIONS)}
+        return {
+            "loss": -log_lik / size,
+            "accuracy": lik / size,
+            "kl": kl / (n * N_ACTIONS),
+            "accuracy_ceiling": self.accuracy_ceiling,
+        }

@@ -260,6 +260,7 @@ class OptionSet:
         lr: float,
         min_value: float,
         stop_where_lost: bool = True,
+        trust_visits: float = 0.0,
     ):
         self.world = world
         self.radius = radius
@@ -270,14 +271,16 @@ class OptionSet:
         self.lr = lr
         self.min_value = min_value
         self.stop_where_lost = stop_where_lost
+        self.trust_visits = trust_visits
         self.options: dict[str, Option] = {}
 
     @classmethod
     def from_config(cls, world: World, config: OptionsConfig, gamma: float) -> OptionSet:
         c = config
         return cls(
-            world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value, c.stop_where_lost
-        )
+            world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value, c.stop_where_lost,
+            c.trust_visits,
+        )  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.options)
@@ -306,15 +309,31 @@ class OptionSet:
 
     # -- learning ------------------------------------------------------------------------------
     @torch.no_grad()
-    def update(self, model: TransitionModel) -> None:
-        """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16)."""
+    def update(self, model: TransitionModel, tries: np.ndarray | None = None) -> None:
+        """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16).
+
+        ``tries`` (``[n_cells, 4]``, how often each pair was taken) makes the policies doubt what
+        the model says of pairs it has seen little: planning weighs a primitive's successors by
+        n / (n + ``trust_visits``). A pair tried once has a next-state distribution learned from
+        one sample (all its mass on what happened once, a slip say), and a skill that counts on
+        it bumps a wall waiting for that slip. The option's model is still learned from the
+        model's full P (it predicts what the policy does); None trusts the model fully.
+        """
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
-            inner = self.usable_inside(option)
-            choices = self._primitive_successors(option, model) + [self._inner_successors(option, c) for c in inner]
-            self._plan(option, choices)
-            option.inner = [c.name for c in inner]
-            self._learn_model(option, choices)
+            inner = [self._inner_successors(option, c) for c in self.usable_inside(option)]
+            primitives = self._primitive_successors(option, model)
+            planned = primitives if tries is None else self._doubted(option, primitives, tries)
+            self._plan(option, planned + inner)
+            option.inner = [c.name for c in self.usable_inside(option)]
+            self._learn_model(option, primitives + inner)
             option.learned = True
+
+    def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
+        n = torch.from_numpy(tries[option.cells[option.states.numpy()]]).float()  # [S, 4]
+        trust = n / (n + self.trust_visits)
+        return [
+            Successors(succ.cells, succ.weights * trust[:, a, None], succ.available) for a, succ in enumerate(primitives)
+        ]
 
     def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
         """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells.

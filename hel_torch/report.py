@@ -12,7 +12,11 @@ depth), groups them by explorer and domain, and writes into ``--out``:
 * ``extra_metrics.png`` — the exact KL(Q‖P) and, for explorers with options, the options discovered;
 * ``curves.csv`` — every plotted point: metric, domain, explorer, step, runs, mean, band;
 * ``curves_at_steps.md`` — model accuracy and visited states of each explorer at 1/8, 1/4, 1/2 and all of the run;
-* ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`).
+* ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`),
+  a † where a maximum falls before the first option update;
+* ``gains_at_equal_steps.md`` — Surprise-HEL − each explorer at 1/4, 1/2 and all of the run, in accuracy,
+  visited states and KL(Q‖P), with intervals; ``against_the_limit.md`` — the steps each explorer needs to reach
+  95% of the ceiling accuracy and a KL level, as multiples of the oracle's (see :mod:`hel_torch.comparison`).
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
 stderr and exit code 2. For each ``hel-plan`` output directory found below RUNS_DIR, Figure 5 (a) and (b) are drawn
@@ -26,13 +30,15 @@ import sys
 import warnings
 from pathlib import Path
 
-from hel_torch import analysis
+from hel_torch import analysis, comparison
 
 FIGURE4 = "figure4.png"
 EXTRA = "extra_metrics.png"
 CURVES = "curves.csv"
 AT_STEPS = "curves_at_steps.md"
 TABLE1_MD = "table1.md"
+GAINS = "gains_at_equal_steps.md"
+LIMITS = "against_the_limit.md"
 TABLE1_CSV = "table1.csv"
 
 
@@ -78,6 +84,15 @@ def write_report(
     analysis.write_csv(out / CURVES, analysis.BAND_FIELDS, analysis.band_rows({**bands, **extra}))
     (out / AT_STEPS).write_text(analysis.curves_at_steps_markdown(bands, confidence=confidence))
     written += [out / CURVES, out / AT_STEPS]
+
+    gains = comparison.equal_step_gains(runs, **bootstrap)
+    if gains:
+        (out / GAINS).write_text(comparison.gains_markdown(gains, confidence=confidence))
+        written.append(out / GAINS)
+    limits = comparison.steps_to_limit(runs)
+    if limits:
+        (out / LIMITS).write_text(comparison.limits_markdown(limits, runs))
+        written.append(out / LIMITS)
 
     try:
         cells = analysis.table1(runs, **bootstrap)

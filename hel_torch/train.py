@@ -171,6 +171,7 @@ class Trainer:
             "model/loss": model["loss"],
             "model/accuracy": model["accuracy"],
             "model/kl": model["kl"],
+            "model/accuracy_ceiling": model["accuracy_ceiling"],
             "explore/visited_states": float(visited),
             "explore/visited_fraction": visited / self.world.n_cells,
             "explore/untried_pairs": float(self.agent.untried_pairs()),
