@@ -20,6 +20,7 @@ ENV_IDS = {
     "hel_torch/HouseholdPickPlace-10x10-v0": ("PickPlaceEnv", "household_10x10"),
     "hel_torch/HouseholdPickPlace-20x20-v0": ("PickPlaceEnv", "household_20x20"),
     "hel_torch/FourRooms-v0": ("ExploreEnv", "fourrooms"),
+    "hel_torch/DeadEnds-v0": ("ExploreEnv", "deadends"),
 }
 
 for _env_id, (_cls, _map) in ENV_IDS.items():

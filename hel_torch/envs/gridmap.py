@@ -40,7 +40,7 @@ import numpy as np
 WALL, FLOOR, START = "#", ".", "S"
 COMMENT = ";"
 KINDS = ("goal", "door")
-BUILTIN_MAPS = ("household_10x10", "household_20x20", "fourrooms", "household_2x2")
+BUILTIN_MAPS = ("household_10x10", "household_20x20", "fourrooms", "household_2x2", "deadends")
 
 
 class MapError(ValueError):
