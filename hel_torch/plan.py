@@ -29,14 +29,12 @@ import argparse
 import csv
 import json
 import math
-import pickle
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 import yaml
 
 from hel_torch.config import TrainConfig
@@ -45,7 +43,8 @@ from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlace
 from hel_torch.mcts import MCTS
 from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
 from hel_torch.plan_config import PlanConfig, budgets, validate
-from hel_torch.train import fresh_directory
+from hel_torch.runfiles import RunFileError
+from hel_torch.train import fresh_directory, load_checkpoint
 
 PLANNER_LABELS = {"options": "option-based hierarchical MCTS", "flat": "flat MCTS"}
 EPISODE_FIELDS = (
@@ -163,8 +162,10 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
             f"{where}: its options were learned on map {run_world.map.name}, the task is on {world.map.name}"
         )
     try:
-        state = torch.load(checkpoint, weights_only=False)["agent"]["options"]
-    except (KeyError, TypeError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        state = load_checkpoint(checkpoint)["agent"]["options"]
+    except RunFileError as err:
+        raise ConfigError(f"{where}: {err}") from None
+    except (KeyError, TypeError) as err:
         raise ConfigError(f"{where}: cannot read the options in checkpoint.pt ({type(err).__name__}: {err})") from err
     oc = run_config.options
     option_set = OptionSet(

@@ -8,10 +8,14 @@ The config has two sections: ``sweep`` (what to run and where, :class:`SweepSpec
 ``seed`` and ``env.id``). Run ``k`` of explorer ``e`` on domain ``d`` lives in
 ``<out_dir>/<d>/<e>/seed_<k>/``, an ordinary ``hel-train`` run directory. A run with
 ``final_metrics.json`` is done and skipped; one with a checkpoint is resumed from it; so a killed
-sweep started again redoes only what was lost.
+sweep started again redoes only what was lost. Runs are compared by their settings and their map's
+content, not by paths: a sweep reached by another path, or moved, resumes. A sweep holds a lock on
+its directory (``sweep.lock``): a second ``hel-sweep`` on it is refused instead of running the same
+runs at once.
 
 Engines: ``local`` runs ``workers`` processes on this machine, one torch thread each, with one
-progress bar over the steps of the whole sweep; ``ray`` submits each run as a one-CPU task to a
+progress bar over the steps of the whole sweep (each worker ends when the sweep's process dies,
+``kill -9`` included); ``ray`` submits each run as a one-CPU task to a
 Ray cluster (``ray_address``; none starts a local instance with ``workers`` CPUs). Ray is an
 optional extra: ``pip install 'hel_torch[ray]'``.
 """
@@ -20,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import multiprocessing
 import os
 import queue
@@ -36,13 +39,28 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 import yaml
+from filelock import FileLock, Timeout
 from tqdm import tqdm
 
 from hel_torch.config import EXPLORER_NAMES, Explorer, TrainConfig
 from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
 from hel_torch.envs import MapError
+from hel_torch.runfiles import (
+    CHECKPOINT,
+    CONFIG,
+    MAP_DIGEST,
+    RunFileError,
+    atomic_write_text,
+    read_checked,
+    read_final_metrics,
+    read_map_digest,
+)
 
 SWEEP_FILE = "sweep.yaml"
+LOCK_FILE = "sweep.lock"
+# Settings that say where a run is, not what it is: the same sweep reached by another path (absolute instead of
+# relative, or moved) holds the same runs. The map is compared by its content (map.sha256) instead of its path.
+LOCATION_KEYS = ("run.out_dir", "env.map_file")
 
 
 @dataclass
@@ -109,21 +127,43 @@ def plan_runs(config: SweepConfig) -> list[RunSpec]:
 
 
 def status(run: RunSpec) -> Literal["done", "partial", "new"]:
-    """``done`` (final metrics written), ``partial`` (started, resumable) or ``new``; refuses a
-    directory that holds a run of another config, which would mix two experiments."""
-    from hel_torch.train import CONFIG, FINAL_METRICS
+    """``done`` (final metrics written), ``partial`` (started, resumable) or ``new``.
+
+    Refuses, in one line, a directory that holds a run of other settings or on another map (which would mix two
+    experiments), and a run whose config or checkpoint is damaged (which would resume from wrong numbers).
+    """
+    from hel_torch.train import map_digest
 
     run_dir = Path(run.run_dir)
-    if not (run_dir / CONFIG).is_file():
+    config_path = run_dir / CONFIG
+    if not config_path.is_file():
         return "new"
-    existing = yaml.safe_load((run_dir / CONFIG).read_text())
-    if existing != run.config:
-        changed = sorted(_differences(existing, run.config))
+    try:
+        existing = yaml.safe_load(config_path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise SweepError(f"{config_path}: cannot read ({reason}); remove {run_dir} to run it again") from None
+    if not isinstance(existing, dict):
+        raise SweepError(f"{config_path}: not a run's config; remove {run_dir} to run it again")
+    recorded_map = read_map_digest(run_dir)
+    # Runs from before map.sha256 was written can only be compared by their map's path.
+    ignored = LOCATION_KEYS if recorded_map is not None else ("run.out_dir",)
+    changed = sorted(d for d in _differences(existing, run.config) if d not in ignored)
+    if recorded_map is not None and recorded_map != map_digest(run.config["env"]["id"], run.config["env"]["map_file"]):
+        changed.append(f"the map's content, {MAP_DIGEST}")
+    if changed:
         raise SweepError(
             f"{run_dir} holds a run with other settings ({', '.join(changed[:3])}); "
             "use another sweep.out_dir or remove it"
         )
-    return "done" if (run_dir / FINAL_METRICS).is_file() else "partial"
+    if read_final_metrics(run_dir) is not None:
+        return "done"
+    if (run_dir / CHECKPOINT).exists():
+        try:
+            read_checked(run_dir / CHECKPOINT)
+        except RunFileError as err:
+            raise SweepError(str(err)) from None
+    return "partial"
 
 
 def _differences(a: object, b: object, prefix: str = "") -> list[str]:
@@ -138,26 +178,45 @@ def execute(run: RunSpec, report: Callable[[str, int, int], None] | None = None)
 
     ``report(name, start_step, step)`` is called after each evaluation.
     """
-    from hel_torch.train import CONFIG, FINAL_METRICS, Trainer, resume_run
+    from hel_torch.train import Trainer, resume_run, write_run_files
 
     run_dir = Path(run.run_dir)
-    if (run_dir / FINAL_METRICS).is_file():
-        return json.loads((run_dir / FINAL_METRICS).read_text())
+    final = read_final_metrics(run_dir)
+    if final is not None:
+        return final
+    # The sweep's settings as they are now: the same as the run's own (status checked), with paths that hold here.
+    config = from_dict(TrainConfig, run.config, source=str(run_dir / CONFIG))
     if (run_dir / CONFIG).is_file():
-        trainer = resume_run(run_dir)
+        trainer = resume_run(run_dir, config)
     else:
-        config = from_dict(TrainConfig, run.config, source=str(run_dir / CONFIG))
         trainer = Trainer(config, run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / CONFIG).write_text(yaml.safe_dump(run.config, sort_keys=False))
+        write_run_files(run_dir, config)
     start = trainer.step
     on_eval = None if report is None else (lambda step: report(run.name, start, step))
     return trainer.train(on_eval=on_eval)
 
 
-def _execute_reporting(run: RunSpec, messages: queue.Queue | None) -> dict:
+_messages: multiprocessing.Queue | None = None  # in a local worker: where its progress goes
+
+
+def _start_worker(messages: multiprocessing.Queue, parent: int) -> None:
+    """A local worker's start: where to send progress, and a watchdog that ends the worker once the sweep's
+    process is gone (``kill -9`` gives it no chance to stop its workers, which would run on for hours)."""
+    global _messages
+    _messages = messages
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True, name="exit-with-parent").start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    while os.getppid() == parent:  # an orphan is adopted by another process
+        time.sleep(0.5)
+    os._exit(1)  # the run's files are written atomically: it resumes from its last checkpoint
+
+
+def _execute_reporting(run: RunSpec) -> dict:
     """The local worker: :func:`execute`, with its progress sent to the parent's queue."""
-    return execute(run, None if messages is None else lambda *event: messages.put(event))
+    return execute(run, lambda *event: _messages.put(event))
 
 
 class Progress:
@@ -204,8 +263,9 @@ def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers before they import torch
     context = multiprocessing.get_context("spawn")
     failures: dict[str, str] = {}
-    with context.Manager() as manager, ProcessPoolExecutor(workers, mp_context=context) as pool:
-        messages = manager.Queue()
+    messages = context.Queue()  # handed to each worker as it starts (a queue cannot travel with a task)
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(messages, os.getpid()))
+    with pool:
         stop = threading.Event()
 
         def listen() -> None:
@@ -217,7 +277,7 @@ def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str
 
         listener = threading.Thread(target=listen, daemon=True)
         listener.start()
-        pending = {pool.submit(_execute_reporting, run, messages): run for run in runs}
+        pending = {pool.submit(_execute_reporting, run): run for run in runs}
         try:
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -269,14 +329,12 @@ def run_ray(runs: list[RunSpec], address: str | None, workers: int, progress: Pr
 
 def summary(runs: list[RunSpec]) -> str:
     """Final visited states and model accuracy per domain and explorer (mean ± sd over seeds)."""
-    from hel_torch.train import FINAL_METRICS
-
     lines = []
     groups: dict[tuple[str, str], list[dict]] = {}
     for run in runs:
-        path = Path(run.run_dir) / FINAL_METRICS
-        if path.is_file():
-            groups.setdefault((run.domain, run.explorer), []).append(json.loads(path.read_text()))
+        final = read_final_metrics(run.run_dir)
+        if final is not None:
+            groups.setdefault((run.domain, run.explorer), []).append(final)
     for (domain, explorer), finals in groups.items():
         visited = np.array([m["explore/visited_states"] for m in finals])
         accuracy = np.array([m["model/accuracy"] for m in finals])
@@ -288,13 +346,36 @@ def summary(runs: list[RunSpec]) -> str:
 
 
 def run_sweep(config: SweepConfig, progress: bool = True) -> dict[str, str]:
-    """Run every unfinished run of the sweep; returns the failures (run dir -> error)."""
+    """Run every unfinished run of the sweep; returns the failures (run dir -> error).
+
+    Holds the lock of ``sweep.out_dir`` throughout; SweepError if another process holds it.
+    """
+    out = Path(config.sweep.out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(out / LOCK_FILE)
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise SweepError(
+            f"{out}: another hel-sweep is running on this directory (it holds {out / LOCK_FILE}); "
+            "wait for it to end, or use another sweep.out_dir"
+        ) from None
+    except OSError as err:
+        raise SweepError(f"cannot write in {out}: {err.strerror or err}") from None
+    try:
+        return _run_locked(config, out, progress)
+    finally:
+        lock.release()
+
+
+def _run_locked(config: SweepConfig, out: Path, progress: bool) -> dict[str, str]:
     runs = plan_runs(config)
     states = [status(run) for run in runs]
     todo = [run for run, state in zip(runs, states) if state != "done"]
-    out = Path(config.sweep.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / SWEEP_FILE).write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    try:
+        atomic_write_text(out / SWEEP_FILE, yaml.safe_dump(to_dict(config), sort_keys=False))
+    except RunFileError as err:
+        raise SweepError(str(err)) from None
     print(
         f"hel-sweep: {len(runs)} runs in {out}: {states.count('done')} done, {states.count('partial')} to resume, "
         f"{states.count('new')} new; engine {config.sweep.engine}, {config.sweep.workers} workers",

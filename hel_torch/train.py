@@ -4,17 +4,20 @@
     hel-train --resume runs/HouseholdExplore-10x10-v0__surprise__3__1765530000
 
 Writes ``runs/<env>__<agent>__<seed>__<time>/``: TensorBoard events, ``config.yaml`` (the
-resolved config), ``checkpoint.pt`` (written atomically every ``run.checkpoint_every`` steps) and,
-when the run ends, ``final_metrics.json``. A bad config, override or map is one line on stderr
-and exit code 2.
+resolved config), ``map.sha256`` (the map's content), ``checkpoint.pt`` (every ``run.checkpoint_every``
+steps, with its checksum) and, when the run ends, ``final_metrics.json``; every one of them atomically
+(:mod:`hel_torch.runfiles`). A bad config, override or map, a damaged checkpoint or an output
+directory that is full or not writable is one line on stderr and exit code 2. ``--resume`` of a
+finished run says so and leaves it untouched (exit code 0: the run is complete, as asked).
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
-import os
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -31,13 +34,24 @@ import hel_torch  # noqa: F401  (registers the environments)
 from hel_torch.agent import ExplorationAgent
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
-from hel_torch.envs import MapError
+from hel_torch.envs import BUILTIN_MAPS, ENV_IDS, MapError
+from hel_torch.envs.gridmap import builtin_map_path
 from hel_torch.envs.render import draw_policy, draw_world
 from hel_torch.evaluation import ModelEvaluator
+from hel_torch.runfiles import (
+    CHECKPOINT,
+    CONFIG,
+    FINAL_METRICS,
+    MAP_DIGEST,
+    RunFileError,
+    atomic_write_text,
+    file_digest,
+    read_checked,
+    read_final_metrics,
+    write_checked,
+)
 
-CHECKPOINT = "checkpoint.pt"
-CONFIG = "config.yaml"
-FINAL_METRICS = "final_metrics.json"
+EVENTS_GLOB = "events.out.tfevents.*"
 
 
 def make_env(config: TrainConfig) -> gym.Env:
@@ -45,6 +59,31 @@ def make_env(config: TrainConfig) -> gym.Env:
     if config.env.map_file is not None:
         kwargs["map_file"] = config.env.map_file
     return gym.make(config.env.id, **kwargs)
+
+
+def map_digest(env_id: str, map_file: str | None) -> str | None:
+    """The sha256 of the map file the run explores (its own ``env.map_file``, or the env id's built-in map).
+
+    Runs are compared by it, not by the map's path: a map edited in place is another experiment, and the same map
+    reached by another path is the same one. None for an env that is not built from one of our map files.
+    """
+    if map_file is None:
+        map_file = ENV_IDS.get(env_id, (None, None))[1]
+        if map_file is None:
+            return None
+    path = builtin_map_path(map_file) if map_file in BUILTIN_MAPS else Path(map_file)
+    try:
+        return file_digest(path)
+    except OSError as err:
+        raise MapError(f"{path}: cannot read map file ({err.strerror or err})") from None
+
+
+def write_run_files(run_dir: Path, config: TrainConfig) -> None:
+    """``map.sha256`` then ``config.yaml``, the file that makes ``run_dir`` a run (so it comes last)."""
+    digest = map_digest(config.env.id, config.env.map_file)
+    if digest is not None:
+        atomic_write_text(run_dir / MAP_DIGEST, digest + "\n")
+    atomic_write_text(run_dir / CONFIG, yaml.safe_dump(to_dict(config), sort_keys=False))
 
 
 def new_run_dir(config: TrainConfig) -> Path:
@@ -115,10 +154,25 @@ def write_run_header(writer: SummaryWriter, config: TrainConfig) -> None:
     writer.add_custom_scalars(DASHBOARD)
 
 
-def atomic_save(obj: object, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def save_checkpoint(state: dict, path: Path) -> None:
+    """``torch.save`` of ``state`` into memory, then written with its sha256 and atomically: a kill, a full disk or
+    a read-only directory leaves the previous checkpoint (and no ``.tmp``), never part of a new one."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_checked(path, buffer.getbuffer())
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint written by :func:`save_checkpoint`; RunFileError in one line if it is damaged, truncated,
+    empty or not one (a run resumed from wrong numbers would end with wrong metrics and no error)."""
+    payload = read_checked(path)
+    try:
+        state = torch.load(io.BytesIO(payload), weights_only=False)
+    except Exception as err:  # the checksum matched: a file of another version of this code
+        raise RunFileError(f"{path}: cannot load checkpoint ({type(err).__name__}: {err})".splitlines()[0]) from None
+    if not isinstance(state, dict):
+        raise RunFileError(f"{path}: not a hel_torch checkpoint")
+    return state
 
 
 class Trainer:
@@ -137,6 +191,9 @@ class Trainer:
         self.agent.start(self.cell)
         self.window_surprise = 0.0
         self.window_steps = 0
+        # The metrics of the last evaluation, kept in checkpoints: a run killed after its last checkpoint but
+        # before final_metrics.json ends with them on resume (its surprise window was spent by that evaluation).
+        self.last_metrics: dict[str, float] = {}
 
     @property
     def step(self) -> int:
@@ -150,6 +207,7 @@ class Trainer:
             "env_rng": self.env.unwrapped.np_random.bit_generator.state,
             "agent": self.agent.state_dict(),
             "window": (self.window_surprise, self.window_steps),
+            "last_metrics": self.last_metrics,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -158,9 +216,10 @@ class Trainer:
         self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]
         self.agent.load_state_dict(state["agent"])
         self.window_surprise, self.window_steps = state["window"]
+        self.last_metrics = dict(state["last_metrics"])
 
     def checkpoint(self) -> None:
-        atomic_save(self.state_dict(), self.run_dir / CHECKPOINT)
+        save_checkpoint(self.state_dict(), self.run_dir / CHECKPOINT)
 
     # -- logging -------------------------------------------------------------------------------
     def metrics(self) -> dict[str, float]:
@@ -223,12 +282,15 @@ class Trainer:
             raise ValueError("Trainer.train writes a run: give Trainer a run_dir, or use start_run(config)")
         cfg = self.config.run
         resumed = self.step > 0
+        if not resumed:  # killed before its first checkpoint: it starts over, so its old events would repeat steps
+            for events in self.run_dir.glob(EVENTS_GLOB):
+                events.unlink()
         # Events after the checkpoint's step were written by the killed process after it saved;
         # TensorBoard drops them (purge_step) so that the resumed run writes each step once.
         writer = SummaryWriter(str(self.run_dir), purge_step=self.step + 1 if resumed else None)
         if not resumed:
             write_run_header(writer, self.config)
-            self.log(writer, sps=0.0)
+            self.last_metrics = self.log(writer, sps=0.0)
         bar = tqdm(
             total=cfg.total_steps,
             initial=self.step,
@@ -238,7 +300,6 @@ class Trainer:
             mininterval=1.0,
         )
         clock, clock_step = time.perf_counter(), self.step
-        metrics: dict[str, float] = {}
         while self.step < cfg.total_steps:
             action = self.agent.act(self.cell)
             next_cell, *_ = self.env.step(action)
@@ -248,7 +309,7 @@ class Trainer:
             bar.update(1)
             if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
                 sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)
-                metrics = self.log(writer, sps)
+                metrics = self.last_metrics = self.log(writer, sps)
                 bar.set_postfix(
                     SPS=f"{sps:,.0f}",
                     visited=int(metrics["explore/visited_states"]),
@@ -262,28 +323,38 @@ class Trainer:
                 self.checkpoint()
         bar.close()
         writer.close()
-        if not metrics:
-            metrics = self.metrics()
-        metrics = {**metrics, "step": self.step}
-        (self.run_dir / FINAL_METRICS).write_text(json.dumps(metrics, indent=2) + "\n")
+        metrics = {**(self.last_metrics or self.metrics()), "step": self.step}
+        atomic_write_text(self.run_dir / FINAL_METRICS, json.dumps(metrics, indent=2) + "\n")
         return metrics
 
 
 def start_run(config: TrainConfig) -> Trainer:
     """A new run: a fresh directory with the resolved config in it."""
     trainer = Trainer(config)  # builds the env first, so a bad map leaves no directory behind
-    trainer.run_dir = new_run_dir(config)
-    (trainer.run_dir / CONFIG).write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    try:
+        trainer.run_dir = new_run_dir(config)
+    except OSError as err:
+        raise RunFileError(f"cannot create a run directory in {config.run.out_dir}: {err.strerror or err}") from None
+    try:
+        write_run_files(trainer.run_dir, config)
+    except RunFileError:
+        shutil.rmtree(trainer.run_dir, ignore_errors=True)  # a directory without its config is not a run
+        raise
     return trainer
 
 
-def resume_run(run_dir: Path) -> Trainer:
-    """A killed run, continued from its last checkpoint (or from scratch if it never wrote one)."""
-    config = load_config(TrainConfig, run_dir / CONFIG)
+def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
+    """A killed run, continued from its last checkpoint (or from scratch if it never wrote one).
+
+    ``config`` defaults to the run's own ``config.yaml``; a sweep passes the same settings as it has them now (its
+    paths may have moved). A damaged checkpoint is a RunFileError, not a run resumed from wrong numbers.
+    """
+    if config is None:
+        config = load_config(TrainConfig, run_dir / CONFIG)
     trainer = Trainer(config, run_dir)
     checkpoint = run_dir / CHECKPOINT
     if checkpoint.exists():
-        trainer.load_state_dict(torch.load(checkpoint, weights_only=False))
+        trainer.load_state_dict(load_checkpoint(checkpoint))
     return trainer
 
 
@@ -299,17 +370,27 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError("--resume takes the run's own config; drop --config and overrides")
             if not (args.resume / CONFIG).is_file():
                 raise ConfigError(f"--resume {args.resume}: not a run directory (no {CONFIG})")
+            if read_final_metrics(args.resume) is not None:
+                print(f"hel-train: {args.resume} is finished ({FINAL_METRICS}); left as it is", file=sys.stderr)
+                return 0
             trainer = resume_run(args.resume)
         else:
             trainer = start_run(load_config(TrainConfig, args.config, args.overrides))
-    except (ConfigError, MapError) as err:
+    except (ConfigError, MapError, RunFileError) as err:
         print(f"hel-train: {err}", file=sys.stderr)
         return 2
     except gym.error.Error as err:
         print(f"hel-train: env.id: {err}", file=sys.stderr)
         return 2
     print(f"hel-train: writing {trainer.run_dir}", file=sys.stderr)
-    metrics = trainer.train()
+    try:
+        metrics = trainer.train()
+    except RunFileError as err:
+        print(f"hel-train: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # the TensorBoard events
+        print(f"hel-train: cannot write in {trainer.run_dir}: {err.strerror or err}", file=sys.stderr)
+        return 2
     summary = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k.startswith(("model/", "explore/visited_s")))
     print(f"hel-train: done after {metrics['step']} steps: {summary}", file=sys.stderr)
     return 0

@@ -10,12 +10,11 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
-from hel_torch.train import Trainer, new_run_dir
+from hel_torch.train import Trainer, load_checkpoint, new_run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -149,7 +148,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, agent):
     checkpoint = None
     while time.time() < deadline and proc.poll() is None:
         runs = list((tmp_path / "killed").glob("*/checkpoint.pt")) if (tmp_path / "killed").exists() else []
-        if runs and torch.load(runs[0], weights_only=False)["agent"]["steps"] >= 2000:
+        if runs and load_checkpoint(runs[0])["agent"]["steps"] >= 2000:
             checkpoint = runs[0]
             break
         time.sleep(0.05)
