@@ -19,6 +19,7 @@ import json
 import math
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -358,6 +359,13 @@ def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
     return trainer
 
 
+def _quiet_write_errors(args: threading.ExceptHookArgs) -> None:
+    """TensorBoard writes events from a thread of its own: an OSError there (a full disk) comes back to the main
+    thread with the next event, which reports it in one line, so the thread's traceback is not printed."""
+    if not issubclass(args.exc_type, OSError):
+        threading.__excepthook__(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="hel-train", description="One Surprise-HEL exploration run.")
     parser.add_argument("--config", type=Path, help="YAML run config (defaults for everything it omits)")
@@ -383,6 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hel-train: env.id: {err}", file=sys.stderr)
         return 2
     print(f"hel-train: writing {trainer.run_dir}", file=sys.stderr)
+    threading.excepthook = _quiet_write_errors
     try:
         metrics = trainer.train()
     except RunFileError as err:

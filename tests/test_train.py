@@ -1,8 +1,11 @@
 """hel-train end to end: event files, determinism, kill and resume, bad input, m(s, a) -> 1."""
 
+import errno
+import fnmatch
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,7 +17,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
-from hel_torch.train import Trainer, load_checkpoint, new_run_dir
+from hel_torch.runfiles import RunFileError, atomic_write_text
+from hel_torch.train import Trainer, load_checkpoint, new_run_dir, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -246,3 +250,150 @@ def test_train_without_a_run_directory_says_so_and_writes_nothing(tmp_path, monk
     with pytest.raises(ValueError, match="give Trainer a run_dir, or use start_run"):
         trainer.train()
     assert list(tmp_path.iterdir()) == []
+
+
+# -- nothing lost, nothing silently wrong -------------------------------------------------------------------------
+
+
+def copy_run(run_dir: Path, to: Path) -> Path:
+    return Path(shutil.copytree(run_dir, to / run_dir.name))
+
+
+def contents(run_dir: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(run_dir.iterdir())}
+
+
+def one_line(out: subprocess.CompletedProcess) -> str:
+    assert "Traceback" not in out.stderr, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_resuming_a_finished_run_leaves_it_untouched(smoke_run, tmp_path):
+    run = copy_run(smoke_run, tmp_path)
+    before = contents(run)
+    out = hel_train("--resume", run)
+    assert one_line(out) == f"hel-train: {run} is finished (final_metrics.json); left as it is"
+    assert contents(run) == before  # final_metrics.json not rewritten, no new event file
+
+
+@pytest.mark.parametrize("final", ["missing", "empty", "garbage"])
+def test_a_run_killed_before_its_final_metrics_ends_with_the_same_numbers(smoke_run, tmp_path, final):
+    """Killed (or the disk full) after the last checkpoint but before final_metrics.json, or that file left empty
+    by an older version: the run is not finished, and resuming it writes the metrics of the uninterrupted run
+    (intrinsic/surprise included: its window was spent by the last evaluation, the checkpoint keeps the result)."""
+    run = copy_run(smoke_run, tmp_path)
+    path = run / "final_metrics.json"
+    expected = json.loads(path.read_text())
+    assert expected["intrinsic/surprise"] > 0
+    {"missing": path.unlink, "empty": lambda: path.write_bytes(b""), "garbage": lambda: path.write_text("{\"st")}[
+        final
+    ]()
+    hel_train("--resume", run)
+    assert json.loads(path.read_text()) == expected
+
+
+def damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "flipped":  # 200 bytes in the middle of the tensors, as a bad disk or a bad copy would
+        middle = len(data) // 2
+        data[middle : middle + 200] = bytes(b ^ 0xFF for b in data[middle : middle + 200])
+    elif how == "truncated":
+        data = data[: len(data) // 2]
+    elif how == "empty":
+        data = bytearray()
+    else:
+        data = bytearray(os.urandom(len(data)))
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["flipped", "truncated", "empty", "garbage"])
+def test_a_damaged_checkpoint_is_refused_in_one_line(smoke_run, tmp_path, how):
+    run = copy_run(smoke_run, tmp_path)
+    (run / "final_metrics.json").unlink()
+    damage(run / "checkpoint.pt", how)
+    out = hel_train("--resume", run, check=False)
+    assert out.returncode == 2
+    line = one_line(out)
+    assert line.startswith(f"hel-train: {run / 'checkpoint.pt'}: ") and "remove it" in line, line
+    assert not (run / "final_metrics.json").exists()
+
+
+def test_a_run_killed_before_its_first_checkpoint_logs_each_step_once(smoke_run, tmp_path):
+    """Config and events but no checkpoint is what a run killed before its first checkpoint leaves: resumed, it
+    starts over, and its old events are dropped instead of logging steps 0.. twice."""
+    run = copy_run(smoke_run, tmp_path)
+    (run / "checkpoint.pt").unlink()
+    (run / "final_metrics.json").unlink()
+    hel_train("--resume", run)
+    resumed, whole = scalars(run), scalars(smoke_run)
+    resumed.pop("charts/SPS"), whole.pop("charts/SPS")
+    assert resumed == whole  # each step once (lists of (step, value), duplicates included), the same values
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_tmp(tmp_path):
+    """/dev/full answers every write with ENOSPC, as a full disk does: the checkpoint's temporary file is made
+    to land there."""
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    trainer = start_run(load_config(TrainConfig, SMOKE, [f"run.out_dir={tmp_path}", "run.progress=false"]))
+    run = trainer.run_dir
+    (run / "checkpoint.pt.tmp").symlink_to("/dev/full")
+    out = hel_train("--resume", run, check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1] == (
+        f"hel-train: cannot write {run / 'checkpoint.pt'}: {os.strerror(errno.ENOSPC)}"
+    )
+    assert not (run / "checkpoint.pt.tmp").exists() and not (run / "checkpoint.pt.tmp").is_symlink()
+    assert not (run / "checkpoint.pt").exists() and not (run / "final_metrics.json").exists()
+
+
+def in_tmpfs(mount_options: str, mount_point: Path, command: str) -> str:
+    """``command`` run with a fresh tmpfs at ``mount_point`` (a mount namespace of its own: no root needed where
+    user namespaces are allowed); returns its output. Skips the test where tmpfs cannot be mounted."""
+    mount_point.mkdir()
+    mount = f"mount -t tmpfs -o {mount_options} tmpfs {mount_point}"
+    probe = subprocess.run(["unshare", "-rm", "sh", "-c", mount], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {probe.stderr.strip()}")
+    script = f"{mount} && {command}"
+    return subprocess.run(["unshare", "-rm", "sh", "-c", script], capture_output=True, text=True, cwd=ROOT).stdout
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ("size=128k", "hel-train: cannot write {runs}/FourRooms-v0__surprise__0__*/checkpoint.pt: {ENOSPC}"),
+        ("ro", "hel-train: cannot create a run directory in {runs}: {EROFS}"),
+    ],
+)
+def test_a_full_or_read_only_output_directory_is_one_line(tmp_path, options, message):
+    """A real full (128 KiB: the first checkpoint does not fit) or read-only file system under run.out_dir."""
+    disk = tmp_path / "disk"
+    train = f"{sys.executable} -m hel_torch.train --config {SMOKE} run.out_dir={disk}/runs run.progress=false"
+    output = in_tmpfs(options, disk, f"{train} 2>&1; echo rc=$?; find {disk} -name '*.tmp'")
+    lines = output.strip().splitlines()
+    assert lines[-1] == "rc=2" and "Traceback" not in output, output  # and find listed no .tmp file
+    expected = message.format(runs=disk / "runs", ENOSPC=os.strerror(errno.ENOSPC), EROFS=os.strerror(errno.EROFS))
+    assert fnmatch.fnmatchcase(lines[-2], expected), output
+
+
+def test_an_output_directory_under_a_file_is_one_line(tmp_path):
+    (tmp_path / "file").write_text("")
+    out = hel_train("--config", SMOKE, f"run.out_dir={tmp_path / 'file' / 'runs'}", check=False)
+    assert out.returncode == 2
+    assert one_line(out) == (
+        f"hel-train: cannot create a run directory in {tmp_path / 'file' / 'runs'}: {os.strerror(errno.ENOTDIR)}"
+    )
+
+
+def test_atomic_write_keeps_the_old_file_when_the_new_one_cannot_be_written(tmp_path):
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    path = tmp_path / "final_metrics.json"
+    atomic_write_text(path, "old\n")
+    (tmp_path / "final_metrics.json.tmp").symlink_to("/dev/full")
+    with pytest.raises(RunFileError, match=f"^cannot write {path}: {os.strerror(errno.ENOSPC)}$"):
+        atomic_write_text(path, "new\n" * 100_000)
+    assert path.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["final_metrics.json"]
