@@ -1,7 +1,9 @@
 """hel-sweep: every explorer runs, a killed sweep resumes without redoing finished runs, Ray, bad input."""
 
+import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -9,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from hel_torch.configtools import load_config
 from hel_torch.sweep import EXPLORER_NAMES, SweepConfig, SweepError, plan_runs, run_sweep, status
@@ -148,3 +151,104 @@ def test_an_interrupted_sweep_says_so_in_one_line(monkeypatch, capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("hel-sweep: interrupted after") and err.endswith("the same command resumes")
     assert "Traceback" not in err
+
+
+# -- nothing lost, nothing silently wrong -------------------------------------------------------------------------
+
+TINY = ["sweep.seeds=1", "sweep.explorers=[random]", "train.run.total_steps=50", "train.eval.every=50"]
+TINY_RUN = Path("FourRooms-v0") / "random" / "seed_0"
+
+
+def tiny_sweep(out_dir: Path | str, *overrides: str) -> SweepConfig:
+    return load_config(SweepConfig, SMOKE_SWEEP, [f"sweep.out_dir={out_dir}", *TINY, *overrides])
+
+
+def test_a_sweep_reached_by_another_path_or_moved_resumes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert run_sweep(tiny_sweep("sweep"), progress=False) == {}
+    (run,) = plan_runs(tiny_sweep(tmp_path / "sweep"))  # absolute instead of relative
+    assert status(run) == "done"
+    (tmp_path / "sweep").rename(tmp_path / "moved")
+    (run,) = plan_runs(tiny_sweep(tmp_path / "moved"))
+    assert status(run) == "done"
+
+
+def test_a_map_edited_in_place_is_another_experiment(tmp_path):
+    """Runs are compared by their map's content: the same file edited is refused, the same map elsewhere is not."""
+    map_file = tmp_path / "rooms.txt"
+    map_file.write_text((ROOT / "hel_torch" / "envs" / "maps" / "fourrooms.txt").read_text())
+    out = tmp_path / "sweep"
+    assert run_sweep(tiny_sweep(out, f"train.env.map_file={map_file}"), progress=False) == {}
+    copy = tmp_path / "copy" / "rooms.txt"
+    copy.parent.mkdir()
+    shutil.copy(map_file, copy)
+    (run,) = plan_runs(tiny_sweep(out, f"train.env.map_file={copy}"))
+    assert status(run) == "done"
+    map_file.write_text(map_file.read_text().replace("#S....#", "#.S...#"))  # the start moved one cell
+    (run,) = plan_runs(tiny_sweep(out, f"train.env.map_file={map_file}"))
+    with pytest.raises(SweepError, match=r"holds a run with other settings \(the map's content, map.sha256\)"):
+        status(run)
+
+
+def test_an_empty_final_metrics_is_not_a_finished_run(tmp_path):
+    """A final_metrics.json left empty (a full disk, with an older version) is resumed from the run's last
+    checkpoint, to the same numbers, instead of counting as done and crashing every later sweep."""
+    assert run_sweep(tiny_sweep(tmp_path), progress=False) == {}
+    final = tmp_path / TINY_RUN / "final_metrics.json"
+    expected = json.loads(final.read_text())
+    final.write_bytes(b"")
+    result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", *TINY)
+    assert "0 done, 1 to resume, 0 new" in result.stderr and "Traceback" not in result.stderr
+    assert json.loads(final.read_text()) == expected
+
+
+def test_a_damaged_checkpoint_stops_the_sweep_in_one_line(tmp_path):
+    assert run_sweep(tiny_sweep(tmp_path), progress=False) == {}
+    run = tmp_path / TINY_RUN
+    (run / "final_metrics.json").unlink()
+    checkpoint = run / "checkpoint.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:-100])
+    result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", *TINY, check=False)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.startswith(f"hel-sweep: {checkpoint}: damaged")
+
+
+def test_a_sweep_is_refused_on_a_directory_another_sweep_holds(tmp_path):
+    lock = FileLock(tmp_path / "sweep.lock")
+    with lock.acquire(timeout=0):
+        result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", *TINY, check=False)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.startswith(f"hel-sweep: {tmp_path}: another hel-sweep is running on this directory")
+    assert not (tmp_path / TINY_RUN).exists()
+    hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", *TINY)  # the lock released: it runs
+
+
+def test_kill_9_of_a_sweep_ends_its_workers_and_frees_its_directory(tmp_path):
+    """A second sweep on the directory of a running one is refused; SIGKILL of the running one (its process only,
+    not its group) ends its workers too, and the directory can be swept again."""
+    psutil = pytest.importorskip("psutil")
+    args = ["--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", "sweep.seeds=2", "sweep.explorers=[surprise]"]
+    args += ["sweep.workers=2", "train.run.total_steps=1000000", "train.eval.images=false"]
+    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", *args]
+    process = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    started = [tmp_path / "FourRooms-v0" / "surprise" / f"seed_{k}" / "config.yaml" for k in (0, 1)]
+    descendants = []
+    try:
+        deadline = time.monotonic() + 120
+        while not all(p.exists() for p in started) and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.1)
+        assert all(p.exists() for p in started), "the workers did not start their runs"
+        second = hel_sweep(*args, check=False)
+        assert second.returncode == 2 and "another hel-sweep is running on this directory" in second.stderr
+        descendants = psutil.Process(process.pid).children(recursive=True)
+        assert len(descendants) >= 2
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait()
+        _, alive = psutil.wait_procs(descendants, timeout=60)
+        assert not alive, f"still running after the sweep was killed: {[p.cmdline() for p in alive]}"
+        with FileLock(tmp_path / "sweep.lock").acquire(timeout=0):
+            pass
+    finally:  # nothing left running, whatever failed
+        for leftover in [process, *descendants]:
+            with contextlib.suppress(psutil.Error, OSError):
+                psutil.Process(leftover.pid).kill()
