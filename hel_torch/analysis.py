@@ -12,7 +12,9 @@ A *run* is a directory written by ``hel-train``: ``config.yaml`` plus TensorBoar
 ``final_metrics.json`` once it finished. Runs are found recursively, so a sweep may nest them
 (``root/<domain>/<explorer>/seed_3/``). A run's *explorer* is its config's ``agent`` and its *domain*
 the environment id without the namespace (``HouseholdExplore-10x10-v0``), with the map file's name
-appended when the run used one. Runs of one explorer on one domain are the seeds of one curve.
+appended when the run used one, and the settings it differs in from other runs of that domain
+(``FourRooms-v0 [env.slip=0.1]``): runs with other settings, or on another version of a map file, are another
+experiment, never averaged with the others. Runs of one explorer on one domain are the seeds of one curve.
 
 Where the paper leaves the statistics open, we read it as follows (each reading is repeated where it is coded):
 
@@ -28,6 +30,7 @@ Where the paper leaves the statistics open, we read it as follows (each reading 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import re
 import warnings
@@ -42,10 +45,10 @@ import numpy as np
 import yaml
 from scipy import stats
 
-# File names that hel_torch.train writes in a run directory (repeated here so that analysing runs does not
-# import the trainer and torch).
-CONFIG_FILE = "config.yaml"
-FINAL_METRICS_FILE = "final_metrics.json"
+from hel_torch.runfiles import CONFIG as CONFIG_FILE
+from hel_torch.runfiles import FINAL_METRICS as FINAL_METRICS_FILE
+from hel_torch.runfiles import read_final_metrics, read_map_digest
+
 EVENTS_GLOB = "events.out.tfevents.*"
 
 HEL = "surprise_hel"
@@ -100,8 +103,12 @@ _BATCH_ELEMENTS = 4_000_000
 # tag's points. Images and tensors are not needed for curves; one of each is kept.
 _SCALARS_IN_FULL = {"scalars": 0, "images": 1, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
 _IMAGES_IN_FULL = {"scalars": 1, "images": 0, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
-# Config keys that may differ between the seeds of one curve without making them different experiments.
+# Config keys that may differ between the seeds of one curve without making them different experiments (the
+# explorer and the domain are the curve's own; the map is compared by its content, not its path).
 _BOOKKEEPING_KEYS = (
+    "agent",
+    "env.id",
+    "env.map_file",
     "seed",
     "run.out_dir",
     "run.progress",
@@ -126,10 +133,6 @@ class UnfinishedRunsWarning(AnalysisWarning):
 
 class NotARunWarning(AnalysisWarning):
     """Directories with a config.yaml and events that hel-train did not write (e.g. hel-plan's) were left out."""
-
-
-class MixedConfigWarning(AnalysisWarning):
-    """The runs averaged into one curve differ in a setting other than the seed."""
 
 
 class Series(NamedTuple):
@@ -304,21 +307,22 @@ def load_run(run_dir: str | Path) -> Run:
     except (TypeError, ValueError) as err:
         raise AnalysisError(f"{run_dir / CONFIG_FILE}: seed is not an integer: {config.get('seed')!r}") from err
     scalars, image_tags = read_scalars(run_dir)
-    finished = (run_dir / FINAL_METRICS_FILE).is_file()
+    finished = read_final_metrics(run_dir) is not None
     return Run(run_dir, explorer, domain, seed, finished, config, scalars, image_tags)
 
 
 def load_runs(root: str | Path, *, include_unfinished: bool = False) -> list[Run]:
     """Every run below ``root``, sorted by domain, explorer (Table 1's order) and seed.
 
-    By default only finished runs (with ``final_metrics.json``) count; unfinished ones are left out with an
-    UnfinishedRunsWarning naming how many. With ``include_unfinished=True`` they are analysed too, and since
-    curves are aligned on the steps all runs of a group logged, a group is then cut at its shortest run.
+    By default only finished runs (with a readable ``final_metrics.json``) count; unfinished ones are left out
+    with an UnfinishedRunsWarning naming how many. With ``include_unfinished=True`` they are analysed too, and
+    since curves are aligned on the steps all runs of a group logged, a group is then cut at its shortest run.
+    Runs of a domain that differ in their settings get them in their domain (:func:`_split_by_settings`).
     Raises AnalysisError when no run is left, or when two runs claim the same explorer, domain and seed
-    (averaging both would count that seed twice, or mix two experiments).
+    (averaging both would count that seed twice).
     """
     dirs = find_run_dirs(root)
-    finished = [d for d in dirs if (d / FINAL_METRICS_FILE).is_file()]
+    finished = [d for d in dirs if read_final_metrics(d) is not None]
     unfinished = [d for d in dirs if d not in finished]
     if not include_unfinished:
         if not finished:
@@ -334,7 +338,7 @@ def load_runs(root: str | Path, *, include_unfinished: bool = False) -> list[Run
                 stacklevel=2,
             )
         dirs = finished
-    runs = [load_run(d) for d in dirs]
+    runs = _split_by_settings([load_run(d) for d in dirs])
     seen: dict[tuple[str, str, int], Path] = {}
     for run in runs:
         key = (run.domain, run.explorer, run.seed)
@@ -345,7 +349,6 @@ def load_runs(root: str | Path, *, include_unfinished: bool = False) -> list[Run
             )
         seen[key] = run.path
     runs.sort(key=lambda r: (domain_sort_key(r.domain), explorer_sort_key(r.explorer), r.seed))
-    _warn_mixed_configs(runs)
     return runs
 
 
@@ -359,21 +362,35 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
     return flat
 
 
-def _warn_mixed_configs(runs: Sequence[Run]) -> None:
-    """Warn when the seeds of one curve were run with different settings (say a sweep over model.lr)."""
-    for (domain, explorer), group in _groups(runs).items():
-        flats = [_flatten(run.config) for run in group]
+def _settings(run: Run) -> dict[str, object]:
+    """What makes a run the experiment it is: its config but the bookkeeping, and its map's content."""
+    settings = {k: v for k, v in _flatten(run.config).items() if k not in _BOOKKEEPING_KEYS}
+    digest = read_map_digest(run.path)
+    if digest is not None:
+        settings["map_sha256"] = digest[:8]
+    return settings
+
+
+def _split_by_settings(runs: Sequence[Run]) -> list[Run]:
+    """Runs of one domain that differ in a setting (say slip, model.lr, total steps, features or the map file's
+    content) are different experiments: each gets the settings its domain's runs differ in appended to its domain
+    (``FourRooms-v0 [model.lr=0.5]``), so that they make separate curves and Table 1 rows, never one average.
+    """
+    by_domain: dict[str, list[Run]] = defaultdict(list)
+    for run in runs:
+        by_domain[run.domain].append(run)
+    split = []
+    for domain, group in by_domain.items():
+        settings = [_settings(run) for run in group]
         # Only keys every run has: a key missing from older runs' configs came with a later version of the config,
         # not with a different experiment.
-        keys = sorted(set.intersection(*(set(flat) for flat in flats)) - set(_BOOKKEEPING_KEYS))
-        differing = [key for key in keys if len({repr(flat[key]) for flat in flats}) > 1]
-        if differing:
-            warnings.warn(
-                f"the {len(group)} runs of {explorer} on {domain} differ in {', '.join(differing)}; "
-                "they are averaged as seeds of one curve",
-                MixedConfigWarning,
-                stacklevel=3,
-            )
+        keys = sorted(set.intersection(*(set(flat) for flat in settings)))
+        differing = [key for key in keys if len({repr(flat[key]) for flat in settings}) > 1]
+        for run, flat in zip(group, settings):
+            if differing:
+                run = dataclasses.replace(run, domain=f"{domain} [{', '.join(f'{k}={flat[k]}' for k in differing)}]")
+            split.append(run)
+    return split
 
 
 def _groups(runs: Iterable[Run]) -> dict[tuple[str, str], list[Run]]:
@@ -402,9 +419,10 @@ def explorer_label(explorer: str) -> str:
 
 
 def domain_label(domain: str) -> str:
-    """``HouseholdExplore-10x10-v0`` → ``Household 10 × 10``; other domains keep their id."""
-    match = re.fullmatch(r"Household\w*-(\d+)x(\d+)-v\d+", domain)
-    return f"Household {match[1]} × {match[2]}" if match else domain
+    """``HouseholdExplore-10x10-v0`` → ``Household 10 × 10`` (settings in brackets kept); others keep their id."""
+    name, bracket, settings = domain.partition(" [")
+    match = re.fullmatch(r"Household\w*-(\d+)x(\d+)-v\d+", name)
+    return f"Household {match[1]} × {match[2]}{bracket}{settings}" if match else domain
 
 
 def explorers_of(runs: Iterable[Run]) -> list[str]:

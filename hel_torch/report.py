@@ -4,7 +4,8 @@
     hel-report runs/sweep --out reports/sweep --include-unfinished --resamples 2000
 
 Finds every run below RUNS_DIR (directories with ``config.yaml`` and TensorBoard events, nested at any
-depth), groups them by explorer and domain, and writes into ``--out``:
+depth), groups them by explorer and domain (runs of a domain with other settings, or on another version of its
+map, are another domain: ``FourRooms-v0 [env.slip=0.1]``, never averaged together), and writes into ``--out``:
 
 * ``figure4.png`` — Figure 4: model loss, model accuracy and visited states (rows) per domain (columns),
   each explorer's mean over runs with its 95% bootstrap band; panels (a)–(f) as in the paper;
@@ -112,7 +113,7 @@ def write_figure5(plan_outputs: list[Path], out: Path, *, dpi: int = 120) -> lis
 
 
 def _load(runs_dir: Path, include_unfinished: bool) -> list[analysis.Run]:
-    """load_runs, with the analysis' warnings (unfinished runs left out, mixed settings) as notes on stderr."""
+    """load_runs, with the analysis' warnings (unfinished runs, directories that are not runs) as notes on stderr."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", analysis.AnalysisWarning)
         runs = analysis.load_runs(runs_dir, include_unfinished=include_unfinished)

@@ -351,3 +351,46 @@ def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
 def test_notebook_fails_loudly_on_an_empty_directory(tmp_path, monkeypatch):
     with pytest.raises(nbclient.exceptions.CellExecutionError, match="AnalysisError.*empty directory"):
         execute_notebook(tmp_path, monkeypatch)
+
+
+def test_runs_with_other_settings_are_other_groups(sweep, tmp_path, capsys):
+    """Seeds run with another slip, or on another version of the map file, are another experiment: a group of
+    their own (labelled by the settings that differ), not averaged into the others' curves or Table 1."""
+    runs_dir = tmp_path / "runs"
+    for explorer in EXPLORERS:
+        for seed in SEEDS:
+            copy_run(sweep, "FourRooms-v0", explorer, seed, runs_dir / explorer)
+    config_path = runs_dir / "random" / "seed_1" / "config.yaml"
+    config = yaml.safe_load(config_path.read_text())
+    config["env"]["slip"] = 0.1
+    config_path.write_text(yaml.safe_dump(config, sort_keys=False))
+    runs = analysis.load_runs(runs_dir)
+    assert analysis.group_sizes(runs) == {
+        ("FourRooms-v0 [env.slip=0.2]", "surprise_hel"): 2,
+        ("FourRooms-v0 [env.slip=0.2]", "random"): 1,
+        ("FourRooms-v0 [env.slip=0.1]", "random"): 1,
+    }
+    assert hel_report([str(runs_dir), "--out", str(tmp_path / "out"), "--resamples", "100"]) == 0
+    err = capsys.readouterr().err
+    assert "random on FourRooms-v0 [env.slip=0.1] ×1" in err and "random on FourRooms-v0 [env.slip=0.2] ×1" in err
+    with open(tmp_path / "out" / "table1.csv") as file:
+        assert {row["domain"] for row in csv.DictReader(file)} == {"FourRooms-v0 [env.slip=0.2]"}
+
+    (runs_dir / "random" / "seed_1" / "map.sha256").write_text("0123456789abcdef" * 4 + "\n")  # the map edited
+    config["env"]["slip"] = 0.2
+    config_path.write_text(yaml.safe_dump(config, sort_keys=False))
+    digest = (runs_dir / "random" / "seed_0" / "map.sha256").read_text()[:8]
+    assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
+        (f"FourRooms-v0 [map_sha256={digest}]", "surprise_hel"),
+        (f"FourRooms-v0 [map_sha256={digest}]", "random"),
+        ("FourRooms-v0 [map_sha256=01234567]", "random"),
+    }
+
+
+def test_a_damaged_final_metrics_is_an_unfinished_run(sweep, tmp_path):
+    copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path)
+    damaged = copy_run(sweep, "FourRooms-v0", "random", 1, tmp_path)
+    (damaged / "final_metrics.json").write_bytes(b"")
+    with pytest.warns(analysis.UnfinishedRunsWarning, match="left out 1 unfinished run"):
+        assert [run.seed for run in analysis.load_runs(tmp_path)] == [0]
+    assert not analysis.load_run(damaged).finished

@@ -237,11 +237,11 @@ def test_kill_9_of_a_sweep_ends_its_workers_and_frees_its_directory(tmp_path):
         deadline = time.monotonic() + 120
         while not all(p.exists() for p in started) and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.1)
+        descendants = psutil.Process(process.pid).children(recursive=True)
         assert all(p.exists() for p in started), "the workers did not start their runs"
+        assert len(descendants) >= 2
         second = hel_sweep(*args, check=False)
         assert second.returncode == 2 and "another hel-sweep is running on this directory" in second.stderr
-        descendants = psutil.Process(process.pid).children(recursive=True)
-        assert len(descendants) >= 2
         os.kill(process.pid, signal.SIGKILL)
         process.wait()
         _, alive = psutil.wait_procs(descendants, timeout=60)
