@@ -49,6 +49,7 @@ from hel_torch.runfiles import (
     file_digest,
     read_checked,
     read_final_metrics,
+    read_map_digest,
     write_checked,
 )
 
@@ -348,10 +349,17 @@ def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
     """A killed run, continued from its last checkpoint (or from scratch if it never wrote one).
 
     ``config`` defaults to the run's own ``config.yaml``; a sweep passes the same settings as it has them now (its
-    paths may have moved). A damaged checkpoint is a RunFileError, not a run resumed from wrong numbers.
+    paths may have moved). A damaged checkpoint is a RunFileError, not a run resumed from wrong numbers; a map
+    file edited since the run started is a ConfigError, not a run that explored two maps.
     """
     if config is None:
         config = load_config(TrainConfig, run_dir / CONFIG)
+    recorded = read_map_digest(run_dir)
+    if recorded is not None and recorded != map_digest(config.env.id, config.env.map_file):
+        where = config.env.map_file or config.env.id
+        raise ConfigError(
+            f"{run_dir}: the map of {where} changed since the run started ({MAP_DIGEST}); start a new run"
+        )
     trainer = Trainer(config, run_dir)
     checkpoint = run_dir / CHECKPOINT
     if checkpoint.exists():

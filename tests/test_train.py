@@ -397,3 +397,16 @@ def test_atomic_write_keeps_the_old_file_when_the_new_one_cannot_be_written(tmp_
     with pytest.raises(RunFileError, match=f"^cannot write {path}: {os.strerror(errno.ENOSPC)}$"):
         atomic_write_text(path, "new\n" * 100_000)
     assert path.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["final_metrics.json"]
+
+
+def test_resuming_a_run_whose_map_was_edited_is_refused(tmp_path):
+    map_file = tmp_path / "rooms.txt"
+    map_file.write_text((ROOT / "hel_torch" / "envs" / "maps" / "fourrooms.txt").read_text())
+    config = load_config(TrainConfig, SMOKE, [f"run.out_dir={tmp_path / 'runs'}", f"env.map_file={map_file}"])
+    run = start_run(config).run_dir
+    map_file.write_text(map_file.read_text().replace("#S....#", "#.S...#"))  # the start moved one cell
+    out = hel_train("--resume", run, check=False)
+    assert out.returncode == 2
+    changed = f"the map of {map_file} changed since the run started (map.sha256); start a new run"
+    assert one_line(out) == f"hel-train: {run}: {changed}"
+    assert not list(run.glob("events.out.tfevents.*"))
