@@ -353,6 +353,8 @@ def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
     file edited since the run started is a ConfigError, not a run that explored two maps.
     """
     if config is None:
+        if (run_dir / CONFIG).stat().st_size == 0:  # load_config reads an empty file as all defaults
+            raise ConfigError(f"{run_dir / CONFIG}: empty (damaged: a run's config never is); start a new run")
         config = load_config(TrainConfig, run_dir / CONFIG)
     recorded = read_map_digest(run_dir)
     if recorded is not None and recorded != map_digest(config.env.id, config.env.map_file):

@@ -410,3 +410,14 @@ def test_resuming_a_run_whose_map_was_edited_is_refused(tmp_path):
     changed = f"the map of {map_file} changed since the run started (map.sha256); start a new run"
     assert one_line(out) == f"hel-train: {run}: {changed}"
     assert not list(run.glob("events.out.tfevents.*"))
+
+
+def test_resuming_a_run_with_an_empty_config_is_refused(smoke_run, tmp_path):
+    """An empty config.yaml (written by an older version on a full disk) is not a run of all the defaults."""
+    run = copy_run(smoke_run, tmp_path)
+    (run / "final_metrics.json").unlink()
+    (run / "config.yaml").write_bytes(b"")
+    out = hel_train("--resume", run, check=False)
+    assert out.returncode == 2
+    damaged = "empty (damaged: a run's config never is); start a new run"
+    assert one_line(out) == f"hel-train: {run / 'config.yaml'}: {damaged}"
