@@ -1,6 +1,7 @@
 """hel-sweep: every explorer runs, a killed sweep resumes without redoing finished runs, Ray, bad input."""
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -252,3 +253,11 @@ def test_kill_9_of_a_sweep_ends_its_workers_and_frees_its_directory(tmp_path):
         for leftover in [process, *descendants]:
             with contextlib.suppress(psutil.Error, OSError):
                 psutil.Process(leftover.pid).kill()
+
+
+def test_an_out_dir_that_cannot_be_written_is_one_line(tmp_path):
+    (tmp_path / "file").write_text("")
+    out_dir = tmp_path / "file" / "sweep"
+    result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={out_dir}", *TINY, check=False)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.strip() == f"hel-sweep: cannot write in {out_dir}: {os.strerror(errno.ENOTDIR)}"
