@@ -1,9 +1,9 @@
 # The paper's experiment (§5.2, Fig. 4, Table 1) on household 20x20 (3,610 cells):
-# five explorers x 100 seeds, 40,000 steps each, the same shared settings for every explorer.
+# Surprise-HEL, its ablations, the baselines and the oracle (the limit) x 100 seeds, 40,000 steps each, the same shared settings for every explorer.
 #   hel-sweep --config configs/paper_20x20.yaml
 #   hel-report runs/paper_20x20 --out docs/results/paper_20x20
 sweep:
-  explorers: [surprise_hel, surprise, ex2, count, random]
+  explorers: [surprise_hel, surprise_options, surprise, count_hel, count, ex2, random, oracle]
   domains: [hel_torch/HouseholdExplore-20x20-v0]
   seeds: 100
   workers: 2

@@ -119,7 +119,10 @@ class HierarchicalExplorer(GreedyExplorer):
     surprise of replayed transitions around o_i's goal exceeds that around the current choice
     (around the robot for a primitive, around the goal for an option); an option whose goal is
     inside the robot's own area is not a candidate, since going there shows nothing new (without
-    this rule the robot steps off a goal and the override sends it straight back).
+    this rule the robot steps off a goal and the override sends it straight back), and neither is
+    one whose goal area is known (its surprise at most ``options.known_below``): without that rule,
+    once the rooms within reach are known the override keeps comparing their leftovers and sends the
+    robot back and forth between them (dead-end chains of rooms trapped it for thousands of steps).
     """
 
     def __init__(self, reward: str = "surprise") -> None:
@@ -137,7 +140,10 @@ class HierarchicalExplorer(GreedyExplorer):
         current = cell if isinstance(choice, int) else choice.goal
         surprise = agent.area_surprise([current] + [o.goal for o in candidates])
         best = int(np.argmax(surprise[1:]))
-        return candidates[best] if surprise[1 + best] > surprise[0] else choice
+        # A known area (surprise below options.known_below) is not worth a trip, however it compares:
+        # once everything within an option's reach is known, the greedy plan over the whole map decides.
+        worth_it = surprise[1 + best] > max(surprise[0], agent.config.options.known_below)
+        return candidates[best] if worth_it else choice
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         super().after_step(agent, next_cell)

@@ -96,6 +96,12 @@ class OptionsConfig:
         help="how an area's surprise is measured (Alg. 2 l. 4): its mean r_int (exact), or over a replay sample "
         "the sampled KL(Q||P) or -log P",
     )
+    known_below: float = field_range(
+        0.1,
+        ge=0.0,
+        help="an area whose surprise (options.area_measure) is at most this is known: the override never sends the "
+        "robot there",
+    )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
     max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")
 

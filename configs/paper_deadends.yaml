@@ -1,0 +1,26 @@
+# The paper's experiment (§5.2, Fig. 4, Table 1) on DeadEnds (1,038 cells: rooms of unequal sizes, a corridor, dead-end chains of rooms):
+# Surprise-HEL, its ablations, the baselines and the oracle (the limit) x 100 seeds, 20,000 steps each, the same shared settings for every explorer.
+#   hel-sweep --config configs/paper_deadends.yaml
+#   hel-report runs/paper_deadends --out docs/results/paper_deadends
+sweep:
+  explorers: [surprise_hel, surprise_options, surprise, count_hel, count, ex2, random, oracle]
+  domains: [hel_torch/DeadEnds-v0]
+  seeds: 100
+  workers: 2
+  out_dir: runs/paper_deadends
+train:
+  env:
+    slip: 0.2
+  model:
+    features: onehot
+  planning:
+    gamma: 0.99
+    every: 100
+  options:
+    every: 1000
+  eval:
+    every: 1000
+    image_every: 20000   # map pictures at the end only (they cost about a quarter of a run's time)
+  run:
+    total_steps: 20000
+    checkpoint_every: 10000
