@@ -2,7 +2,9 @@
 
 A field whose type is a dataclass is a section (a YAML mapping); any other field is a leaf of type ``bool``, ``int``,
 ``float``, ``str``, ``Literal[...]``, a union of these such as ``X | None``, or a ``list[...]`` of one of them (bounds
-and choices then apply to each item). Everything is validated once, here, so
+and choices then apply to each item, ``min_items`` to the list). A float must be finite: NaN or infinity in a config
+is always a typo or an overflow, and would only surface as NaN metrics at the end of a run. Everything is validated
+once, here, so
 the rest of the program can trust the types; each problem is a one-line ConfigError naming its source (a file or
 ``override``), the dotted field and what is wrong, e.g. ``run.yaml: model.lr must be > 0, got -1.0``::
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import operator
 import re
 import reprlib
@@ -55,10 +58,15 @@ def field_range(
     le: Any = None,
     lt: Any = None,
     choices: Iterable[Any] | None = None,
+    min_items: int | None = None,
     help: str = "",
 ) -> Any:
-    """A dataclass field with a default, bounds and/or allowed values checked on loading, and a help string."""
+    """A dataclass field with a default, bounds and/or allowed values checked on loading, and a help string.
+
+    ``min_items`` is for list fields: e.g. 1 where an empty list would mean a command that does nothing.
+    """
     metadata = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": None if choices is None else tuple(choices)}
+    metadata["min_items"] = min_items
     metadata["help"] = help
     if isinstance(default, list):  # each instance gets its own copy of a list default
         return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
@@ -197,8 +205,13 @@ def _check(field_type: Any, value: Any, metadata: Mapping[str, Any], path: KeyPa
         raise ConfigError(f"{blame(path)}: {_dotted(path)} must be {_describe(field_type)}, got {_show(value)}")
     if converted is None:
         return None
+    min_items = metadata.get("min_items")
+    if isinstance(converted, list) and min_items is not None and len(converted) < min_items:
+        raise ConfigError(f"{blame(path)}: {_dotted(path)} must have at least {min_items} item(s), got {_show(value)}")
     for index, item in enumerate(converted if isinstance(converted, list) else [converted]):
         where = _dotted(path) + (f"[{index}]" if isinstance(converted, list) else "")
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ConfigError(f"{blame(path)}: {where} must be a finite number, got {item}")
         for name, (within, symbol) in _BOUNDS.items():
             bound = metadata.get(name)
             if bound is not None and not within(item, bound):

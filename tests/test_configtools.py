@@ -222,3 +222,37 @@ def test_top_level_list(in_tmp):
 def test_top_level_scalar(in_tmp):
     path = write(in_tmp, "just text\n")
     assert error(load_config, Top, path) == "config.yaml: the top level must be a mapping, got 'just text'"
+
+
+@pytest.mark.parametrize("text", [".inf", "-.inf", ".nan", ".NaN", "1e999", "1.0e+400"])
+def test_a_float_must_be_finite(in_tmp, text):
+    """NaN and infinity would only show up as NaN metrics at the end of a run; they are refused here."""
+    assert error(load_config, Top, None, [f"model.lr={text}"]).startswith("override: model.lr must be a finite number")
+    assert error(load_config, Top, write(in_tmp, f"model:\n  lr: {text}\n")).startswith(
+        "config.yaml: model.lr must be a finite number, got "
+    )
+
+
+def test_finite_applies_to_unbounded_floats_and_list_items():
+    @dataclass
+    class Floats:
+        scale: float = 1.0
+        weights: list[float] = field_range([1.0])
+
+    assert error(from_dict, Floats, {"scale": float("nan")}) == "config: scale must be a finite number, got nan"
+    assert error(from_dict, Floats, {"weights": [1.0, float("-inf")]}) == (
+        "config: weights[1] must be a finite number, got -inf"
+    )
+    assert from_dict(Floats, {"scale": 1e308, "weights": [-2.5]}) == Floats(1e308, [-2.5])
+
+
+def test_min_items():
+    @dataclass
+    class Sweep:
+        explorers: list[str] = field_range(["a"], min_items=1)
+        tags: list[str] = field_range([])
+
+    assert error(load_config, Sweep, None, ["explorers=[]"]) == (
+        "override: explorers must have at least 1 item(s), got []"
+    )
+    assert from_dict(Sweep, {"explorers": ["b"], "tags": []}) == Sweep(["b"], [])
