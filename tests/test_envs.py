@@ -45,9 +45,14 @@ def test_render_modes(env_id):
     world = text_env.unwrapped.world
     rows, cols = world.map.shape
     lines = text.splitlines()
-    assert len(lines) == rows and all(len(line) == cols for line in lines)
+    grid, legend = lines[:rows], lines[rows:]
+    assert all(len(line) == cols for line in grid) and legend
     r, c = world.map.start
-    assert lines[r][c] == "R"
+    assert grid[r][c] == "R" and "R=robot" in legend[-1]
+    # every goal and door by its own marker, and the legend says which label each marker is
+    for label in world.map.labels:
+        assert grid[label.row][label.col] in (label.char, "O", "X")
+        assert f"{label.char}={label.name}" in " ".join(legend).split()
 
     image_env = gym.make(env_id, render_mode="rgb_array")
     image_env.reset(seed=0)
@@ -150,3 +155,26 @@ def test_pickplace_draws_distinct_goals_and_takes_options():
         env.reset(options={"object_at": "g11"})
     with pytest.raises(ValueError, match="must differ"):
         env.reset(options={"object_at": "g2", "destination": "g2"})
+
+
+@pytest.mark.parametrize("env_id", ["hel_torch/FourRooms-v0", "hel_torch/HouseholdExplore-20x20-v0"])
+def test_policy_arrows_show_their_direction(env_id):
+    """Each primitive choice is an arrow: a shaft through the cell's centre and, at the front end, a head at
+    least three pixels wide; so the four directions cannot be confused (a bare tick from the centre could)."""
+    from hel_torch.envs.render import ARROW_RGB, POLICY_MIN_CELL_PX, draw_policy
+
+    world = gym.make(env_id).unwrapped.world
+    cells = range(0, world.n_cells, max(1, world.n_cells // 40))
+    choices = {cell: cell % 4 for cell in cells}
+    image = draw_policy(world, np.ones(world.n_cells, dtype=bool), world.start_cell, choices)
+    px = image.shape[0] // world.map.shape[0]
+    assert px >= POLICY_MIN_CELL_PX  # the 20x20 map's 4 pixels a cell would hold no head
+    for cell, action in choices.items():
+        r, c = world.rc(cell)
+        ys, xs = np.nonzero((image[r * px : (r + 1) * px, c * px : (c + 1) * px] == ARROW_RGB).all(-1))
+        dr, dc = ((-1, 0), (1, 0), (0, -1), (0, 1))[action]
+        forward = dr * (ys - px // 2) + dc * (xs - px // 2)  # how far ahead of the centre each pixel is
+        assert forward.min() < 0 < forward.max(), (cell, action)  # the shaft runs through the centre
+        widths = np.bincount(forward - forward.min())
+        widest = int(np.argmax(widths)) + forward.min()
+        assert widths.max() >= 3 and widest > 0, (cell, action)  # the head is wide, and in front

@@ -71,13 +71,22 @@ MALFORMED = {
     ),
     "unreachable subgoal": (
         replace_line(GOOD, 4, "#..#.1#").replace("A door D1\n", ""),
-        "two.txt:4: subgoal 'g1' at (row 2, col 5) is not reachable from the start",
+        "two.txt:4: goal 'g1' at column 6 is not reachable from the start",  # 1-based, as everywhere
     ),
     "unreachable cell": (POCKET, "two.txt:6: free cell at column 6 is not reachable from the start"),
     "open border": (replace_line(GOOD, 4, "...A.1#"), "two.txt:4: the border must be wall '#', found '.' at column 1"),
     "bad legend": (GOOD + "7 goal\n", "two.txt:9: legend entry must be '<char> <kind> <label>', got '7 goal'"),
     "bad kind": (GOOD.replace("1 goal g1", "1 gaol g1"), "two.txt:8: unknown kind 'gaol'; use one of goal, door"),
     "undeclared marker": (GOOD + "2 goal g2\n", "two.txt:9: label 'g2': marker '2' does not appear in the grid"),
+    "legend without a blank line": (
+        GOOD.replace("\n\nA door", "\nA door"),
+        "two.txt:6: legend line 'A door D1' was read as grid: put a blank line between the grid and the legend",
+    ),
+    "goal in a gap of a wall": (
+        replace_line(GOOD, 4, "#..1.A#").replace("A door D1", "A goal g2"),
+        "two.txt:4: goal 'g1' at column 4 is the only passage between two parts of room 1: a cell in a gap of a "
+        "wall joins two rooms, make it a door",
+    ),
     "door into one room": (
         replace_line(replace_line(GOOD, 3, "#S....#"), 4, "#..#A1#"),
         "two.txt:4: door 'D1' must join exactly two rooms, it touches 1",

@@ -23,14 +23,18 @@ Format (one file, UTF-8)::
   1, 2, ... in row-major order of their first cell (so room 1 holds the top-left free cell).
   Doorway cells belong to no room (room 0).
 * Every free cell, and so every subgoal, must be reachable from the start.
+* A goal must not be the only passage between two parts of its room (a marker put in a gap of a
+  wall): that cell joins two rooms, so it is a door, and as a goal it would silently merge them.
 
 A malformed file raises :class:`MapError` whose one-line message names the file, the line and
-the problem, e.g. ``household.txt:7: unknown character 'x' at column 12``.
+the problem, e.g. ``household.txt:7: unknown character 'x' at column 12``. Lines and columns are
+1-based, as editors count them.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import re
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +44,8 @@ import numpy as np
 WALL, FLOOR, START = "#", ".", "S"
 COMMENT = ";"
 KINDS = ("goal", "door")
+# A legend entry; recognised in the grid too, to say that the blank line before the legend is missing.
+_LEGEND_ENTRY = re.compile(rf"\S\s+({'|'.join(KINDS)})\s+\S+")
 BUILTIN_MAPS = ("household_10x10", "household_20x20", "fourrooms", "household_2x2")
 
 
@@ -53,6 +59,7 @@ class Label:
     kind: str  # "goal" or "door"
     row: int
     col: int
+    char: str = ""  # the marker in the map file
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,9 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
 
     width = len(grid[0][1])
     for number, row in grid:
+        if _LEGEND_ENTRY.fullmatch(row):
+            problem = f"legend line {row!r} was read as grid: put a blank line between the grid and the legend"
+            raise fail(number, problem)
         if len(row) != width:
             raise fail(number, f"ragged grid: row has {len(row)} characters, expected {width}")
     last_line = grid[-1][0]
@@ -179,7 +189,9 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
         if char not in found:
             raise fail(number, f"label {label!r}: marker {char!r} does not appear in the grid")
 
-    labels = tuple(Label(label, kind, found[char][0], found[char][1]) for char, (kind, label, _) in markers.items())
+    labels = tuple(
+        Label(label, kind, found[char][0], found[char][1], char) for char, (kind, label, _) in markers.items()
+    )
     door_cells = {(lab.row, lab.col) for lab in labels if lab.kind == "door"}
     room_grid = _rooms(walls, door_cells)
 
@@ -187,8 +199,7 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
     for lab in labels:
         if not reachable[lab.row, lab.col]:
             raise fail(
-                grid[lab.row][0],
-                f"subgoal {lab.name!r} at (row {lab.row}, col {lab.col}) is not reachable from the start",
+                grid[lab.row][0], f"{lab.kind} {lab.name!r} at column {lab.col + 1} is not reachable from the start"
             )
     unreachable = np.argwhere(~walls & ~reachable)
     if len(unreachable):
@@ -202,6 +213,12 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
             raise fail(line, f"door {lab.name!r} must join exactly two rooms, it touches {len(neighbours)}")
         if lab.kind == "goal" and room_grid[lab.row, lab.col] == 0:
             raise fail(line, f"goal {lab.name!r} is not inside a room")
+        if lab.kind == "goal" and _splits_room(room_grid, lab.row, lab.col):
+            raise fail(
+                line,
+                f"goal {lab.name!r} at column {lab.col + 1} is the only passage between two parts of room "
+                f"{room_grid[lab.row, lab.col]}: a cell in a gap of a wall joins two rooms, make it a door",
+            )
     return GridMap(name=name, walls=walls, start=start, labels=labels, room_grid=room_grid)
 
 
@@ -239,3 +256,24 @@ def _neighbour_rooms(room_grid: np.ndarray, row: int, col: int) -> set[int]:
     rooms = {int(room_grid[row + dr, col + dc]) for dr, dc in _MOVES}
     rooms.discard(0)
     return rooms
+
+
+def _splits_room(room_grid: np.ndarray, row: int, col: int) -> bool:
+    """Whether the room of (row, col) falls apart without that cell: its neighbours in the room are not all
+    connected around it. The search stops as soon as they are, so it rarely walks more than a few cells."""
+    room = room_grid[row, col]
+    targets = {(row + dr, col + dc) for dr, dc in _MOVES if room_grid[row + dr, col + dc] == room}
+    if len(targets) < 2:
+        return False
+    first = targets.pop()
+    seen = {first, (row, col)}
+    queue = deque([first])
+    while queue and targets:
+        r, c = queue.popleft()
+        for dr, dc in _MOVES:
+            nxt = (r + dr, c + dc)
+            if nxt not in seen and room_grid[nxt] == room:
+                seen.add(nxt)
+                targets.discard(nxt)
+                queue.append(nxt)
+    return bool(targets)

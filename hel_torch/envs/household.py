@@ -72,6 +72,9 @@ class GridEnv(gym.Env):
         self.cell = self.world.step_cell(self.cell, a, self.np_random)
         return self.cell
 
+    # What the marks of the ansi picture mean (its legend line).
+    mark_key = {"R": "robot"}
+
     def _marks(self) -> dict[int, str]:
         return {self.cell: "R"}
 
@@ -80,7 +83,7 @@ class GridEnv(gym.Env):
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":
-            return render.ansi_map(self.world, self._marks())
+            return render.ansi_map(self.world, self._marks(), self.mark_key)
         if self.render_mode == "rgb_array":
             if self._background is None:
                 self._background = render.draw_world(self.world, self.cell_px)
@@ -239,6 +242,8 @@ class PickPlaceEnv(GridEnv):
         terminated = bool(placed)
         truncated = not terminated and self.steps >= self.max_steps
         return self._obs(), float(reward), terminated, truncated, {}
+
+    mark_key = {"R": "robot", "@": "robot holding the object", "O": "object", "X": "destination"}
 
     def _marks(self) -> dict[int, str]:
         marks = {self.goal_cells[self.destination]: "X"}

@@ -6,6 +6,8 @@ reward, surprise). numpy only, so rendering never pulls in a plotting library.
 
 from __future__ import annotations
 
+import textwrap
+
 import numpy as np
 
 from hel_torch.envs.world import World
@@ -88,25 +90,56 @@ def outline_cell(image: np.ndarray, world: World, cell: int, rgb: tuple, px: int
     image[top : top + px, left + px - 1] = rgb
 
 
-def ansi_map(world: World, marks: dict[int, str]) -> str:
-    """The map as text: ``#`` wall, ``.`` free, ``D`` doorway, ``g`` goal, ``S`` start, then
-    ``marks`` (cell -> char, e.g. the robot) drawn on top."""
+def ansi_map(world: World, marks: dict[int, str], key: dict[str, str] | None = None) -> str:
+    """The map as text: ``#`` wall, ``.`` free, ``S`` start, each goal and door by its own marker
+    of the map file, then ``marks`` (cell -> char, e.g. the robot) drawn on top.
+
+    Under the grid, what the markers are (``goals: 1=g1 2=g2 ...``, ``doors: A=D1 ...``) and what
+    the marks are (``key``: char -> meaning, e.g. ``R=robot``), wrapped to the grid's width: one
+    ``g`` for every goal would not say which goal is which.
+    """
     rows, cols = world.map.shape
     chars = np.where(world.map.walls, "#", ".").astype("<U1")
-    for name, cell in world.subgoals.items():
-        r, c = world.rc(cell)
-        chars[r, c] = "D" if name in world.doors else "g"
+    for label in world.map.labels:
+        chars[label.row, label.col] = label.char or ("D" if label.kind == "door" else "g")
     r0, c0 = world.map.start
     chars[r0, c0] = "S"
     for cell, char in marks.items():
         r, c = world.rc(cell)
         chars[r, c] = char
-    return "\n".join("".join(row) for row in chars) + "\n"
+    lines = ["".join(row) for row in chars]
+    width = max(cols, 72)
+    for kind in ("goal", "door"):
+        entries = [f"{label.char}={label.name}" for label in world.map.labels if label.kind == kind and label.char]
+        if entries:
+            lines += textwrap.wrap(f"{kind}s: " + " ".join(entries), width, break_long_words=False)
+    shown = set(marks.values())
+    entries = [f"{char}={meaning}" for char, meaning in (key or {}).items() if char in shown]
+    if entries:
+        lines += textwrap.wrap(" ".join(entries), width, break_long_words=False)
+    return "\n".join(lines) + "\n"
 
 
 ARROW_RGB = (20, 20, 20)
 OUTSIDE_RGB = (200, 200, 200)
 CALL_RGB = DOOR_RGB
+# Cells of a policy picture are at least this many pixels wide, so that an arrow's head can be told from its tail.
+POLICY_MIN_CELL_PX = 9
+
+
+def arrow_mask(px: int, action: int) -> np.ndarray:
+    """``bool [px, px]``: an arrow across one cell pointing in the direction of ``action`` (0 up, 1
+    down, 2 left, 3 right): a one-pixel shaft from near one side to a filled triangular head at
+    the other, so that its direction reads at a glance (a bare tick does not)."""
+    right = np.zeros((px, px), dtype=bool)
+    margin, middle = max(1, px // 8), px // 2
+    tip = px - 1 - margin
+    head = max(2, px // 3)  # the head's length; it is twice as wide, less one pixel
+    right[middle, margin : tip + 1] = True
+    for k in range(head):
+        right[max(0, middle - k) : middle + k + 1, tip - k] = True
+    turns = {0: 1, 1: -1, 2: 2, 3: 0}  # counter-clockwise quarter turns from "right"
+    return np.rot90(right, turns[action])
 
 
 def draw_policy(
@@ -118,21 +151,17 @@ def draw_policy(
 ) -> np.ndarray:
     """An option's policy on the map: an arrow per primitive choice, a filled square where it
     calls an inner option (``choices[cell] >= 4``); cells outside ``initiation`` are greyed and
-    the goal is outlined."""
-    px = cell_px or default_cell_px(world)
+    the goal is outlined. Cells are at least :data:`POLICY_MIN_CELL_PX` pixels wide."""
+    px = cell_px or max(default_cell_px(world), POLICY_MIN_CELL_PX)
     image = draw_world(world, px)
     for cell in np.flatnonzero(~initiation):
         fill_cell(image, world, int(cell), OUTSIDE_RGB, px)
-    half = px // 2
+    masks = [arrow_mask(px, action) for action in range(4)]
     for cell, choice in choices.items():
-        r, c = world.rc(cell)
-        top, left = r * px, c * px
         if choice >= 4:
             fill_cell(image, world, cell, CALL_RGB, px, inset=px // 4)
             continue
-        dr, dc = ((-1, 0), (1, 0), (0, -1), (0, 1))[choice]
-        for t in range(half):  # a line from the centre toward the move, and a dot at its tip
-            image[top + half + dr * t, left + half + dc * t] = ARROW_RGB
-        image[top + half, left + half] = ARROW_RGB
+        r, c = world.rc(cell)
+        image[r * px : (r + 1) * px, c * px : (c + 1) * px][masks[choice]] = ARROW_RGB
     outline_cell(image, world, goal, (220, 30, 30), px)
     return image
