@@ -34,6 +34,7 @@ from hel_torch.configtools import ConfigError, load_config, to_dict
 from hel_torch.envs import MapError
 from hel_torch.envs.render import draw_policy, draw_world
 from hel_torch.evaluation import ModelEvaluator
+from hel_torch.preflight import check_env_id, check_fits
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.yaml"
@@ -41,16 +42,25 @@ FINAL_METRICS = "final_metrics.json"
 
 
 def make_env(config: TrainConfig) -> gym.Env:
+    check_env_id(config.env.id)
     kwargs = {"slip": config.env.slip}
     if config.env.map_file is not None:
         kwargs["map_file"] = config.env.map_file
     return gym.make(config.env.id, **kwargs)
 
 
+def world_name(config: TrainConfig) -> str:
+    """What the run explores: its map file's stem when it names one (the id's own map is then not used), else the
+    env id without its namespace."""
+    if config.env.map_file is not None:
+        return Path(config.env.map_file).stem
+    return config.env.id.split("/")[-1]
+
+
 def new_run_dir(config: TrainConfig) -> Path:
-    """A fresh directory ``<env>__<agent>__<seed>__<time>``; never one that exists already."""
-    env_name = config.env.id.split("/")[-1]
-    return fresh_directory(Path(config.run.out_dir) / f"{env_name}__{config.agent}__{config.seed}__{int(time.time())}")
+    """A fresh directory ``<world>__<agent>__<seed>__<time>``; never one that exists already."""
+    name = f"{world_name(config)}__{config.agent}__{config.seed}__{int(time.time())}"
+    return fresh_directory(Path(config.run.out_dir) / name)
 
 
 def fresh_directory(base: Path) -> Path:
@@ -121,6 +131,10 @@ def atomic_save(obj: object, path: Path) -> None:
     os.replace(tmp, path)
 
 
+class RunDiverged(RuntimeError):
+    """A metric of the run became NaN or infinite; the message is one line naming the tag and the step."""
+
+
 class Trainer:
     """Runs the loop of Alg. 1 for the configured explorer, from scratch or from a checkpoint."""
 
@@ -131,6 +145,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.env = make_env(config)
         self.world = self.env.unwrapped.world
+        check_fits(config, self.world)  # before the model, the evaluation set and the replay are allocated
         self.agent = ExplorationAgent(config, self.world)
         self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
         self.cell, _ = self.env.reset(seed=config.seed)
@@ -193,6 +208,11 @@ class Trainer:
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
         metrics = self.metrics()
+        # Checked here, at evaluation time, not in the step loop: a NaN learned anywhere reaches these metrics,
+        # and a run that goes on from it would only write NaN curves and final metrics that look finished.
+        for tag, value in metrics.items():
+            if not math.isfinite(value):
+                raise RunDiverged(f"{tag} is {value} at step {self.step}: the run diverged and was stopped there")
         for tag, value in metrics.items():
             writer.add_scalar(tag, value, self.step)
         writer.add_scalar("charts/SPS", sps, self.step)
@@ -292,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, help="YAML run config (defaults for everything it omits)")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a killed run in RUN_DIR")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. seed=3 model.features=compact")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may come before --config, too
     try:
         if args.resume is not None:
             if args.config is not None or args.overrides:
@@ -309,7 +329,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hel-train: env.id: {err}", file=sys.stderr)
         return 2
     print(f"hel-train: writing {trainer.run_dir}", file=sys.stderr)
-    metrics = trainer.train()
+    try:
+        metrics = trainer.train()
+    except RunDiverged as err:
+        print(f"hel-train: {trainer.run_dir}: {err}", file=sys.stderr)
+        return 2
     summary = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items() if k.startswith(("model/", "explore/visited_s")))
     print(f"hel-train: done after {metrics['step']} steps: {summary}", file=sys.stderr)
     return 0

@@ -14,8 +14,9 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from hel_torch.config import TrainConfig
-from hel_torch.configtools import load_config
-from hel_torch.train import Trainer, new_run_dir
+from hel_torch import preflight
+from hel_torch.configtools import ConfigError, load_config
+from hel_torch.train import Trainer, new_run_dir, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -179,7 +180,22 @@ BAD = {
         "hel-train: override: agent must be one of 'surprise_hel', 'surprise', 'ex2', 'count', 'random', got 'greedy'",
     ),
     "syntax": (["model.lr"], "hel-train: override 'model.lr': expected KEY=VALUE"),
-    "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: Environment `Nope` doesn't exist in namespace"),
+    "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: 'hel_torch/Nope-v0' is not a hel_torch world"),
+    "not a hel_torch world": (
+        ["env.id=CartPole-v1"],
+        "hel-train: env.id: 'CartPole-v1' is not a hel_torch world; use one of hel_torch/HouseholdExplore-10x10-v0, ",
+    ),
+    "infinite float": (["model.lr=.inf"], "hel-train: override: model.lr must be a finite number, got inf"),
+    "NaN float": (["intrinsic.alpha=.nan"], "hel-train: override: intrinsic.alpha must be a finite number, got nan"),
+    "override before --config": (
+        ["model.lrr=0.5", "--config", SMOKE],
+        "hel-train: override: unknown key 'model.lrr' (did you mean 'model.lr'?)",
+    ),
+    "replay that cannot fit": (["replay.capacity=1000000000000"], "hel-train: the run would need about 21.8 TiB"),
+    "evaluation set that cannot fit": (
+        ["eval.samples_per_pair=10000000000"],
+        "hel-train: the run would need about 181.6 TiB",
+    ),
     "missing map": (["env.map_file=/no/such/map.txt"], "hel-train: /no/such/map.txt: cannot read map file"),
     "missing config": (["--config", "/no/such.yaml"], "hel-train: cannot read config '/no/such.yaml'"),
 }
@@ -196,6 +212,58 @@ def test_bad_input_is_one_line_and_exit_2(case, tmp_path):
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(message), lines
     assert not list(tmp_path.iterdir()), "a refused run must not leave a directory"
+
+
+@pytest.mark.parametrize(
+    ("override", "fits"),
+    [("replay.capacity=1000000000000", "replay.capacity at most "), ("eval.samples_per_pair=10000000000", "eval.")],
+)
+def test_a_run_that_cannot_fit_names_what_takes_the_memory_and_what_fits(override, fits):
+    key = override.split("=")[0]
+    with pytest.raises(ConfigError) as info:
+        Trainer(load_config(TrainConfig, SMOKE, [override]))
+    message = str(info.value)
+    assert f"most of it is the {key.split('.')[0].replace('eval', 'evaluation set')}" in message, message
+    assert f"({key}=" in message and f"what fits: {fits}" in message and "\n" not in message
+
+
+def test_a_map_too_large_for_memory_is_refused_before_allocating(tmp_path):
+    """300x300 free cells: the one-hot transition model alone is 126 GB (it died allocating it, in a traceback)."""
+    side = 300
+    rows = ["#" * side, "#S" + "." * (side - 3) + "#", *["#" + "." * (side - 2) + "#"] * (side - 3), "#" * side]
+    big = tmp_path / "big.txt"
+    big.write_text("\n".join(rows) + "\n")
+    available = preflight.available_memory()
+    if available is not None and available > 120 * 2**30:
+        pytest.skip("this machine has the memory for it")
+    out = hel_train("--config", SMOKE, f"env.map_file={big}", f"run.out_dir={tmp_path / 'runs'}", check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    (line,) = out.stderr.strip().splitlines()
+    assert "most of it is the transition model (88,804 cells, model.features=onehot): 117.5 GiB" in line, line
+    assert "what fits: a map of at most " in line
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_diverging_run_stops_in_one_line_at_the_evaluation(tmp_path):
+    """EX2's discriminator with an absurd (finite) step: its bonus turns NaN, and the run must not go on to write
+    NaN curves and final metrics that look like a finished run."""
+    args = ["--config", SMOKE, "agent=ex2", "ex2.lr=1e30", "run.total_steps=400", "eval.every=100"]
+    out = hel_train(*args, f"run.out_dir={tmp_path}", "run.progress=false", check=False)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    run_dir = only_run(tmp_path)
+    assert out.stderr.strip().splitlines()[-1] == (
+        f"hel-train: {run_dir}: intrinsic/reward_mean is nan at step 100: the run diverged and was stopped there"
+    )
+    assert not (run_dir / "final_metrics.json").exists()
+
+
+def test_a_run_on_a_map_file_is_named_after_the_map(tmp_path):
+    room = tmp_path / "room5.txt"
+    room.write_text("#######\n#S....#\n#.....#\n#...1.#\n#######\n\n1 goal g1\n")
+    config = load_config(
+        TrainConfig, None, ["env.id=hel_torch/HouseholdExplore-10x10-v0", f"env.map_file={room}", f"run.out_dir={tmp_path}"]
+    )
+    assert start_run(config).run_dir.name.startswith("room5__surprise__0__")
 
 
 def test_bad_yaml_file_names_the_line(tmp_path):
