@@ -13,8 +13,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from hel_torch.config import TrainConfig
 from hel_torch import preflight
+from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config
 from hel_torch.train import Trainer, new_run_dir, start_run
 
@@ -260,9 +260,8 @@ def test_a_diverging_run_stops_in_one_line_at_the_evaluation(tmp_path):
 def test_a_run_on_a_map_file_is_named_after_the_map(tmp_path):
     room = tmp_path / "room5.txt"
     room.write_text("#######\n#S....#\n#.....#\n#...1.#\n#######\n\n1 goal g1\n")
-    config = load_config(
-        TrainConfig, None, ["env.id=hel_torch/HouseholdExplore-10x10-v0", f"env.map_file={room}", f"run.out_dir={tmp_path}"]
-    )
+    overrides = ["env.id=hel_torch/HouseholdExplore-10x10-v0", f"env.map_file={room}", f"run.out_dir={tmp_path}"]
+    config = load_config(TrainConfig, None, overrides)
     assert start_run(config).run_dir.name.startswith("room5__surprise__0__")
 
 
