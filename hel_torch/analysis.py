@@ -11,8 +11,9 @@
 A *run* is a directory written by ``hel-train``: ``config.yaml`` plus TensorBoard event files, and
 ``final_metrics.json`` once it finished. Runs are found recursively, so a sweep may nest them
 (``root/<domain>/<explorer>/seed_3/``). A run's *explorer* is its config's ``agent`` and its *domain*
-the environment id without the namespace (``HouseholdExplore-10x10-v0``), with the map file's name
-appended when the run used one. Runs of one explorer on one domain are the seeds of one curve.
+the world it ran on: the environment id without the namespace (``HouseholdExplore-10x10-v0``), or the
+stem of its map file when it used one (``room5``), as its run directory is named. Runs of one
+explorer on one domain are the seeds of one curve.
 
 Where the paper leaves the statistics open, we read it as follows (each reading is repeated where it is coded):
 
@@ -41,6 +42,8 @@ from typing import NamedTuple
 import numpy as np
 import yaml
 from scipy import stats
+
+from hel_torch.envs import world_name
 
 # File names that hel_torch.train writes in a run directory (repeated here so that analysing runs does not
 # import the trainer and torch).
@@ -282,15 +285,13 @@ def read_scalars(run_dir: str | Path) -> tuple[dict[str, Series], tuple[str, ...
 
 
 def domain_of(config: Mapping) -> str:
-    """The domain of a run: its env id without the namespace, plus ``:<map stem>`` if it used a map file."""
+    """The domain of a run: its env id without the namespace, or its map file's stem if it used one (the id's own
+    map was then not used)."""
     env = config.get("env") or {}
     env_id = env.get("id")
     if not isinstance(env_id, str):
         raise KeyError("env.id")
-    domain = env_id.split("/")[-1]
-    if env.get("map_file"):
-        domain += f":{Path(env['map_file']).stem}"
-    return domain
+    return world_name(env_id, str(env["map_file"]) if env.get("map_file") else None)
 
 
 def load_run(run_dir: str | Path) -> Run:

@@ -33,14 +33,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import gymnasium as gym
 import numpy as np
 import yaml
 from tqdm import tqdm
 
 from hel_torch.config import EXPLORER_NAMES, Explorer, TrainConfig
 from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
-from hel_torch.envs import MapError
+from hel_torch.envs import ENV_IDS, MapError, World, world_name
 
 SWEEP_FILE = "sweep.yaml"
 
@@ -48,9 +47,9 @@ SWEEP_FILE = "sweep.yaml"
 @dataclass
 class SweepSpec:
     explorers: list[Explorer] = field_range(
-        EXPLORER_NAMES, help="explorers to run, each with the same budget and shared settings"
+        EXPLORER_NAMES, min_items=1, help="explorers to run, each with the same budget and shared settings"
     )
-    domains: list[str] = field_range(["hel_torch/HouseholdExplore-10x10-v0"], help="env ids to run on")
+    domains: list[str] = field_range(["hel_torch/HouseholdExplore-10x10-v0"], min_items=1, help="env ids to run on")
     seeds: int = field_range(100, ge=1, help="runs per explorer and domain: seeds first_seed .. first_seed+seeds-1")
     first_seed: int = field_range(0, ge=0)
     workers: int = field_range(2, ge=1, help="runs at once (local), or CPUs of a local Ray instance")
@@ -84,10 +83,6 @@ class RunSpec:
         return str(Path(self.run_dir).relative_to(Path(self.run_dir).parents[2]))
 
 
-def domain_name(env_id: str) -> str:
-    return env_id.split("/")[-1]
-
-
 def plan_runs(config: SweepConfig) -> list[RunSpec]:
     """Every run of the sweep, domain-major, then seed, then explorer: a sweep stopped early has
     the same seeds of every explorer."""
@@ -96,7 +91,7 @@ def plan_runs(config: SweepConfig) -> list[RunSpec]:
     for domain in spec.domains:
         for seed in range(spec.first_seed, spec.first_seed + spec.seeds):
             for explorer in spec.explorers:
-                run_dir = Path(spec.out_dir) / domain_name(domain) / explorer / f"seed_{seed}"
+                run_dir = Path(spec.out_dir) / world_name(domain, base.env.map_file) / explorer / f"seed_{seed}"
                 run = dataclasses.replace(
                     base,
                     agent=explorer,
@@ -246,7 +241,12 @@ def run_ray(runs: list[RunSpec], address: str | None, workers: int, progress: Pr
     started_here = not ray.is_initialized()
     if started_here:
         local = {} if address else {"num_cpus": workers, "include_dashboard": False}
-        ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}}, **local)
+        try:
+            ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}}, **local)
+        except Exception as err:  # Ray's own errors span many lines and kinds; what matters is that it did not start
+            problem = " ".join(str(err).split()) or type(err).__name__
+            where = f"the Ray cluster at sweep.ray_address={address!r}" if address else "a local Ray instance"
+            raise SweepError(f"cannot start on {where}: {problem}") from err
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(execute)
         pending = {task.remote(run): run for run in runs}
@@ -276,12 +276,13 @@ def summary(runs: list[RunSpec]) -> str:
     for run in runs:
         path = Path(run.run_dir) / FINAL_METRICS
         if path.is_file():
-            groups.setdefault((run.domain, run.explorer), []).append(json.loads(path.read_text()))
+            domain = world_name(run.domain, run.config["env"]["map_file"])
+            groups.setdefault((domain, run.explorer), []).append(json.loads(path.read_text()))
     for (domain, explorer), finals in groups.items():
         visited = np.array([m["explore/visited_states"] for m in finals])
         accuracy = np.array([m["model/accuracy"] for m in finals])
         lines.append(
-            f"  {domain_name(domain)} {explorer:>12}: {len(finals)} runs, visited {visited.mean():.1f} ± "
+            f"  {domain} {explorer:>12}: {len(finals)} runs, visited {visited.mean():.1f} ± "
             f"{visited.std():.1f}, accuracy {accuracy.mean():.3f} ± {accuracy.std():.3f}"
         )
     return "\n".join(lines)
@@ -311,12 +312,25 @@ def run_sweep(config: SweepConfig, progress: bool = True) -> dict[str, str]:
     return failures
 
 
-def _check_domains(config: SweepConfig) -> None:
-    import hel_torch  # noqa: F401  (registers the environments)
+def check_sweep(config: SweepConfig) -> None:
+    """What would make every run fail, checked once before the first: an env id that is not a hel_torch world, a
+    map file that is missing or malformed, runs that cannot fit in memory side by side, two domains on one world."""
+    from hel_torch.preflight import check_env_id, check_fits
 
-    for index, domain in enumerate(config.sweep.domains):
-        if domain not in gym.registry:
-            raise ConfigError(f"sweep.domains[{index}]: unknown env id {domain!r}")
+    spec, base = config.sweep, config.train
+    names: dict[str, str] = {}
+    for index, domain in enumerate(spec.domains):
+        check_env_id(domain, f"sweep.domains[{index}]")
+        name = world_name(domain, base.env.map_file)
+        if name in names:
+            raise ConfigError(f"sweep.domains[{index}]: {domain!r} runs on the same world as {names[name]!r} ({name})")
+        names[name] = domain
+        world = World.from_map(base.env.map_file or ENV_IDS[domain][1], slip=base.env.slip)
+        # Local runs go `workers` at a time on this machine; a Ray cluster given by address has its own memory.
+        at_once = min(spec.workers, spec.seeds * len(spec.explorers))
+        if spec.engine == "local" or spec.ray_address is None:
+            for explorer in spec.explorers:
+                check_fits(dataclasses.replace(base, agent=explorer), world, at_once, who=f"{explorer} on {name}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -326,11 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "overrides", nargs="*", metavar="KEY=VALUE", help="e.g. sweep.seeds=10 train.run.total_steps=5000"
     )
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may come before --config, too
     clock = time.perf_counter()
     try:
         config = load_config(SweepConfig, args.config, args.overrides)
-        _check_domains(config)
+        check_sweep(config)
         failures = run_sweep(config, progress=not args.no_progress)
     except (ConfigError, MapError, SweepError) as err:
         print(f"hel-sweep: {err}", file=sys.stderr)

@@ -31,7 +31,7 @@ import hel_torch  # noqa: F401  (registers the environments)
 from hel_torch.agent import ExplorationAgent
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
-from hel_torch.envs import MapError
+from hel_torch.envs import MapError, world_name
 from hel_torch.envs.render import draw_policy, draw_world
 from hel_torch.evaluation import ModelEvaluator
 from hel_torch.preflight import check_env_id, check_fits
@@ -49,17 +49,9 @@ def make_env(config: TrainConfig) -> gym.Env:
     return gym.make(config.env.id, **kwargs)
 
 
-def world_name(config: TrainConfig) -> str:
-    """What the run explores: its map file's stem when it names one (the id's own map is then not used), else the
-    env id without its namespace."""
-    if config.env.map_file is not None:
-        return Path(config.env.map_file).stem
-    return config.env.id.split("/")[-1]
-
-
 def new_run_dir(config: TrainConfig) -> Path:
     """A fresh directory ``<world>__<agent>__<seed>__<time>``; never one that exists already."""
-    name = f"{world_name(config)}__{config.agent}__{config.seed}__{int(time.time())}"
+    name = f"{world_name(config.env.id, config.env.map_file)}__{config.agent}__{config.seed}__{int(time.time())}"
     return fresh_directory(Path(config.run.out_dir) / name)
 
 

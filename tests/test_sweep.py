@@ -10,8 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from hel_torch.configtools import load_config
-from hel_torch.sweep import EXPLORER_NAMES, SweepConfig, SweepError, plan_runs, run_sweep, status
+from hel_torch.configtools import ConfigError, load_config
+from hel_torch.envs import ENV_IDS
+from hel_torch.sweep import EXPLORER_NAMES, SweepConfig, SweepError, check_sweep, plan_runs, run_sweep, status
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE_SWEEP = ROOT / "configs" / "smoke_sweep.yaml"
@@ -106,7 +107,15 @@ def test_ray_engine_runs_two_seeds_on_a_local_instance(tmp_path):
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("sweep.domains=[hel_torch/Nowhere-v0]", "hel-sweep: sweep.domains[0]: unknown env id 'hel_torch/Nowhere-v0'"),
+        (
+            "sweep.domains=[hel_torch/Nowhere-v0]",
+            "hel-sweep: sweep.domains[0]: 'hel_torch/Nowhere-v0' is not a hel_torch world; use one of hel_torch/",
+        ),
+        ("sweep.domains=[CartPole-v1]", "hel-sweep: sweep.domains[0]: 'CartPole-v1' is not a hel_torch world"),
+        ("sweep.explorers=[]", "hel-sweep: override: sweep.explorers must have at least 1 item(s), got []"),
+        ("train.model.lr=.nan", "hel-sweep: override: train.model.lr must be a finite number, got nan"),
+        ("train.env.map_file=/no/such/map.txt", "hel-sweep: /no/such/map.txt: cannot read map file"),
+        ("train.replay.capacity=1000000000000", "hel-sweep: surprise_hel on FourRooms-v0 would need about 43.7 TiB"),
         (
             "sweep.explorers=[surprise,greedy]",
             "hel-sweep: override: sweep.explorers must be a list of items each one of",
@@ -124,6 +133,43 @@ def test_bad_sweep_config_is_one_line_and_exit_2(tmp_path, override, message):
     result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", override, check=False)
     assert result.returncode == 2
     assert result.stderr.startswith(message) and result.stderr.count("\n") == 1, result.stderr
+    assert not list(tmp_path.iterdir()), "checked before the first run: nothing is written"
+
+
+def test_a_malformed_map_is_refused_once_before_the_first_run(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("#####\n#S..#\n#..x#\n#####\n")
+    out = tmp_path / "sweep"
+    # the overrides before --config, too
+    result = hel_sweep(f"train.env.map_file={bad}", "--config", SMOKE_SWEEP, f"sweep.out_dir={out}", check=False)
+    assert result.returncode == 2
+    assert result.stderr == "hel-sweep: bad.txt:3: unknown character 'x' at column 4\n"
+    assert not out.exists()
+
+
+def test_runs_on_a_map_file_are_named_after_the_map(tmp_path):
+    room = tmp_path / "room5.txt"
+    room.write_text("#######\n#S....#\n#.....#\n#...1.#\n#######\n\n1 goal g1\n")
+    overrides = [f"train.env.map_file={room}", f"sweep.out_dir={tmp_path}", "sweep.domains=[hel_torch/FourRooms-v0]"]
+    config = load_config(SweepConfig, SMOKE_SWEEP, overrides)
+    check_sweep(config)
+    assert {Path(run.run_dir).parent.parent.name for run in plan_runs(config)} == {"room5"}
+    two = load_config(SweepConfig, SMOKE_SWEEP, [*overrides[:2], f"sweep.domains=[{', '.join(ENV_IDS)}]"])
+    with pytest.raises(ConfigError, match=r"sweep.domains\[1\]: 'hel_torch/HouseholdExplore-20x20-v0' runs on"):
+        check_sweep(two)
+
+
+def test_a_ray_cluster_that_is_not_there_is_one_line(tmp_path):
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", "--config", str(SMOKE_SWEEP)]
+    cmd += [f"sweep.out_dir={tmp_path}", "sweep.engine=ray", "sweep.ray_address=auto", "sweep.seeds=1"]
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.splitlines()[-1] == (
+        "hel-sweep: cannot start on the Ray cluster at sweep.ray_address='auto': Could not find any running Ray "
+        "instance. Please specify the one to connect to by setting `--address` flag or `RAY_ADDRESS` environment "
+        "variable."
+    )
 
 
 def test_a_directory_holding_other_settings_is_refused(tmp_path):

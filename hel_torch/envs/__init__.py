@@ -1,5 +1,7 @@
 """The worlds: grid-world maps, their dynamics, and the gymnasium environments on them."""
 
+from pathlib import Path
+
 from gymnasium.envs.registration import register, registry
 
 from hel_torch.envs.gridmap import BUILTIN_MAPS, GridMap, MapError, load_map, parse_map
@@ -22,6 +24,17 @@ ENV_IDS = {
     "hel_torch/FourRooms-v0": ("ExploreEnv", "fourrooms"),
 }
 
+
+
+def world_name(env_id: str, map_file: str | None = None) -> str:
+    """The name of the world an env runs on, for run directories, sweep domains and report titles: the map file's
+    stem when one is given (the id's own map is then not used: a 5x5 room run as ``HouseholdExplore-10x10-v0``
+    would be named after a world it never saw), else the id without its namespace."""
+    if map_file is not None:
+        return Path(map_file).stem
+    return env_id.split("/")[-1]
+
+
 for _env_id, (_cls, _map) in ENV_IDS.items():
     if _env_id not in registry:
         register(id=_env_id, entry_point=f"hel_torch.envs.household:{_cls}", kwargs={"map_file": _map})
@@ -43,4 +56,5 @@ __all__ = [
     "load_map",
     "parse_map",
     "pickplace_rule",
+    "world_name",
 ]
