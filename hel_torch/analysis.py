@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import re
 import warnings
 import zlib
@@ -215,6 +216,21 @@ class Table1Cell:
 
 
 # -- finding and loading runs --------------------------------------------------------------------------------
+
+
+def user_path(path: str | Path) -> Path:
+    """A path the user gave (e.g. in ``HEL_RUNS_DIR``), a relative one read from where they ran the command.
+
+    A notebook's kernel runs in the notebook's folder, not where ``jupyter execute`` or ``jupyter lab`` was typed,
+    so ``HEL_RUNS_DIR=runs/paper_10x10`` would be looked for in ``notebooks/runs/paper_10x10``. The shell's ``PWD``
+    variable, which the kernel inherits, still names the directory the command was typed in; without it (no shell),
+    the path is read from the current directory.
+    """
+    path = Path(path).expanduser()
+    if path.is_absolute():
+        return path
+    typed_in = os.environ.get("PWD")
+    return (Path(typed_in) if typed_in and Path(typed_in).is_dir() else Path.cwd()) / path
 
 
 def find_run_dirs(root: str | Path) -> list[Path]:

@@ -176,7 +176,7 @@ def _build(cls: type[T], data: Any, path: KeyPath, blame: Blame, base: T | None)
         if key not in fields:
             guess = difflib.get_close_matches(str(key), fields, n=1)
             hint = f" (did you mean '{_dotted((*path, guess[0]))}'?)" if guess else ""
-            raise ConfigError(f"{blame(where)}: unknown key '{_dotted(where)}'{hint}")
+            raise ConfigError(f"{blame(where)}: unknown key {_quote(_dotted(where))}{hint}")
         field_type = hints[key]
         if isinstance(field_type, type) and dataclasses.is_dataclass(field_type):
             # A partial section keeps the other values of its default (e.g. from a default_factory), not the
@@ -263,6 +263,12 @@ def _describe(field_type: Any) -> str:
 
 def _not_a_mapping(path: KeyPath, value: Any) -> str:
     return f"{_dotted(path) or 'the top level'} must be a mapping, got {_show(value)}"
+
+
+def _quote(text: str) -> str:
+    """``'text'``, escaped as repr does if it holds a newline or another unprintable character (a key typed by
+    mistake may), so that the message stays on one line."""
+    return f"'{text}'" if text.isprintable() else repr(text)
 
 
 def _dotted(path: KeyPath) -> str:

@@ -490,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
         help="the hel-train run whose options to plan with (sets experiment.options_run)",
     )
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. experiment.runs=10 mcts.exploration=2")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may come before --config and --options, too
     try:
         config = validate(load_config(PlanConfig, args.config, args.overrides), str(args.config or "config"))
         env = make_task_env(config)

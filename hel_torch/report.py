@@ -15,8 +15,10 @@ depth), groups them by explorer and domain, and writes into ``--out``:
 * ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`).
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
-stderr and exit code 2. For each ``hel-plan`` output directory found below RUNS_DIR, Figure 5 (a) and (b) are drawn
-again as ``figure5a_<name>.png`` and ``figure5b_<name>.png``.
+stderr and exit code 2, and so is an ``--out`` that already holds report files, unless ``--force`` (a report is
+often committed, e.g. under ``docs/results/``, and a new one must not replace it by accident). For each ``hel-plan``
+output directory found below RUNS_DIR, Figure 5 (a) and (b) are drawn again as ``figure5a_<name>.png`` and
+``figure5b_<name>.png``.
 """
 
 from __future__ import annotations
@@ -92,6 +94,15 @@ def write_report(
     return written
 
 
+def existing_report_files(out: Path, plan_outputs: list[Path]) -> list[Path]:
+    """The files in ``out`` that a report (with Figure 5 of ``plan_outputs``) would overwrite."""
+    names = [FIGURE4, *map(_row_file, analysis.FIGURE4_METRICS), EXTRA, CURVES, AT_STEPS, TABLE1_MD, TABLE1_CSV]
+    existing = [out / name for name in names if (out / name).exists()]
+    for plan_dir in plan_outputs:
+        existing += sorted(out.glob(f"figure5*_{plan_dir.name}.png"))
+    return existing
+
+
 def write_figure5(plan_outputs: list[Path], out: Path, *, dpi: int = 120) -> list[Path]:
     """Figure 5 (a) and (b) of each ``hel-plan`` output found, as ``figure5<a|b>_<output name>.png``."""
     if not plan_outputs:
@@ -135,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--confidence", type=float, default=analysis.CONFIDENCE, help="confidence level (0.95)")
     parser.add_argument("--seed", type=int, default=analysis.ANALYSIS_SEED, help="seed of the bootstrap (0)")
     parser.add_argument("--dpi", type=int, default=120, help="resolution of the PNG files")
+    parser.add_argument("--force", action="store_true", help="overwrite the report files already in --out")
     args = parser.parse_args(argv)
     if args.resamples < 1:
         parser.error("--resamples must be >= 1")
@@ -144,6 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         runs = _load(args.runs_dir, args.include_unfinished)
         plan_outputs = analysis.find_plan_outputs(args.runs_dir)
+        existing = existing_report_files(out, plan_outputs)
+        if existing and not args.force:
+            names = ", ".join(path.name for path in existing[:3]) + (", ..." if len(existing) > 3 else "")
+            raise analysis.AnalysisError(
+                f"{out} already holds a report ({names}); pass --force to overwrite it, or choose another --out"
+            )
         for path in analysis.find_planning_results(args.runs_dir, exclude=[out, *plan_outputs]):
             _note(f"skipping {path}: a planning table that is not a hel-plan output directory")
         groups = ", ".join(

@@ -304,9 +304,22 @@ def test_no_table1_without_a_baseline(sweep, tmp_path, capsys):
     copy_run(sweep, "FourRooms-v0", "surprise_hel", 1, tmp_path / "runs")
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "table1.md").write_text("stale")
-    assert hel_report([str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--resamples", "100"]) == 0
+    args = [str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--resamples", "100", "--force"]
+    assert hel_report(args) == 0
     assert "no Table 1: Table 1 needs surprise_hel runs and runs of a baseline" in capsys.readouterr().err
     assert (tmp_path / "out" / "figure4.png").is_file() and not (tmp_path / "out" / "table1.md").exists()
+
+
+def test_report_files_are_not_overwritten_without_force(sweep, report, capsys):
+    """README's example once wrote into docs/results/paper_10x10 and replaced the committed report."""
+    out = report[0]
+    before = {path.name: path.read_bytes() for path in out.iterdir()}
+    assert hel_report([str(sweep), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"hel-report: {out} already holds a report (figure4.png, figure4_model_loss.png, figure4_model_accuracy.png, "
+        "...); pass --force to overwrite it, or choose another --out\n"
+    )
+    assert {path.name: path.read_bytes() for path in out.iterdir()} == before
 
 
 def test_map_pictures_of_a_run(sweep):
@@ -325,7 +338,14 @@ def test_map_pictures_of_a_run(sweep):
         analysis.select_run(runs, explorer="ex2")
 
 
-def execute_notebook(runs_dir: Path, monkeypatch) -> nbformat.NotebookNode:
+def execute_notebook(runs_dir: Path, monkeypatch, typed_in: Path | None = None) -> nbformat.NotebookNode:
+    """Run the notebook as ``HEL_RUNS_DIR=<runs_dir> jupyter execute notebooks/analysis.ipynb`` does: the kernel in the
+    notebook's folder. With ``typed_in``, as if typed in that directory, ``runs_dir`` given relative to it (the shell
+    sets PWD there, and the kernel inherits it), as README writes the command."""
+    if typed_in is not None:
+        monkeypatch.chdir(typed_in)
+        monkeypatch.setenv("PWD", str(typed_in))
+        runs_dir = runs_dir.relative_to(typed_in)
     monkeypatch.setenv("HEL_RUNS_DIR", str(runs_dir))
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     client = nbclient.NotebookClient(
@@ -337,7 +357,7 @@ def execute_notebook(runs_dir: Path, monkeypatch) -> nbformat.NotebookNode:
 
 def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
     out = report[0]
-    notebook = execute_notebook(sweep, monkeypatch)
+    notebook = execute_notebook(sweep, monkeypatch, typed_in=sweep.parent)  # HEL_RUNS_DIR=sweepN, relative
     outputs = [output for cell in notebook.cells if cell.cell_type == "code" for output in cell.outputs]
     assert not [output for output in outputs if output.output_type == "error"]
     markdown = [output.data["text/markdown"] for output in outputs if "text/markdown" in output.get("data", {})]
@@ -346,6 +366,15 @@ def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
     # Figure 4, extra metrics, Figure 5 (a) and (b) of the planning output, the maps
     assert sum("image/png" in output.get("data", {}) for output in outputs) == 5
     assert any("1 hel-plan output(s) below" in output.get("text", "") for output in outputs)
+
+
+def test_a_relative_user_path_is_read_from_where_the_command_was_typed(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT / "notebooks")  # where a kernel runs
+    monkeypatch.setenv("PWD", str(tmp_path))  # where jupyter was typed
+    assert analysis.user_path("runs/paper_10x10") == tmp_path / "runs" / "paper_10x10"
+    assert analysis.user_path(tmp_path / "x") == tmp_path / "x"
+    monkeypatch.delenv("PWD")
+    assert analysis.user_path("runs") == ROOT / "notebooks" / "runs"
 
 
 def test_notebook_fails_loudly_on_an_empty_directory(tmp_path, monkeypatch):

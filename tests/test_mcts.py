@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,6 +306,10 @@ BAD = {
     "unknown goal": (["experiment.planners=flat", "task.object_at=g11"], "task.object_at: unknown goal 'g11'"),
     "missing map": (["experiment.planners=flat", "task.map_file=/no/such.txt"], "cannot read map file"),
     "no options": ([], "experiment.planners=both needs --options RUN_DIR"),
+    "override before --config": (
+        ["mcts.explore=1", "--config", str(Path(__file__).resolve().parents[1] / "configs" / "plan_10x10.yaml")],
+        "hel-plan: override: unknown key 'mcts.explore'",
+    ),
 }
 
 
