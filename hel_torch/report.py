@@ -154,14 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--confidence must be between 0 and 1")
     out = args.out if args.out is not None else args.runs_dir / "report"
     try:
-        runs = _load(args.runs_dir, args.include_unfinished)
         plan_outputs = analysis.find_plan_outputs(args.runs_dir)
-        existing = existing_report_files(out, plan_outputs)
+        existing = existing_report_files(out, plan_outputs)  # before the runs are read: that can take minutes
         if existing and not args.force:
             names = ", ".join(path.name for path in existing[:3]) + (", ..." if len(existing) > 3 else "")
             raise analysis.AnalysisError(
                 f"{out} already holds a report ({names}); pass --force to overwrite it, or choose another --out"
             )
+        runs = _load(args.runs_dir, args.include_unfinished)
         for path in analysis.find_planning_results(args.runs_dir, exclude=[out, *plan_outputs]):
             _note(f"skipping {path}: a planning table that is not a hel-plan output directory")
         groups = ", ".join(

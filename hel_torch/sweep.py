@@ -318,6 +318,8 @@ def check_sweep(config: SweepConfig) -> None:
     from hel_torch.preflight import check_env_id, check_fits
 
     spec, base = config.sweep, config.train
+    # Local runs go `workers` at a time on this machine; a Ray cluster given by address has its own memory.
+    at_once = min(spec.workers, spec.seeds * len(spec.explorers))
     names: dict[str, str] = {}
     for index, domain in enumerate(spec.domains):
         check_env_id(domain, f"sweep.domains[{index}]")
@@ -326,8 +328,6 @@ def check_sweep(config: SweepConfig) -> None:
             raise ConfigError(f"sweep.domains[{index}]: {domain!r} runs on the same world as {names[name]!r} ({name})")
         names[name] = domain
         world = World.from_map(base.env.map_file or ENV_IDS[domain][1], slip=base.env.slip)
-        # Local runs go `workers` at a time on this machine; a Ray cluster given by address has its own memory.
-        at_once = min(spec.workers, spec.seeds * len(spec.explorers))
         if spec.engine == "local" or spec.ray_address is None:
             for explorer in spec.explorers:
                 check_fits(dataclasses.replace(base, agent=explorer), world, at_once, who=f"{explorer} on {name}")

@@ -3,10 +3,12 @@
     hel-train --config configs/household_10x10.yaml seed=3 model.features=compact
     hel-train --resume runs/HouseholdExplore-10x10-v0__surprise__3__1765530000
 
-Writes ``runs/<env>__<agent>__<seed>__<time>/``: TensorBoard events, ``config.yaml`` (the
-resolved config), ``checkpoint.pt`` (written atomically every ``run.checkpoint_every`` steps) and,
-when the run ends, ``final_metrics.json``. A bad config, override or map is one line on stderr
-and exit code 2.
+Writes ``runs/<world>__<agent>__<seed>__<time>/`` (the world: the env id without its namespace,
+or the map file's stem): TensorBoard events, ``config.yaml`` (the resolved config),
+``checkpoint.pt`` (written atomically every ``run.checkpoint_every`` steps) and, when the run
+ends, ``final_metrics.json``. A bad config, override or map is one line on stderr and exit code
+2, and so are an env id that is not a hel_torch world, a run that would not fit in memory
+(:mod:`hel_torch.preflight`) and a metric that turns NaN or infinite (at that evaluation).
 """
 
 from __future__ import annotations

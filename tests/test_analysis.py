@@ -310,6 +310,12 @@ def test_no_table1_without_a_baseline(sweep, tmp_path, capsys):
     assert (tmp_path / "out" / "figure4.png").is_file() and not (tmp_path / "out" / "table1.md").exists()
 
 
+def test_a_run_on_a_map_file_has_the_map_as_its_domain():
+    env = {"id": "hel_torch/HouseholdExplore-10x10-v0", "map_file": "/maps/room5.txt"}
+    assert analysis.domain_of({"env": env}) == "room5"  # not HouseholdExplore-10x10-v0:room5, cut in titles
+    assert analysis.domain_of({"env": {**env, "map_file": None}}) == "HouseholdExplore-10x10-v0"
+
+
 def test_report_files_are_not_overwritten_without_force(sweep, report, capsys):
     """README's example once wrote into docs/results/paper_10x10 and replaced the committed report."""
     out = report[0]

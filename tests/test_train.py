@@ -242,6 +242,10 @@ def test_a_map_too_large_for_memory_is_refused_before_allocating(tmp_path):
     assert "most of it is the transition model (88,804 cells, model.features=onehot): 117.5 GiB" in line, line
     assert "what fits: a map of at most " in line
     assert not (tmp_path / "runs").exists()
+    # Compact features keep the model small, but plan with the dense rows of every state visited: by 20k steps
+    # that is 20k x 4 x 88,804 floats (the run crawled at 3 GB and growing).
+    with pytest.raises(ConfigError, match=r"most of it is the planning \(88,804 cells, model.features=compact, run"):
+        Trainer(load_config(TrainConfig, None, [f"env.map_file={big}", "model.features=compact"]))
 
 
 def test_a_diverging_run_stops_in_one_line_at_the_evaluation(tmp_path):
