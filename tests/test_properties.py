@@ -96,9 +96,7 @@ def one_line(err: Exception) -> bool:
 
 
 def finite_floats(obj: object) -> bool:
-    return all(
-        math.isfinite(value) for value in _leaves(dataclasses.asdict(obj)) if isinstance(value, float)
-    )  # fmt: skip
+    return all(math.isfinite(value) for value in _leaves(dataclasses.asdict(obj)) if isinstance(value, float))
 
 
 def _leaves(tree: object):
@@ -133,12 +131,19 @@ def test_any_sweep_overrides_load_or_fail_in_one_line(items):
         assert finite_floats(config) and config.sweep.explorers and config.sweep.domains
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.text(max_size=200))
-def test_any_config_file_loads_or_fails_in_one_line(text):
+YAML_KEYS = st.sampled_from(["model", "run", "env", "agent", "seed", "  lr", "  total_steps", "- x"])
+YAML_TEXTS = st.lists(
+    st.one_of(st.tuples(YAML_KEYS, VALUE_TEXTS).map(lambda kv: f"{kv[0]}: {kv[1]}"), st.text(max_size=20)),
+    max_size=6,
+).map("\n".join)  # a config file: YAML lines, some of them junk
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(YAML_TEXTS.map(str.encode), st.binary(max_size=100)))
+def test_any_config_file_loads_or_fails_in_one_line(data):
     with tempfile.TemporaryDirectory() as directory:
         path = Path(directory) / "run.yaml"
-        path.write_text(text, encoding="utf-8", errors="surrogatepass")
+        path.write_bytes(data)
         try:
             load_config(TrainConfig, path)
         except ConfigError as err:
