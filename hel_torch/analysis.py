@@ -11,10 +11,11 @@
 A *run* is a directory written by ``hel-train``: ``config.yaml`` plus TensorBoard event files, and
 ``final_metrics.json`` once it finished. Runs are found recursively, so a sweep may nest them
 (``root/<domain>/<explorer>/seed_3/``). A run's *explorer* is its config's ``agent`` and its *domain*
-the environment id without the namespace (``HouseholdExplore-10x10-v0``), with the map file's name
-appended when the run used one, and the settings it differs in from other runs of that domain
-(``FourRooms-v0 [env.slip=0.1]``): runs with other settings, or on another version of a map file, are another
-experiment, never averaged with the others. Runs of one explorer on one domain are the seeds of one curve.
+the world it ran on: the environment id without the namespace (``HouseholdExplore-10x10-v0``), or the
+stem of its map file when it used one (``room5``), as its run directory is named, and the settings it
+differs in from other runs of that world (``FourRooms-v0 [env.slip=0.1]``): runs with other settings, or on
+another version of a map file, are another experiment, never averaged with the others. Runs of one explorer
+on one domain are the seeds of one curve.
 
 Where the paper leaves the statistics open, we read it as follows (each reading is repeated where it is coded):
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import os
 import re
 import warnings
 import zlib
@@ -45,6 +47,7 @@ import numpy as np
 import yaml
 from scipy import stats
 
+from hel_torch.envs import world_name
 from hel_torch.runfiles import CONFIG as CONFIG_FILE
 from hel_torch.runfiles import FINAL_METRICS as FINAL_METRICS_FILE
 from hel_torch.runfiles import read_final_metrics, read_map_digest
@@ -227,6 +230,21 @@ class Table1Cell:
 # -- finding and loading runs --------------------------------------------------------------------------------
 
 
+def user_path(path: str | Path) -> Path:
+    """A path the user gave (e.g. in ``HEL_RUNS_DIR``), a relative one read from where they ran the command.
+
+    A notebook's kernel runs in the notebook's folder, not where ``jupyter execute`` or ``jupyter lab`` was typed,
+    so ``HEL_RUNS_DIR=runs/paper_10x10`` would be looked for in ``notebooks/runs/paper_10x10``. The shell's ``PWD``
+    variable, which the kernel inherits, still names the directory the command was typed in; without it (no shell),
+    the path is read from the current directory.
+    """
+    path = Path(path).expanduser()
+    if path.is_absolute():
+        return path
+    typed_in = os.environ.get("PWD")
+    return (Path(typed_in) if typed_in and Path(typed_in).is_dir() else Path.cwd()) / path
+
+
 def find_run_dirs(root: str | Path) -> list[Path]:
     """Every hel-train run directory at or below ``root``, sorted.
 
@@ -295,15 +313,13 @@ def read_scalars(run_dir: str | Path) -> tuple[dict[str, Series], tuple[str, ...
 
 
 def domain_of(config: Mapping) -> str:
-    """The domain of a run: its env id without the namespace, plus ``:<map stem>`` if it used a map file."""
+    """The domain of a run: its env id without the namespace, or its map file's stem if it used one (the id's own
+    map was then not used)."""
     env = config.get("env") or {}
     env_id = env.get("id")
     if not isinstance(env_id, str):
         raise KeyError("env.id")
-    domain = env_id.split("/")[-1]
-    if env.get("map_file"):
-        domain += f":{Path(env['map_file']).stem}"
-    return domain
+    return world_name(env_id, str(env["map_file"]) if env.get("map_file") else None)
 
 
 def load_run(run_dir: str | Path) -> Run:
@@ -757,7 +773,8 @@ def table1(
 
 def first_option_update(runs: Sequence[Run], domain: str) -> int:
     """T (``options.every``) of the Surprise-HEL runs on ``domain``: the step of the first option update."""
-    return min(int(r.config.get("options", {}).get("every", 1000)) for r in runs if r.domain == domain and r.explorer == HEL)
+    hel = [r for r in runs if r.domain == domain and r.explorer == HEL]
+    return min(int(r.config.get("options", {}).get("every", 1000)) for r in hel)
 
 
 TABLE1_FIELDS = (

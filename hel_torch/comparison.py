@@ -165,7 +165,8 @@ def steps_to_limit(runs: Sequence[Run]) -> list[StepsToLimit]:
             mean = oracle_kl.values.mean(0)
             level = float(mean[np.abs(oracle_kl.steps - KL_LEVEL_AT * oracle_kl.steps[-1]).argmin()])
 
-        def reach(explorer: str) -> tuple[int | None, int | None]:
+        def reach(explorer: str, domain: str = domain, ceiling: float = ceiling, level: float | None = level):
+            """The first steps at which the explorer's mean curves reach the two limits (None: never)."""
             acc = accuracy[domain, explorer]
             acc_step = _first_step(acc.steps, acc.values.mean(0) >= CEILING_SHARE * ceiling)
             kl_step = None
@@ -214,10 +215,9 @@ def limits_markdown(rows: Sequence[StepsToLimit], runs: Sequence[Run]) -> str:
             "|---|---|---|---|",
         ]
         for row in group:
-            lines.append(
-                f"| {explorer_label(row.explorer)} | {row.n_runs} | {_show_step(row.accuracy_step, row.accuracy_ratio, f'{last:,}')} "
-                f"| {_show_step(row.kl_step, row.kl_ratio, f'{last:,}') if level is not None else '—'} |"
-            )
+            accuracy = _show_step(row.accuracy_step, row.accuracy_ratio, f"{last:,}")
+            kl = _show_step(row.kl_step, row.kl_ratio, f"{last:,}") if level is not None else "—"
+            lines.append(f"| {explorer_label(row.explorer)} | {row.n_runs} | {accuracy} | {kl} |")
     return "\n".join(lines) + "\n"
 
 

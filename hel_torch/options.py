@@ -278,8 +278,8 @@ class OptionSet:
     def from_config(cls, world: World, config: OptionsConfig, gamma: float) -> OptionSet:
         c = config
         return cls(
-            world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value, c.stop_where_lost,
-            c.trust_visits,
+            world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
+            c.stop_where_lost, c.trust_visits,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -331,9 +331,7 @@ class OptionSet:
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
         n = torch.from_numpy(tries[option.cells[option.states.numpy()]]).float()  # [S, 4]
         trust = n / (n + self.trust_visits)
-        return [
-            Successors(succ.cells, succ.weights * trust[:, a, None], succ.available) for a, succ in enumerate(primitives)
-        ]
+        return [Successors(s.cells, s.weights * trust[:, a, None], s.available) for a, s in enumerate(primitives)]
 
     def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
         """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells.

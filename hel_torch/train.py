@@ -3,12 +3,15 @@
     hel-train --config configs/household_10x10.yaml seed=3 model.features=compact
     hel-train --resume runs/HouseholdExplore-10x10-v0__surprise__3__1765530000
 
-Writes ``runs/<env>__<agent>__<seed>__<time>/``: TensorBoard events, ``config.yaml`` (the
-resolved config), ``map.sha256`` (the map's content), ``checkpoint.pt`` (every ``run.checkpoint_every``
-steps, with its checksum) and, when the run ends, ``final_metrics.json``; every one of them atomically
-(:mod:`hel_torch.runfiles`). A bad config, override or map, a damaged checkpoint or an output
-directory that is full or not writable is one line on stderr and exit code 2. ``--resume`` of a
-finished run says so and leaves it untouched (exit code 0: the run is complete, as asked).
+Writes ``runs/<world>__<agent>__<seed>__<time>/`` (the world: the env id without its namespace,
+or the map file's stem): TensorBoard events, ``config.yaml`` (the resolved config), ``map.sha256``
+(the map's content), ``checkpoint.pt`` (every ``run.checkpoint_every`` steps, with its checksum) and,
+when the run ends, ``final_metrics.json``; every one of them atomically (:mod:`hel_torch.runfiles`).
+A bad config, override or map, a damaged checkpoint or an output directory that is full or not
+writable is one line on stderr and exit code 2, and so are an env id that is not a hel_torch world, a
+run that would not fit in memory (:mod:`hel_torch.preflight`) and a metric that turns NaN or infinite
+(at that evaluation). ``--resume`` of a finished run says so and leaves it untouched (exit code 0:
+the run is complete, as asked).
 """
 
 from __future__ import annotations
@@ -35,10 +38,11 @@ import hel_torch  # noqa: F401  (registers the environments)
 from hel_torch.agent import ExplorationAgent
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
-from hel_torch.envs import BUILTIN_MAPS, ENV_IDS, MapError
+from hel_torch.envs import BUILTIN_MAPS, ENV_IDS, MapError, world_name
 from hel_torch.envs.gridmap import builtin_map_path
 from hel_torch.envs.render import draw_policy, draw_world
 from hel_torch.evaluation import ModelEvaluator
+from hel_torch.preflight import check_env_id, check_fits
 from hel_torch.runfiles import (
     CHECKPOINT,
     CONFIG,
@@ -57,6 +61,7 @@ EVENTS_GLOB = "events.out.tfevents.*"
 
 
 def make_env(config: TrainConfig) -> gym.Env:
+    check_env_id(config.env.id)
     kwargs = {"slip": config.env.slip}
     if config.env.map_file is not None:
         kwargs["map_file"] = config.env.map_file
@@ -89,9 +94,9 @@ def write_run_files(run_dir: Path, config: TrainConfig) -> None:
 
 
 def new_run_dir(config: TrainConfig) -> Path:
-    """A fresh directory ``<env>__<agent>__<seed>__<time>``; never one that exists already."""
-    env_name = config.env.id.split("/")[-1]
-    return fresh_directory(Path(config.run.out_dir) / f"{env_name}__{config.agent}__{config.seed}__{int(time.time())}")
+    """A fresh directory ``<world>__<agent>__<seed>__<time>``; never one that exists already."""
+    name = f"{world_name(config.env.id, config.env.map_file)}__{config.agent}__{config.seed}__{int(time.time())}"
+    return fresh_directory(Path(config.run.out_dir) / name)
 
 
 def fresh_directory(base: Path) -> Path:
@@ -177,6 +182,10 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+class RunDiverged(RuntimeError):
+    """A metric of the run became NaN or infinite; the message is one line naming the tag and the step."""
+
+
 class Trainer:
     """Runs the loop of Alg. 1 for the configured explorer, from scratch or from a checkpoint."""
 
@@ -187,6 +196,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.env = make_env(config)
         self.world = self.env.unwrapped.world
+        check_fits(config, self.world)  # before the model, the evaluation set and the replay are allocated
         self.agent = ExplorationAgent(config, self.world)
         self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
         self.cell, _ = self.env.reset(seed=config.seed)
@@ -257,6 +267,11 @@ class Trainer:
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:
         metrics = self.metrics()
+        # Checked here, at evaluation time, not in the step loop: a NaN learned anywhere reaches these metrics,
+        # and a run that goes on from it would only write NaN curves and final metrics that look finished.
+        for tag, value in metrics.items():
+            if not math.isfinite(value):
+                raise RunDiverged(f"{tag} is {value} at step {self.step}: the run diverged and was stopped there")
         for tag, value in metrics.items():
             writer.add_scalar(tag, value, self.step)
         writer.add_scalar("charts/SPS", sps, self.step)
@@ -386,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, help="YAML run config (defaults for everything it omits)")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a killed run in RUN_DIR")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="e.g. seed=3 model.features=compact")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may come before --config, too
     try:
         if args.resume is not None:
             if args.config is not None or args.overrides:
@@ -411,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         metrics = trainer.train()
     except RunFileError as err:
         print(f"hel-train: {err}", file=sys.stderr)
+        return 2
+    except RunDiverged as err:
+        print(f"hel-train: {trainer.run_dir}: {err}", file=sys.stderr)
         return 2
     except OSError as err:  # the TensorBoard events
         print(f"hel-train: cannot write in {trainer.run_dir}: {err.strerror or err}", file=sys.stderr)
