@@ -119,14 +119,19 @@ class HierarchicalExplorer(GreedyExplorer):
     surprise of replayed transitions around o_i's goal exceeds that around the current choice
     (around the robot for a primitive, around the goal for an option); an option whose goal is
     inside the robot's own area is not a candidate, since going there shows nothing new (without
-    this rule the robot steps off a goal and the override sends it straight back), and neither is
-    one whose goal area is known (its surprise at most ``options.known_below``): without that rule,
-    once the rooms within reach are known the override keeps comparing their leftovers and sends the
-    robot back and forth between them (dead-end chains of rooms trapped it for thousands of steps).
+    this rule the robot steps off a goal and the override sends it straight back). Nor is one whose
+    goal area the robot has measured — stood in — unless that area has become more surprising since
+    it left (with the default measure, the share of untried pairs, it never does): the override's
+    job is to take the robot where it has not been; what the robot left behind in an area it has
+    seen is the greedy plan's, which weighs it against everything else. Without this rule the two
+    fight: the greedy plan walks off towards the frontier, the override pulls the robot back to the
+    one untried pair of the area it just left, and so on for thousands of steps. Nor, finally, is
+    one whose goal area is known (its surprise at most ``options.known_below``).
     """
 
     def __init__(self, reward: str = "surprise") -> None:
         super().__init__(reward=reward, uses_options=True)
+        self.measured: dict[str, float] = {}  # option -> its goal area's surprise when the robot was last there
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
@@ -135,6 +140,9 @@ class HierarchicalExplorer(GreedyExplorer):
         radius = agent.config.options.area_radius
         # An option whose goal area is where the robot already is shows nothing new: not a candidate.
         candidates = [o for o in options if np.abs(agent.world.cell_rc[o.goal] - here).sum() > radius]
+        if candidates and self.measured:
+            again = agent.area_surprise([o.goal for o in candidates])
+            candidates = [o for o, now in zip(candidates, again) if now > self.measured.get(o.name, -np.inf)]
         if not candidates:
             return choice
         current = cell if isinstance(choice, int) else choice.goal
@@ -147,8 +155,19 @@ class HierarchicalExplorer(GreedyExplorer):
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         super().after_step(agent, next_cell)
-        if agent.steps % agent.config.planning.every == 0 and agent.config.options.area_measure != "reward":
+        if agent.steps % agent.config.planning.every == 0 and agent.config.options.area_measure in ("kl", "surprise"):
             agent.refresh_area_surprise()
+        rc = agent.world.cell_rc
+        near = [o for o in agent.options if np.abs(rc[o.goal] - rc[next_cell]).sum() <= agent.config.options.area_radius]
+        for option, surprise in zip(near, agent.area_surprise([o.goal for o in near]) if near else []):
+            self.measured[option.name] = float(surprise)
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "measured": dict(self.measured)}
+
+    def load_state_dict(self, state: dict, options: OptionSet) -> None:
+        super().load_state_dict(state, options)
+        self.measured = dict(state.get("measured", {}))
 
 
 class OracleExplorer(RandomExplorer):
@@ -279,17 +298,24 @@ class ExplorationAgent:
         """How little the model knows the area around each of ``cells`` (Alg. 2 l. 4): the cells
         within ``options.area_radius`` steps, measured as ``options.area_measure`` says.
 
-        * ``reward`` (default): the mean exploration reward r_int(s, a) over the area's pairs,
-          read live. r_int is the method's own record of what the model still gets wrong about
-          each pair (Eqs. 6–11); an untried pair reads its initial value. Exact: no sampling,
-          so a small area far from the robot is not rated by the few transitions that a replay
-          sample happens to hold there;
+        * ``untried`` (default): the share of the area's state–action pairs the model was never
+          trained on (a cell never visited counts its four). There the model's P is still its
+          uniform start, so its expected surprise is log n_cells, far above that of any trained
+          pair: the share is what the area's mean surprise is made of, up to a small remainder.
+          Exact and live: no sampling, so a small area far from the robot is not rated by the
+          few transitions a replay sample happens to hold there, and an area the robot has
+          walked through reads 0 at once — the override never sends it back there;
+        * ``reward``: the mean exploration reward r_int(s, a) over the area's pairs, read live
+          (an untried pair reads its initial value);
         * ``kl`` and ``surprise``: the mean over a replay sample's transitions from the area
           (:meth:`refresh_area_surprise`). A cell never visited has no transition to measure;
           the model knows it least of all, so it counts as one transition with the surprise of
           the untrained model, log n_cells; an area with no sampled transition reads that too.
         """
-        if self.config.options.area_measure == "reward":
+        measure = self.config.options.area_measure
+        if measure == "untried":
+            per_cell, weight = (self.tries == 0).mean(1), None
+        elif measure == "reward":
             per_cell, weight = self.state_rewards().numpy(), None
         else:
             unvisited = self.visits == 0

@@ -91,13 +91,13 @@ class OptionsConfig:
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
-    area_measure: Literal["reward", "kl", "surprise"] = field_range(
-        "reward",
-        help="how an area's surprise is measured (Alg. 2 l. 4): its mean r_int (exact), or over a replay sample "
-        "the sampled KL(Q||P) or -log P",
+    area_measure: Literal["untried", "reward", "kl", "surprise"] = field_range(
+        "untried",
+        help="how an area's surprise is measured (Alg. 2 l. 4): the share of its pairs the model was never trained "
+        "on, or its mean r_int (both exact), or over a replay sample the sampled KL(Q||P) or -log P",
     )
     known_below: float = field_range(
-        0.1,
+        0.0,
         ge=0.0,
         help="an area whose surprise (options.area_measure) is at most this is known: the override never sends the "
         "robot there",

@@ -175,31 +175,51 @@ def learned_agent(world: World, explorer: str) -> ExplorationAgent:
 
 
 def test_override_takes_the_option_whose_goal_area_is_least_known(house):
+    """The default area measure: the share of an area's pairs never tried. Everything tried: the
+    greedy choice stands; g2's area a quarter untried: the override takes g2; g1's area more untried
+    still but within the robot's own area: no candidate; the robot's own area the least known:
+    the greedy choice stands."""
     agent = learned_agent(house, "surprise_hel")
+    assert agent.config.options.area_measure == "untried"
     cell = house.cell(1, 2)  # room 1, next to the start; g1 at (3, 2) is within the area radius
     options = {o.name: o for o in agent.available_options(cell)}
     assert {"g1", "g2", "D1"} <= set(options)
-    set_r_int(agent, slice(None), 0.1)  # everything known alike: the greedy choice stands
+    agent.tries[:] = 1  # everything known alike: the greedy choice stands
     explorer = agent.explorer
-    choice = explorer.decide(agent, cell)
-    assert isinstance(choice, int)
-    g2 = house.subgoals["g2"]
-    around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
-    set_r_int(agent, torch.from_numpy(around_g2), 0.3)  # g2's area is the least known
-    assert explorer.decide(agent, cell) is options["g2"]
-    g1 = house.subgoals["g1"]
+    assert isinstance(explorer.decide(agent, cell), int)
     radius = agent.config.options.area_radius
-    around_g1 = np.abs(house.cell_rc - house.cell_rc[g1]).sum(1) <= radius
-    around_robot = np.abs(house.cell_rc - house.cell_rc[cell]).sum(1) <= radius
-    set_r_int(agent, torch.from_numpy(around_g1 & ~around_robot), 1.0)
+
+    def around(c):
+        return np.abs(house.cell_rc - house.cell_rc[c]).sum(1) <= radius
+
+    g1, g2 = house.subgoals["g1"], house.subgoals["g2"]
+    agent.tries[around(g2), :1] = 0  # g2's area: a quarter of its pairs untried
+    assert agent.area_surprise([g2])[0] == pytest.approx(0.25)
+    assert explorer.decide(agent, cell) is options["g2"]
+    agent.tries[around(g1) & ~around(cell)] = 0
     areas = dict(zip(options, agent.area_surprise([o.goal for o in options.values()])))
     assert max(areas, key=areas.get) == "g1"  # g1's area is now the least known, but it is where the robot is,
     far = [name for name, o in options.items() if np.abs(house.cell_rc[o.goal] - house.cell_rc[cell]).sum() > radius]
     assert "g1" not in far  # so it is no candidate: the best of the others is taken
     assert explorer.decide(agent, cell).name == max(far, key=areas.get)
-    set_r_int(agent, slice(None), 0.1)
-    set_r_int(agent, torch.from_numpy(around_robot), 1.0)  # the robot's own area is the least known
+    agent.tries[:] = 1
+    agent.tries[around(cell)] = 0  # the robot's own area is the least known
     assert isinstance(explorer.decide(agent, cell), int)
+
+
+def test_an_area_is_known_below_the_threshold(house):
+    """options.known_below: an option's goal area more surprising than the robot's but known is no
+    reason for a trip (the reward measure here, where leftovers of r_int stay above 0)."""
+    agent = learned_agent(house, "surprise_hel")
+    agent.config.options.area_measure = "reward"
+    cell = house.cell(1, 2)
+    g2 = house.subgoals["g2"]
+    set_r_int(agent, slice(None), 0.05)
+    set_r_int(agent, torch.from_numpy(np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= 3), 0.08)
+    agent.config.options.known_below = 0.0
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.config.options.known_below = 0.1
+    assert isinstance(agent.explorer.decide(agent, cell), int)
 
 
 @pytest.mark.parametrize("explorer", [name for name, make in EXPLORERS.items() if make().uses_options])
@@ -215,11 +235,10 @@ def test_every_explorer_that_uses_options_runs_one(house, explorer):
     with torch.no_grad():
         agent.values.theta.rows.zero_()
         agent.values.theta.rows[door.goal] = 1e4
-        if isinstance(agent.explorer, HierarchicalExplorer):
-            set_r_int(agent, slice(None), 0.05)
-            near_door = np.abs(house.cell_rc - house.cell_rc[door.goal]).sum(1) <= agent.config.options.area_radius
-            near_door &= house.cell_room != house.cell_room[cell]
-            set_r_int(agent, torch.from_numpy(near_door), 1.0)
+    if isinstance(agent.explorer, HierarchicalExplorer):  # the door's far side is the least known area
+        agent.tries[:] = 1
+        near_door = np.abs(house.cell_rc - house.cell_rc[door.goal]).sum(1) <= agent.config.options.area_radius
+        agent.tries[near_door & (house.cell_room != house.cell_room[cell])] = 0
     rng = np.random.default_rng(0)
     for _ in range(200):  # random draws the option now and then; the others at once
         action = agent.act(cell)
@@ -257,3 +276,25 @@ def test_the_oracle_samples_every_pair_in_turn(tmp_path):
     q = world.transition_matrix()
     assert all(q[s, a, nxt] > 0 for (s, a), seen in agent.seen_next.items() for nxt in seen)
     assert metrics["explore/untried_pairs"] == 0 and metrics["explore/visited_states"] == world.n_cells
+
+
+def test_override_never_sends_the_robot_back_to_an_area_it_has_measured(house):
+    """The robot stood in g2's area (a quarter of its pairs still untried) and left: g2 is no longer a
+    candidate, so the greedy plan decides; once that area is more surprising than when it left (here
+    by hand), it is a candidate again."""
+    agent = learned_agent(house, "surprise_hel")
+    cell, g2 = house.cell(1, 2), house.subgoals["g2"]
+    around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
+    agent.tries[:] = 1
+    agent.tries[around_g2, :1] = 0
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.steps = 1  # not a planning step
+    agent.explorer.after_step(agent, g2)  # the robot reached g2 and measured its area
+    assert agent.explorer.measured["g2"] == pytest.approx(0.25)
+    assert isinstance(agent.explorer.decide(agent, cell), int)
+    agent.tries[around_g2, 1] = 0  # half untried now: more than when it left
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    state = agent.explorer.state_dict()
+    restored = HierarchicalExplorer()
+    restored.load_state_dict(state, agent.options)
+    assert restored.measured == agent.explorer.measured
