@@ -119,19 +119,20 @@ class HierarchicalExplorer(GreedyExplorer):
     surprise of replayed transitions around o_i's goal exceeds that around the current choice
     (around the robot for a primitive, around the goal for an option); an option whose goal is
     inside the robot's own area is not a candidate, since going there shows nothing new (without
-    this rule the robot steps off a goal and the override sends it straight back). Nor is one whose
-    goal area the robot has measured — stood in — unless that area has become more surprising since
-    it left (with the default measure, the share of untried pairs, it never does): the override's
-    job is to take the robot where it has not been; what the robot left behind in an area it has
-    seen is the greedy plan's, which weighs it against everything else. Without this rule the two
-    fight: the greedy plan walks off towards the frontier, the override pulls the robot back to the
-    one untried pair of the area it just left, and so on for thousands of steps. Nor, finally, is
-    one whose goal area is known (its surprise at most ``options.known_below``).
+    this rule the robot steps off a goal and the override sends it straight back). Nor is one that
+    the override has already sent the robot with, unless its goal area has become more surprising
+    than when that trip ended (with the default measure, the share of untried pairs, it never
+    does): one trip measures an area; what the robot left there is the greedy plan's, which weighs
+    it against everything else. Without this rule the two fight: the greedy plan walks off towards
+    the frontier, the override pulls the robot back to the one untried pair of the area it has
+    just left, and so on for thousands of steps. Nor, finally, is one whose goal area is known (its
+    surprise at most ``options.known_below``).
     """
 
     def __init__(self, reward: str = "surprise") -> None:
         super().__init__(reward=reward, uses_options=True)
-        self.measured: dict[str, float] = {}  # option -> its goal area's surprise when the robot was last there
+        self.measured: dict[str, float] = {}  # option -> its goal area's surprise when its last override trip ended
+        self.sent: str | None = None  # the option the override launched, while it runs
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
@@ -151,23 +152,25 @@ class HierarchicalExplorer(GreedyExplorer):
         # A known area (surprise below options.known_below) is not worth a trip, however it compares:
         # once everything within an option's reach is known, the greedy plan over the whole map decides.
         worth_it = surprise[1 + best] > max(surprise[0], agent.config.options.known_below)
-        return candidates[best] if worth_it else choice
+        if not worth_it:
+            return choice
+        self.sent = candidates[best].name
+        return candidates[best]
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         super().after_step(agent, next_cell)
         if agent.steps % agent.config.planning.every == 0 and agent.config.options.area_measure in ("kl", "surprise"):
             agent.refresh_area_surprise()
-        rc = agent.world.cell_rc
-        near = [o for o in agent.options if np.abs(rc[o.goal] - rc[next_cell]).sum() <= agent.config.options.area_radius]
-        for option, surprise in zip(near, agent.area_surprise([o.goal for o in near]) if near else []):
-            self.measured[option.name] = float(surprise)
+        if self.sent is not None and not self.stack:  # the override's trip is over: its area is measured
+            self.measured[self.sent] = float(agent.area_surprise([agent.options.options[self.sent].goal])[0])
+            self.sent = None
 
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "measured": dict(self.measured)}
+        return {**super().state_dict(), "measured": dict(self.measured), "sent": self.sent}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
         super().load_state_dict(state, options)
-        self.measured = dict(state.get("measured", {}))
+        self.measured, self.sent = dict(state.get("measured", {})), state.get("sent")
 
 
 class OracleExplorer(RandomExplorer):

@@ -279,19 +279,24 @@ def test_the_oracle_samples_every_pair_in_turn(tmp_path):
 
 
 def test_override_never_sends_the_robot_back_to_an_area_it_has_measured(house):
-    """The robot stood in g2's area (a quarter of its pairs still untried) and left: g2 is no longer a
-    candidate, so the greedy plan decides; once that area is more surprising than when it left (here
-    by hand), it is a candidate again."""
+    """The override sent the robot to g2's area (a quarter of its pairs untried) and the trip ended:
+    g2 is no longer a candidate, so the greedy plan decides; once that area is more surprising than
+    when the trip ended (here by hand), it is a candidate again."""
     agent = learned_agent(house, "surprise_hel")
     cell, g2 = house.cell(1, 2), house.subgoals["g2"]
     around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
     agent.tries[:] = 1
     agent.tries[around_g2, :1] = 0
-    assert agent.explorer.decide(agent, cell).name == "g2"
     agent.steps = 1  # not a planning step
-    agent.explorer.after_step(agent, g2)  # the robot reached g2 and measured its area
-    assert agent.explorer.measured["g2"] == pytest.approx(0.25)
-    assert isinstance(agent.explorer.decide(agent, cell), int)
+    rng = np.random.default_rng(0)
+    agent.act(cell)
+    assert agent.explorer.stack[0].option.name == "g2" and agent.explorer.sent == "g2"
+    while agent.explorer.stack:  # the trip, in the true world
+        cell = house.step_cell(cell, agent.explorer.act(agent, cell), rng)
+        agent.explorer.after_step(agent, cell)
+    assert agent.explorer.measured == {"g2": pytest.approx(0.25)} and agent.explorer.sent is None
+    cell = house.cell(1, 2)
+    assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
     agent.tries[around_g2, 1] = 0  # half untried now: more than when it left
     assert agent.explorer.decide(agent, cell).name == "g2"
     state = agent.explorer.state_dict()
