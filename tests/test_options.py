@@ -130,7 +130,9 @@ def fourrooms_run():
 @pytest.mark.parametrize("run", ["fourrooms_run", "household"])
 def test_learned_options_reach_their_goals(run, request):
     """Each option, from every cell where it may start, 10 executions in the true world (slip
-    0.2, nested options included): ≥ 90% end at the goal, ≥ 98% over all options. (The bar is
+    0.2, nested options included): ≥ 90% end at the goal, ≥ 97% over all options (an option now
+    hands the decision back where a slip takes it to a state it knows no way from: 97.8% on
+    household seed 0, where it was 99.4% when options acted on there). (The bar is
     not 95% for each: on household seed 0 the explorer tried only "up" at one corner, 391
     times, so under the model D2's best way out there is to bump until a slip moves it, and
     D2 succeeds 93% of the time; the other 18 options 96–100%.) An option may start only where its
@@ -157,7 +159,7 @@ def test_learned_options_reach_their_goals(run, request):
         success = np.mean(np.array(ends) == option.goal)
         assert success >= 0.9, (option.name, success)
         successes.append(success)
-    assert np.mean(successes) >= 0.98
+    assert np.mean(successes) >= 0.97
     assert covered >= 0.6 * visited_total, (covered, visited_total)
 
 
