@@ -1,0 +1,69 @@
+"""Explorers at equal steps and against the oracle (hel_torch.comparison), on hand-made curves."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hel_torch import comparison
+from hel_torch.analysis import ACCURACY, KL, VISITED, Run, Series
+
+STEPS = np.array([0, 1000, 2000, 3000, 4000])
+CEILING = 0.6
+
+
+def run(explorer: str, seed: int, accuracy, kl, visited) -> Run:
+    scalars = {
+        ACCURACY: Series(STEPS, np.array(accuracy, dtype=float)),
+        KL: Series(STEPS, np.array(kl, dtype=float)),
+        VISITED: Series(STEPS, np.array(visited, dtype=float)),
+        comparison.CEILING: Series(STEPS, np.full(len(STEPS), CEILING)),
+    }
+    config = {"agent": explorer, "seed": seed, "env": {"id": "hel_torch/FourRooms-v0"}, "options": {"every": 1000}}
+    return Run(Path(f"/runs/{explorer}/{seed}"), explorer, "FourRooms-v0", seed, True, config, scalars, ())
+
+
+@pytest.fixture
+def runs():
+    return [
+        # Surprise-HEL: accuracy reaches 0.95 · 0.6 = 0.57 at 3000 (mean of the seeds), KL 1.0 at 3000
+        run("surprise_hel", 0, [0, 0.2, 0.5, 0.56, 0.6], [5, 3, 2, 1.1, 0.8], [10, 50, 80, 90, 100]),
+        run("surprise_hel", 1, [0, 0.2, 0.5, 0.58, 0.6], [5, 3, 2, 0.9, 0.8], [10, 50, 80, 90, 100]),
+        # count: behind, reaches neither limit
+        run("count", 0, [0, 0.1, 0.3, 0.4, 0.5], [5, 4, 3, 2, 1.5], [10, 30, 50, 70, 90]),
+        run("count", 1, [0, 0.1, 0.3, 0.4, 0.5], [5, 4, 3, 2, 1.5], [10, 30, 50, 70, 90]),
+        # the oracle: accuracy 0.57 at 1000, KL 1.0 at 1000 = its value at a quarter of the run
+        run("oracle", 0, [0, 0.57, 0.6, 0.6, 0.6], [5, 1.0, 0.5, 0.3, 0.2], [10, 100, 100, 100, 100]),
+        run("oracle", 1, [0, 0.57, 0.6, 0.6, 0.6], [5, 1.0, 0.5, 0.3, 0.2], [10, 100, 100, 100, 100]),
+    ]
+
+
+def test_steps_to_the_limit_as_multiples_of_the_oracles(runs):
+    rows = {row.explorer: row for row in comparison.steps_to_limit(runs)}
+    assert rows["oracle"].accuracy_step == 1000 and rows["oracle"].accuracy_ratio == 1.0
+    assert rows["oracle"].kl_level == pytest.approx(1.0)  # the oracle's mean KL at 1/4 of 4000 steps
+    assert rows["surprise_hel"].accuracy_step == 3000 and rows["surprise_hel"].accuracy_ratio == 3.0
+    assert rows["surprise_hel"].kl_step == 3000 and rows["surprise_hel"].kl_ratio == 3.0  # mean 1.0 <= 1.0
+    assert rows["count"].accuracy_step is None and rows["count"].kl_step is None
+    text = comparison.limits_markdown(list(rows.values()), runs)
+    assert "| Surprise-HEL | 2 | 3,000 (3.00×) | 3,000 (3.00×) |" in text
+    assert "| count | 2 | not within 4,000 steps | not within 4,000 steps |" in text
+
+
+def test_gains_at_equal_steps_with_intervals(runs):
+    gains = comparison.equal_step_gains(runs, n_resamples=999)
+    by = {(g.metric, g.baseline, g.step): g for g in gains}
+    assert {g.step for g in gains} == {1000, 2000, 4000}  # nearest logged steps to 1/4, 1/2 and all of 4000
+    g = by[KL, "count", 4000]
+    assert g.difference == pytest.approx(0.8 - 1.5) and g.n_hel == g.n_other == 2
+    assert g.low <= g.difference <= g.high
+    assert by[ACCURACY, "count", 2000].difference == pytest.approx(0.2)
+    assert by[VISITED, "oracle", 1000].difference == pytest.approx(-50)
+    text = comparison.gains_markdown(gains)
+    assert "## KL(Q‖P), FourRooms-v0" in text and "| count | " in text
+
+
+def test_no_limit_rows_for_runs_without_the_ceiling(runs):
+    for r in runs:
+        del r.scalars[comparison.CEILING]
+    assert comparison.steps_to_limit(runs) == []
