@@ -141,18 +141,18 @@ class HierarchicalExplorer(GreedyExplorer):
         radius = agent.config.options.area_radius
         # An option whose goal area is where the robot already is shows nothing new: not a candidate.
         candidates = [o for o in options if np.abs(agent.world.cell_rc[o.goal] - here).sum() > radius]
-        if candidates and self.measured:
-            again = agent.area_surprise([o.goal for o in candidates])
-            candidates = [o for o, now in zip(candidates, again) if now > self.measured.get(o.name, -np.inf)]
         if not candidates:
             return choice
         current = cell if isinstance(choice, int) else choice.goal
         surprise = agent.area_surprise([current] + [o.goal for o in candidates])
-        best = int(np.argmax(surprise[1:]))
+        # Not again to an area a trip has measured, unless it has become more surprising since.
+        fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
+        if not fresh:
+            return choice
+        best = max(fresh, key=lambda i: surprise[1 + i])
         # A known area (surprise below options.known_below) is not worth a trip, however it compares:
         # once everything within an option's reach is known, the greedy plan over the whole map decides.
-        worth_it = surprise[1 + best] > max(surprise[0], agent.config.options.known_below)
-        if not worth_it:
+        if surprise[1 + best] <= max(surprise[0], agent.config.options.known_below):
             return choice
         self.sent = candidates[best].name
         return candidates[best]
@@ -306,8 +306,7 @@ class ExplorationAgent:
           uniform start, so its expected surprise is log n_cells, far above that of any trained
           pair: the share is what the area's mean surprise is made of, up to a small remainder.
           Exact and live: no sampling, so a small area far from the robot is not rated by the
-          few transitions a replay sample happens to hold there, and an area the robot has
-          walked through reads 0 at once — the override never sends it back there;
+          few transitions a replay sample happens to hold there, and it never rises;
         * ``reward``: the mean exploration reward r_int(s, a) over the area's pairs, read live
           (an untried pair reads its initial value);
         * ``kl`` and ``surprise``: the mean over a replay sample's transitions from the area
