@@ -1,7 +1,7 @@
-# A tiny sweep: every explorer, two seeds, FourRooms, 600 steps each (about a minute on 2 cores).
+# A tiny sweep: every explorer (and the oracle), two seeds, FourRooms, 600 steps each (about a minute on 2 cores).
 #   hel-sweep --config configs/smoke_sweep.yaml
 sweep:
-  explorers: [surprise_hel, surprise, ex2, count, random]
+  explorers: [surprise_hel, surprise_options, surprise, count_hel, count, ex2, random, oracle]
   domains: [hel_torch/FourRooms-v0]
   seeds: 2
   workers: 2

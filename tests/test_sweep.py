@@ -55,8 +55,10 @@ def test_every_explorer_runs_a_smoke_sweep(smoke_sweep):
         assert metrics["explore/visited_states"] > 20, name
         assert list((out / name).glob("events.out.tfevents.*")), name
     options = {name.split("/")[1]: metrics.get("options/count") for name, metrics in done.items()}
-    assert options["surprise"] is None and all(options[e] >= 1 for e in ("surprise_hel", "ex2", "count", "random"))
-    assert "hel-sweep: 5 runs in" in result.stderr and "0 done, 0 to resume, 5 new" in result.stderr
+    assert options["surprise"] is None and options["oracle"] is None
+    assert all(options[e] >= 1 for e in ("surprise_hel", "surprise_options", "count_hel", "ex2", "count", "random"))
+    n = len(EXPLORER_NAMES)
+    assert f"hel-sweep: {n} runs in" in result.stderr and f"0 done, 0 to resume, {n} new" in result.stderr
     assert "FourRooms-v0 surprise_hel: 1 runs" in result.stderr
     assert (out / "sweep.yaml").is_file()
 
@@ -65,7 +67,8 @@ def test_finished_sweep_is_skipped(smoke_sweep):
     out, _ = smoke_sweep
     before = {p: p.stat().st_mtime_ns for p in out.glob("*/*/*/final_metrics.json")}
     result = hel_sweep("--config", SMOKE_SWEEP, f"sweep.out_dir={out}", "sweep.seeds=1", *SHORT)
-    assert "5 runs in" in result.stderr and "5 done, 0 to resume, 0 new" in result.stderr
+    n = len(EXPLORER_NAMES)
+    assert f"{n} runs in" in result.stderr and f"{n} done, 0 to resume, 0 new" in result.stderr
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/*/final_metrics.json")} == before
 
 

@@ -182,7 +182,8 @@ BAD = {
     "out of range": (["env.slip=1.5"], "hel-train: override: env.slip must be <= 1.0, got 1.5"),
     "bad choice": (
         ["agent=greedy"],
-        "hel-train: override: agent must be one of 'surprise_hel', 'surprise', 'ex2', 'count', 'random', got 'greedy'",
+        "hel-train: override: agent must be one of 'surprise_hel', 'surprise_options', 'surprise', 'count_hel', "
+        "'ex2', 'count', 'random', 'oracle', got 'greedy'",
     ),
     "syntax": (["model.lr"], "hel-train: override 'model.lr': expected KEY=VALUE"),
     "unknown env": (["env.id=hel_torch/Nope-v0"], "hel-train: env.id: 'hel_torch/Nope-v0' is not a hel_torch world"),
