@@ -325,7 +325,7 @@ class ExplorationAgent:
         if self.uses_options:
             self.options.discover(next_cell)
             if self.steps % self.config.options.every == 0:
-                self.options.update(self.model, self.tries)
+                self.options.update(self.model, self.tries, self.replay.transitions())
         self.explorer.after_step(self, next_cell)
         return surprise
 

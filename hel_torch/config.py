@@ -70,10 +70,34 @@ class OptionsConfig:
 
     every: int = field_range(1000, ge=1, help="T: update intra-option policies and option models every T steps")
     iterations: int = field_range(
-        30, ge=1, help="value-iteration sweeps of an intra-option policy per update (warm-started)"
+        300,
+        ge=1,
+        help="cap on the value-iteration sweeps of an intra-option policy per update (warm-started); it stops "
+        "earlier once the largest change of V_o is at most options.value_tolerance",
+    )
+    value_tolerance: float = field_range(
+        1e-4,
+        ge=0.0,
+        help="intra-option value iteration stops when max |backup - V_o| over I^o is at most this (V_o <= 1, the "
+        "goal's value, so it is relative to the largest entry); 0 runs all options.iterations sweeps",
     )
     model_iterations: int = field_range(
-        5, ge=1, help="TD sweeps of an option's model per update (warm-started from the last update)"
+        300,
+        ge=1,
+        help="cap on the TD sweeps of an option's model (Eqs. 19-20) per update (warm-started from the last "
+        "update); it stops earlier once the TD residual is at most options.model_tolerance",
+    )
+    model_tolerance: float = field_range(
+        1e-4,
+        ge=0.0,
+        help="the TD sweeps of U^o and P^o stop when max |target - current| over the option's acting states, "
+        "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations",
+    )
+    model_learning: Literal["replayed", "simulated"] = field_range(
+        "simulated",
+        help="what the TD of U^o and P^o backs up: simulated, the expected successors of the option's policy in the "
+        "learned model (§4.4 'with simulation'); replayed, every replayed transition (s, a, s') with a = pi_o(s) "
+        "(intra-option, off-policy), the model only where the replay has none and for inner-option calls",
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(

@@ -101,6 +101,19 @@ def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch
     return cells, weights, torch.stack([succ.available for succ in choices], 1)
 
 
+# Distinct replayed transitions and how often each occurs: cells, actions, next cells, counts.
+Counts = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _count_transitions(cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> Counts:
+    """The distinct (s, a, s') of a replay with their counts: what every option reads once per update."""
+    n = int(max(cells.max(initial=0), next_cells.max(initial=0))) + 1
+    keys, counts = np.unique((cells * N_ACTIONS + actions) * n + next_cells, return_counts=True)
+    pair, s2 = np.divmod(keys, n)
+    s, a = np.divmod(pair, N_ACTIONS)
+    return s, a, s2, counts.astype(np.float64)
+
+
 class Option:
     def __init__(self, world: World, name: str, radius: int):
         self.name = name
@@ -133,6 +146,10 @@ class Option:
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
         self.stats = OptionStats()
+        # How far the last update got (OptionSet._plan, _td): the largest |backup − V_o| and the
+        # relative TD residual of U^o, P^o when it stopped, and the sweeps it took (nan, 0 before).
+        self.value_residual = self.td_residual = float("nan")
+        self.value_sweeps = self.td_sweeps = 0
 
     def available(self, cell: int) -> bool:
         """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
@@ -177,6 +194,7 @@ class Option:
             "inner": list(self.inner),
             "learned": self.learned,
             "stats": vars(self.stats).copy(),
+            "residuals": (self.value_residual, self.td_residual, self.value_sweeps, self.td_sweeps),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -190,6 +208,8 @@ class Option:
         self.inner = list(state["inner"])
         self.learned = bool(state["learned"])
         self.stats = OptionStats(**state["stats"])
+        if "residuals" in state:  # checkpoints from before options.model_tolerance have none
+            self.value_residual, self.td_residual, self.value_sweeps, self.td_sweeps = state["residuals"]
 
 
 @dataclass
@@ -261,7 +281,12 @@ class OptionSet:
         min_value: float,
         stop_where_lost: bool = True,
         trust_visits: float = 0.0,
+        value_tolerance: float = OptionsConfig.value_tolerance,
+        model_tolerance: float = OptionsConfig.model_tolerance,
+        model_learning: str = "simulated",
     ):
+        if model_learning not in ("replayed", "simulated"):
+            raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
         self.world = world
         self.radius = radius
         self.gamma = gamma
@@ -272,6 +297,9 @@ class OptionSet:
         self.min_value = min_value
         self.stop_where_lost = stop_where_lost
         self.trust_visits = trust_visits
+        self.value_tolerance = value_tolerance
+        self.model_tolerance = model_tolerance
+        self.model_learning = model_learning
         self.options: dict[str, Option] = {}
 
     @classmethod
@@ -279,7 +307,7 @@ class OptionSet:
         c = config
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value, c.stop_where_lost,
-            c.trust_visits,
+            c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -309,7 +337,12 @@ class OptionSet:
 
     # -- learning ------------------------------------------------------------------------------
     @torch.no_grad()
-    def update(self, model: TransitionModel, tries: np.ndarray | None = None) -> None:
+    def update(
+        self,
+        model: TransitionModel,
+        tries: np.ndarray | None = None,
+        transitions: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16).
 
         ``tries`` (``[n_cells, 4]``, how often each pair was taken) makes the policies doubt what
@@ -318,14 +351,20 @@ class OptionSet:
         one sample (all its mass on what happened once, a slip say), and a skill that counts on
         it bumps a wall waiting for that slip. The option's model is still learned from the
         model's full P (it predicts what the policy does); None trusts the model fully.
+
+        ``transitions`` (cells, actions, next cells: the whole replay) are what the option models
+        learn from with ``model_learning="replayed"`` (see :meth:`_replayed`); required then.
         """
+        if self.model_learning == "replayed" and transitions is None:
+            raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
+        replayed = None if self.model_learning == "simulated" else _count_transitions(*transitions)
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
             inner = [self._inner_successors(option, c) for c in self.usable_inside(option)]
             primitives = self._primitive_successors(option, model)
             planned = primitives if tries is None else self._doubted(option, primitives, tries)
             self._plan(option, planned + inner)
             option.inner = [c.name for c in self.usable_inside(option)]
-            self._learn_model(option, primitives + inner)
+            self._learn_model(option, primitives + inner, replayed)
             option.learned = True
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
@@ -372,20 +411,26 @@ class OptionSet:
         return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
 
     def _plan(self, option: Option, choices: list[Successors]) -> None:
-        """Gradient value iteration over I^o (minus the goal) with the termination values fixed.
+        """Gradient value iteration over I^o (minus the goal) with the termination values fixed,
+        warm-started, until the largest change max |backup − V_o| is at most ``value_tolerance``
+        (or ``iterations`` sweeps; ``option.value_residual`` says where it stopped).
         The option may then start only where V_o ≥ ``min_value`` (a route to the goal is known),
         so it is not launched from states its model cannot navigate; with ``stop_where_lost`` it
         also ends where V_o < ``min_value`` instead of acting there (every choice scores about 0
         there, so its argmax is arbitrary: the robot would bump a wall until the step cap)."""
         states = option.states
         stacked = _stack(choices)
-        for _ in range(self.iterations):
-            delta = self._choice_values(option, stacked).max(1).values - option.values.rows[states, 0]
+        for sweep in range(self.iterations + 1):
+            q = self._choice_values(option, stacked)
+            delta = q.max(1).values - option.values.rows[states, 0]
+            option.value_residual, option.value_sweeps = float(delta.abs().max()), sweep
+            if option.value_residual <= self.value_tolerance or sweep == self.iterations:
+                break
             option.values.sgd_step(states, -delta[:, None], self.lr)
         startable = np.zeros(option.size, dtype=bool)
         startable[states.numpy()] = (option.values.rows[states, 0] >= self.min_value).numpy()
         option.set_startable(startable, self.stop_where_lost)
-        option.policy[states.numpy()] = self._choice_values(option, stacked).argmax(1).numpy()
+        option.policy[states.numpy()] = q.argmax(1).numpy()  # q is of the final V_o: no step after it
 
     @staticmethod
     def _choice_values(option: Option, stacked: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
@@ -394,30 +439,81 @@ class OptionSet:
         cells, weights, available = stacked
         return (weights * option.values.rows[:, 0][cells]).sum(-1).masked_fill(~available, -torch.inf)
 
-    def _learn_model(self, option: Option, choices: list[Successors]) -> None:
-        """TD on U^o and P^o (Eqs. 19–20) under the option's policy, expected over successors."""
+    def _learn_model(self, option: Option, choices: list[Successors], replayed: Counts | None) -> None:
+        """TD on U^o and P^o (Eqs. 19–20) under the option's policy: the step of each acting state
+        is the expected one over its successors in the model (simulated), or, with ``replayed``,
+        the mean over the replayed transitions that follow the policy there (:meth:`_replayed`);
+        a call of an inner option c is composed from c's model (occupancy U^c φ(s), successors
+        P^c φ(s)) either way."""
         states = option.states
         chosen = torch.from_numpy(option.policy[states.numpy()])
-        eye = torch.eye(option.size)
         rows = torch.arange(len(states))
         all_cells, all_weights, _ = _stack(choices)
         cells, weights = all_cells[rows, chosen], all_weights[rows, chosen]  # [S, K]
-        occupancy = eye[states]
+        occupancy = torch.eye(option.size)[states]
         for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
             calls = chosen == j
             occupancy[calls] = succ.occupancy[calls]
+        steps, cells, weights = rows.repeat_interleave(cells.shape[1]), cells.flatten(), weights.flatten()
+        if replayed is not None:
+            steps, cells, weights = self._replayed(option, replayed, steps, cells, weights)
         beta = option.beta[cells]
-        steps = rows.repeat_interleave(cells.shape[1])
-        where = torch.stack([steps, cells.flatten()])
+        where = torch.stack([steps, cells])
         shape = (len(states), option.size)
-        continues = torch.sparse_coo_tensor(
-            where, (weights * (1 - beta)).flatten(), shape, check_invariants=True
-        ).coalesce()
-        stops = torch.zeros(shape).index_put_(tuple(where), (weights * beta).flatten(), accumulate=True)
-        for _ in range(self.model_iterations):
+        continues = torch.sparse_coo_tensor(where, weights * (1 - beta), shape, check_invariants=True).coalesce()
+        stops = torch.zeros(shape).index_put_(tuple(where), weights * beta, accumulate=True)
+        self._td(option, occupancy, continues, stops)
+
+    def _replayed(
+        self, option: Option, replayed: Counts, steps: torch.Tensor, cells: torch.Tensor, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Intra-option, off-policy (Sutton, Precup & Singh 1999): every replayed transition
+        (s, a, s') with s an acting state and a = π_o(s) is a step of the option, whatever the agent
+        was running; its TD target is Eqs. 19–20 with the sampled s' (one successor of weight γ).
+        With the normalised step of :class:`FeatureLinear` a state's update is the mean over its
+        transitions, so all of them at once are the backup over the replay's empirical next
+        states, weight γ n(s, a, s') / n(s, a): returned as (step row, local cell, weight)
+        triplets in place of the simulated ones (``steps, cells, weights``) of those states.
+        Rows without such a transition (the policy's pair never tried, or an inner option's call)
+        keep the simulated ones."""
+        s, a, s2, n = replayed
+        local, local_next = option.local[s], option.local[s2]
+        row_of = np.full(option.size, -1)
+        row_of[option.states.numpy()] = np.arange(len(option.states))
+        row = row_of[local.clip(min=0)]
+        keep = (local >= 0) & (row >= 0) & (option.policy[local.clip(min=0)] == a) & (local_next >= 0)
+        row, local_next, n = row[keep], local_next[keep], n[keep]
+        tried = np.bincount(row, weights=n, minlength=len(option.states))
+        replay = torch.from_numpy(tried > 0)
+        simulated = ~replay[steps]
+        return (
+            torch.cat([steps[simulated], torch.from_numpy(row)]),
+            torch.cat([cells[simulated], torch.from_numpy(local_next)]),
+            torch.cat([weights[simulated], torch.from_numpy(self.gamma * n / tried[row]).float()]),
+        )
+
+    def _td(self, option: Option, occupancy: torch.Tensor, continues: torch.Tensor, stops: torch.Tensor) -> None:
+        """Semi-gradient TD sweeps (Eqs. 19–20 as :func:`uom_targets`), warm-started from the last
+        update, until the residual max_s |target − current| over the acting states, relative to
+        the largest |target| entry, is at most ``model_tolerance`` for both U^o and P^o (or
+        ``model_iterations`` sweeps). With η = 1 a sweep is one Jacobi step of the linear system
+        that option_check solves, so the error left is at most residual / (1 − ρ), ρ < 1 the
+        discounted chance of going on; ``option.td_residual`` says where it stopped."""
+        states = option.states
+
+        def relative(target: torch.Tensor, current: torch.Tensor) -> float:
+            scale = float(target.abs().max()) if target.numel() else 0.0
+            return float((target - current).abs().max()) / scale if scale > 0 else 0.0
+
+        for sweep in range(self.model_iterations + 1):
             u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows)
-            option.u.sgd_step(states, option.u.rows[states] - u_target, self.lr)
-            option.p.sgd_step(states, option.p.rows[states] - p_target, self.lr)
+            u_now, p_now = option.u.rows[states], option.p.rows[states]
+            option.td_residual = max(relative(u_target, u_now), relative(p_target, p_now))
+            option.td_sweeps = sweep
+            if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
+                break
+            option.u.sgd_step(states, u_now - u_target, self.lr)
+            option.p.sgd_step(states, p_now - p_target, self.lr)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:

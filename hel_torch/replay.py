@@ -54,6 +54,11 @@ class ReplayBuffer:
             torch.from_numpy(self.next_cells[index]),
         )
 
+    def transitions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every stored transition: (cells, actions, next_cells) arrays, in no particular order."""
+        n = self.size
+        return self.cells[:n], self.actions[:n], self.next_cells[:n]
+
     def states(self) -> torch.Tensor:
         """The distinct cells the buffer mentions, as states or next states (sorted)."""
         n = self.size
