@@ -7,7 +7,9 @@ For each map, seed and setting of ``SETTINGS``, surprise_hel explores ``--steps`
 the run defaults but for the setting's overrides; the loop of ``Trainer.train`` without logging),
 and its options are checked as ``hel-check-options`` does (:func:`hel_torch.option_check.check_options`,
 exact U^o, P^o of each option's own policy in the true world). Printed per run: the mean and the
-worst over options of ``u_rel_l1``, ``p_rel_l1`` and ``gamma_k_error``; the mean ``step_ratio``;
+worst over options of ``u_rel_l1``, ``p_rel_l1`` and ``gamma_k_error``, over the states where each
+option acts (as ``hel-check-options``) and, on a second line, over those where it may start (where
+the planners read its model); the mean ``step_ratio``;
 the wall time spent in the option updates (all of them, the compute the setting costs); the TD and
 value-iteration sweeps of the last update (summed over options) and its largest TD residual; and the
 states visited. Equal steps: every row of a map and seed. Equal compute: compare rows whose update
@@ -27,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from hel_torch.config import TrainConfig  # noqa: E402
 from hel_torch.configtools import load_config  # noqa: E402
-from hel_torch.option_check import check_options  # noqa: E402
+from hel_torch.option_check import check_options, exact_option_model, learned_model  # noqa: E402
 from hel_torch.train import Trainer  # noqa: E402
 
 OLD = ["options.model_iterations=5", "options.model_tolerance=0", "options.iterations=30", "options.value_tolerance=0"]
@@ -43,6 +45,20 @@ MAPS = {
 }
 ERRORS = ("u_rel_l1", "p_rel_l1", "gamma_k_error")
 SHORT = {"u_rel_l1": "U", "p_rel_l1": "P", "gamma_k_error": "E[γᵏ]"}  # column heads
+
+
+def startable_errors(option, option_set) -> dict[str, float]:
+    """The errors of ``check_option`` over the states where the option may start (where planners
+    read its model: ``Option.available``), not all the states where it acts: a state the explorer
+    never tried the policy's action at has a model from no data, and the option never starts there."""
+    u_true, p_true = exact_option_model(option, option_set.options, option_set.world, option_set.gamma)
+    u, p = learned_model(option)
+    at = np.flatnonzero(option.startable)
+    return {
+        "u_rel_l1": float(np.abs(u[at] - u_true[at]).sum() / np.abs(u_true[at]).sum()),
+        "p_rel_l1": float(np.abs(p[at] - p_true[at]).sum() / np.abs(p_true[at]).sum()),
+        "gamma_k_error": float(np.abs(p[at].sum(1) - p_true[at].sum(1)).max()),
+    }
 
 
 def run(map_name: str, seed: int, overrides: list[str], steps: int) -> dict:
@@ -65,6 +81,8 @@ def run(map_name: str, seed: int, overrides: list[str], steps: int) -> dict:
     checks = check_options(agent.options)
     options = [o for o in agent.options if o.learned]
     row = {f"{k} {f}": getattr(np, f)([c[k] for c in checks.values()]) for k in ERRORS for f in ("mean", "max")}
+    used = [startable_errors(o, agent.options) for o in options]
+    row |= {f"{k} {f} startable": getattr(np, f)([e[k] for e in used]) for k in ERRORS for f in ("mean", "max")}
     row |= {
         "step_ratio": float(np.mean([c["step_ratio"] for c in checks.values()])),
         "update_s": seconds[0],
@@ -84,9 +102,10 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     args = parser.parse_args()
-    head = [f"{k} {f}" for k in ERRORS for f in ("mean", "max")]
-    head += ["step_ratio", "update_s", "td_sweeps", "vi_sweeps", "td_residual", "options", "visited"]
-    shown = [f"{SHORT[h.split()[0]]} {h.split()[1]}" if h.split()[0] in SHORT else h for h in head]
+    errors = [f"{k} {f}" for k in ERRORS for f in ("mean", "max")]
+    extra = ["step_ratio", "update_s", "td_sweeps", "vi_sweeps", "td_residual", "options", "visited"]
+    head = errors + extra
+    shown = [f"{SHORT[h.split()[0]]} {h.split()[1]}" for h in errors] + extra
     for map_name in args.maps:
         for seed in args.seeds:
             print(f"\n{map_name}, seed {seed}, {args.steps} steps; errors over options (mean, max); last update's sweeps")
@@ -94,6 +113,7 @@ def main() -> None:
             for name in args.settings:
                 row = run(map_name, seed, SETTINGS[name], args.steps)
                 print(f"{name:28s}" + "".join(f"{row[h]:>12.4g}" for h in head), flush=True)
+                print(f"{'  where it may start':28s}" + "".join(f"{row[h + ' startable']:>12.4g}" for h in errors))
 
 
 if __name__ == "__main__":

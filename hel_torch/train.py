@@ -253,6 +253,9 @@ class Trainer:
                 if stats.executions:
                     metrics[f"options/{option.name}/mean_length"] = stats.steps / stats.executions
                     metrics[f"options/{option.name}/success_rate"] = stats.successes / stats.executions
+                if option.learned:  # how far its last update's sweeps got (options.value_/model_tolerance)
+                    metrics[f"options/{option.name}/value_residual"] = option.value_residual
+                    metrics[f"options/{option.name}/td_residual"] = option.td_residual
         return metrics
 
     def log(self, writer: SummaryWriter, sps: float) -> dict[str, float]:

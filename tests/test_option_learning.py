@@ -1,0 +1,186 @@
+"""How options learn (issue 13): one update converges its models and values to a tolerance, and the
+replayed rule (intra-option TD on replayed transitions) by hand and in the limit of a long replay.
+
+Exact models: :func:`hel_torch.option_check.exact_option_model` (the linear systems of the option's
+policy in the true world), the reference of ``hel-check-options``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import load_config
+from hel_torch.envs import World, parse_map
+from hel_torch.option_check import check_options
+from hel_torch.options import OptionSet
+from hel_torch.train import Trainer
+from hel_torch.transition_model import TransitionModel
+
+GAMMA = 0.99
+TOLERANCE = 1e-3  # what "the models match DP" means below: rel. L1 of U and P, and the E[γᵏ] error
+
+
+def option_set(world: World, **kwargs) -> OptionSet:
+    """Every subgoal option of ``world``, not yet learned (the run's other defaults)."""
+    options = OptionSet(world, 6, GAMMA, successors=6, lr=1.0, min_value=0.05, **kwargs)
+    for cell in world.subgoals.values():
+        options.discover(cell)
+    return options
+
+
+@pytest.fixture(scope="module")
+def house():
+    return World.from_map("household_2x2", slip=0.2)
+
+
+def worst(checks: dict, metric: str) -> float:
+    return max(c[metric] for c in checks.values())
+
+
+# -- converged when used -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "sweeps, tolerance, converges",
+    [
+        (300, 1e-4, True),  # the defaults: sweeps until the TD residual is at most 1e-4 (about 25 here)
+        (5, 0.0, False),  # the old rule, 5 sweeps an update: P off by 0.3-0.7 after the first update
+    ],
+)
+def test_one_update_in_the_true_model_matches_dynamic_programming(house, sweeps, tolerance, converges):
+    """household_2x2, the true model, one update from scratch: with the tolerance rule every
+    option's U^o and P^o (goal options calling door options included) match the exact model of
+    its policy, and the update says it converged (residuals at most the tolerances, fewer sweeps
+    than the cap); 5 TD sweeps and 5 value sweeps do not."""
+    options = option_set(
+        house, iterations=sweeps, model_iterations=sweeps, value_tolerance=tolerance, model_tolerance=tolerance
+    )
+    options.update(TransitionModel.exact(house))
+    checks = check_options(options)
+    assert len(checks) == 8 and any(o.policy.max() >= 4 for o in options)  # some option calls another
+    errors = [worst(checks, m) for m in ("u_rel_l1", "p_rel_l1", "gamma_k_error")]
+    residuals = [max(o.td_residual for o in options), max(o.value_residual for o in options)]
+    if converges:
+        assert max(errors) <= TOLERANCE, errors
+        assert max(residuals) <= tolerance and max(o.td_sweeps for o in options) < sweeps
+    else:
+        assert min(errors) > 0.1, errors
+        assert min(residuals) > 1e-3 and all(o.td_sweeps == o.value_sweeps == sweeps for o in options)
+
+
+def test_a_second_update_with_nothing_new_needs_no_sweep(house):
+    """Warm start: the same model again, the policy does not change, and the models are already
+    within tolerance, so the update costs no sweep (what makes converging cheap in a run)."""
+    options = option_set(house, iterations=300, model_iterations=300)
+    model = TransitionModel.exact(house)
+    options.update(model)
+    before = {o.name: o.u.rows.clone() for o in options}
+    options.update(model)
+    assert all(o.td_sweeps == 0 and o.value_sweeps == 0 for o in options)
+    assert all(torch.equal(o.u.rows, before[o.name]) for o in options)
+
+
+# -- the replayed rule by hand -----------------------------------------------------------------
+CORRIDOR = "#######\n#S..1.#\n#######\n\n1 goal g1\n"
+UP, DOWN, LEFT, RIGHT = range(4)
+
+
+def test_replayed_td_step_by_hand():
+    """A corridor (1,1)..(1,5) with the goal at (1,4), radius 1: the option's local cells are
+    (1,2) [outside, local 0], (1,3) [acts, 1], (1,4) [goal, 2], (1,5) [acts, 3]. γ = 0.9, η = 0.5,
+    one sweep. The policy planned in the true model goes right at (1,3), left at (1,5). Replay:
+
+    * (1,3) right -> (1,4), the goal: U target φ1, P target γ φ2;
+    * (1,3) right -> (1,3) (a slip into the wall): U target φ1 + γ U φ1, P target γ P φ1;
+    * (1,3) left -> (1,2): not the policy's action, ignored; (1,1) right -> (1,2) and the
+      goal's (1,4) left -> (1,3): not states where the option acts, ignored;
+    * (1,5) left -> (1,5): U target φ3 + γ U φ3, P target γ P φ3.
+
+    A state's step is η (mean of its targets − current): row 1 averages its two transitions."""
+    world = World(parse_map(CORRIDOR, name="corridor.txt"))
+    options = OptionSet(
+        world, 1, 0.9, successors=6, iterations=300, model_iterations=1, lr=0.5, min_value=0.05,
+        model_tolerance=0.0, model_learning="replayed",
+    )  # fmt: skip
+    option = options.discover(world.subgoals["g1"])
+    cells = [world.cell(1, c) for c in (2, 3, 4, 5)]
+    assert option.cells.tolist() == cells and option.states.tolist() == [1, 3]
+    u_rows = torch.tensor([[0, 0, 0, 0], [0.1, 1.2, 0, 0.3], [0, 0, 0, 0], [0, 0.4, 0, 1.1]])
+    p_rows = torch.tensor([[0, 0, 0, 0], [0.05, 0, 0.6, 0], [0, 0, 0, 0], [0, 0, 0.5, 0.1]])
+    option.u.rows.copy_(u_rows)
+    option.p.rows.copy_(p_rows)
+    c = {col: world.cell(1, col) for col in range(1, 6)}
+    replay = np.array(
+        [
+            (c[3], RIGHT, c[4]),
+            (c[3], RIGHT, c[3]),
+            (c[3], LEFT, c[2]),
+            (c[1], RIGHT, c[2]),
+            (c[4], LEFT, c[3]),
+            (c[5], LEFT, c[5]),
+        ]
+    ).T
+    options.update(TransitionModel.exact(world), transitions=tuple(replay))
+    assert option.policy[[1, 3]].tolist() == [RIGHT, LEFT]
+    # row 1: U targets [0, 1, 0, 0] and [.09, 2.08, 0, .27], mean [.045, 1.54, 0, .135];
+    #        P targets [0, 0, .9, 0] and [.045, 0, .54, 0], mean [.0225, 0, .72, 0]
+    # row 3: U target [0, .36, 0, 1.99]; P target [0, 0, .45, .09]
+    expected_u = torch.tensor([[0, 0, 0, 0], [0.0725, 1.37, 0, 0.2175], [0, 0, 0, 0], [0, 0.38, 0, 1.545]])
+    expected_p = torch.tensor([[0, 0, 0, 0], [0.03625, 0, 0.66, 0], [0, 0, 0, 0], [0, 0, 0.475, 0.095]])
+    torch.testing.assert_close(option.u.rows, expected_u)
+    torch.testing.assert_close(option.p.rows, expected_p)
+
+
+def test_replayed_needs_the_transitions(house):
+    options = option_set(house, iterations=30, model_iterations=5, model_learning="replayed")
+    with pytest.raises(ValueError, match="needs the replayed transitions"):
+        options.update(TransitionModel.exact(house))
+
+
+# -- the replayed rule in the limit ---------------------------------------------------------------
+def true_replay(world: World, per_pair: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``per_pair`` transitions of every state-action pair drawn from the true dynamics."""
+    rng = np.random.default_rng(seed)
+    cells = np.repeat(np.arange(world.n_cells), 4 * per_pair)
+    actions = np.tile(np.repeat(np.arange(4), per_pair), world.n_cells)
+    return cells, actions, world.step_cells(cells, actions, rng)
+
+
+@pytest.mark.parametrize("per_pair, limits", [(20, (0.3, 0.01, 0.03)), (2000, (0.03, 2e-3, 5e-3))])
+def test_replayed_learning_on_a_long_replay_converges_to_the_exact_model(house, per_pair, limits):
+    """household_2x2, policies planned in the true model, models learned by replayed TD only from
+    ``per_pair`` sampled true transitions of every pair (inner options' calls composed from their
+    own replayed models): the fixed point is the model under the replay's empirical next-state
+    frequencies, so its error falls with the sample as about 1/√n. Measured (seed 0), worst over
+    options, rel. L1 of U / rel. L1 of P / E[γᵏ] error: 0.22 / 0.0065 / 0.016 at 20 a pair,
+    0.020 / 0.0008 / 0.0016 at 2,000 (and U 0.005 at 20,000). U's relative error is the larger
+    because its mass is spread over every cell the option crosses, P's is mostly at the goal."""
+    options = option_set(house, iterations=300, model_iterations=300, model_learning="replayed")
+    options.update(TransitionModel.exact(house), transitions=true_replay(house, per_pair, seed=0))
+    checks = check_options(options)
+    errors = [worst(checks, m) for m in ("u_rel_l1", "p_rel_l1", "gamma_k_error")]
+    assert all(e <= limit for e, limit in zip(errors, limits)), errors
+    assert max(o.td_residual for o in options) <= 1e-4
+
+
+def test_a_run_logs_how_far_each_option_update_got():
+    """``options/<name>/td_residual`` and ``value_residual``: within the tolerances after the
+    updates of a short FourRooms run (the defaults: sweeps to the tolerance, cap far above)."""
+    config = load_config(
+        TrainConfig, None, ["env.id=hel_torch/FourRooms-v0", "agent=surprise_hel", "options.every=200",
+                            "run.progress=false", "eval.images=false"],
+    )  # fmt: skip
+    trainer = Trainer(config)
+    agent, cell = trainer.agent, trainer.cell
+    for _ in range(1000):
+        action = agent.act(cell)
+        next_cell, *_ = trainer.env.step(action)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+    metrics = trainer.metrics()
+    names = [o.name for o in trainer.agent.options if o.learned]
+    assert names
+    for name in names:
+        assert metrics[f"options/{name}/td_residual"] <= config.options.model_tolerance
+        assert metrics[f"options/{name}/value_residual"] <= config.options.value_tolerance
