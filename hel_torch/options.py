@@ -501,19 +501,23 @@ class OptionSet:
         discounted chance of going on; ``option.td_residual`` says where it stopped."""
         states = option.states
 
-        def relative(target: torch.Tensor, current: torch.Tensor) -> float:
-            scale = float(target.abs().max()) if target.numel() else 0.0
-            return float((target - current).abs().max()) / scale if scale > 0 else 0.0
+        def largest(t: torch.Tensor) -> float:
+            low, high = torch.aminmax(t)
+            return max(float(high), -float(low))
+
+        def relative(error: torch.Tensor, target: torch.Tensor) -> float:
+            scale = largest(target) if target.numel() else 0.0
+            return largest(error) / scale if scale > 0 else 0.0
 
         for sweep in range(self.model_iterations + 1):
             u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows)
-            u_now, p_now = option.u.rows[states], option.p.rows[states]
-            option.td_residual = max(relative(u_target, u_now), relative(p_target, p_now))
+            u_error, p_error = option.u.rows[states] - u_target, option.p.rows[states] - p_target
+            option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
                 break
-            option.u.sgd_step(states, u_now - u_target, self.lr)
-            option.p.sgd_step(states, p_now - p_target, self.lr)
+            option.u.sgd_step(states, u_error, self.lr)
+            option.p.sgd_step(states, p_error, self.lr)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:

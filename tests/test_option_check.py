@@ -31,8 +31,12 @@ GAMMA = 0.99
 
 
 def option_set(world: World) -> OptionSet:
-    """Every subgoal option of ``world``, not yet learned (the run's defaults)."""
-    options = OptionSet(world, 6, GAMMA, successors=6, iterations=30, model_iterations=5, lr=1.0, min_value=0.05)
+    """Every subgoal option of ``world``, not yet learned: 30 value and 5 TD sweeps an update,
+    all of them (tolerance 0), so that 10 updates are the 50 sweeps the tests below count on."""
+    options = OptionSet(
+        world, 6, GAMMA, successors=6, iterations=30, model_iterations=5, lr=1.0, min_value=0.05,
+        value_tolerance=0.0, model_tolerance=0.0,
+    )  # fmt: skip
     for cell in world.subgoals.values():
         options.discover(cell)
     return options
