@@ -8,7 +8,8 @@ Run: ``python benchmarks/bench_agent.py`` (about 10 minutes), ``--throughput-onl
    option override) and peak RSS, per world size, agent and features. Each configuration runs
    in its own fresh subprocess pinned to one core with one torch thread, so its peak RSS is its
    own; warm-up steps are not timed. surprise_hel is measured with all 20 options: after its
-   warm-up, the options of subgoals it has not reached yet are created and learned too.
+   warm-up, the options of subgoals it has not reached yet are created and learned too; on 10x10
+   with each rule of ``OPTION_RULES`` (the option learning before issue 13, each model_learning).
    Targets: surprise >= 1,000 steps/s on 10x10 one-hot and within 2 GiB on 20x20 one-hot;
    surprise_hel >= 500 steps/s on 10x10 with 20 options and within 4 GiB on 20x20 one-hot.
 2. surprise_hel vs the flat surprise explorer vs uniform random primitives at equal steps on
@@ -40,9 +41,20 @@ TARGETS = {
     ("10x10", "surprise_hel", "onehot"): (">= 500 steps/s", lambda r: r["sps"] >= 500),
     ("20x20", "surprise_hel", "onehot"): ("<= 4,096 MiB", lambda r: r["peak_mib"] <= 4_096),
 }
-CONFIGS = [(size, "surprise", f) for size in ENV_IDS for f in ("onehot", "compact")] + [
-    (size, "surprise_hel", "onehot") for size in ENV_IDS
-]
+# How surprise_hel's options learn (its rows): the defaults; "old", the rule before issue 13 (5 TD and 30
+# value sweeps an update, however far from converged, simulated); and each model_learning, converged.
+OPTION_RULES = {
+    "default": [],
+    "old": [
+        "options.model_learning=simulated", "options.model_iterations=5", "options.model_tolerance=0",
+        "options.iterations=30", "options.value_tolerance=0",
+    ],
+    "simulated": ["options.model_learning=simulated"],
+    "replayed": ["options.model_learning=replayed"],
+}  # fmt: skip
+CONFIGS = [(size, "surprise", f, "default") for size in ENV_IDS for f in ("onehot", "compact")] + [
+    ("10x10", "surprise_hel", "onehot", rule) for rule in ("old", "simulated", "replayed")
+] + [("20x20", "surprise_hel", "onehot", "default")]
 
 
 def pin(cpu: int) -> None:
@@ -51,7 +63,7 @@ def pin(cpu: int) -> None:
         os.sched_setaffinity(0, {cpu})
 
 
-def make_trainer(size: str, agent: str, features: str, seed: int, steps: int):
+def make_trainer(size: str, agent: str, features: str, seed: int, steps: int, rule: str = "default"):
     from hel_torch.config import TrainConfig
     from hel_torch.configtools import load_config
     from hel_torch.train import Trainer
@@ -67,6 +79,7 @@ def make_trainer(size: str, agent: str, features: str, seed: int, steps: int):
         "eval.images=false",
         "run.progress=false",
         "run.checkpoint_every=1000000000",
+        *OPTION_RULES[rule],
     ]
     return Trainer(load_config(TrainConfig, None, overrides))
 
@@ -82,19 +95,19 @@ def run_steps(trainer, steps: int) -> None:
     trainer.cell = cell
 
 
-def measure_one(size: str, agent: str, features: str, steps: int, warmup: int, cpu: int) -> dict:
+def measure_one(size: str, agent: str, features: str, rule: str, steps: int, warmup: int, cpu: int) -> dict:
     """Runs in a fresh subprocess: steps/s after ``warmup`` untimed steps, and this process's peak RSS."""
     pin(cpu)
     import torch
 
-    trainer = make_trainer(size, agent, features, seed=0, steps=warmup + steps)
+    trainer = make_trainer(size, agent, features, seed=0, steps=warmup + steps, rule=rule)
     assert torch.get_num_threads() == 1
     run_steps(trainer, warmup)
     options = trainer.agent.options
     if trainer.agent.uses_options:
         for goal in trainer.world.subgoals.values():
             options.discover(goal)
-        options.update(trainer.agent.model)
+        options.update(trainer.agent.model, trainer.agent.tries, trainer.agent.replay.transitions())
     start = time.perf_counter()
     run_steps(trainer, steps)
     elapsed = time.perf_counter() - start
@@ -103,6 +116,7 @@ def measure_one(size: str, agent: str, features: str, steps: int, warmup: int, c
         "size": size,
         "agent": agent,
         "features": features,
+        "rule": rule,
         "steps": steps,
         "sps": steps / elapsed,
         "peak_mib": peak_mib,
@@ -113,12 +127,12 @@ def measure_one(size: str, agent: str, features: str, steps: int, warmup: int, c
 def throughput_table(steps: dict[tuple[str, str], int], warmup: dict[tuple[str, str], int], cpu: int) -> None:
     print("1. Agent steps/s with all learning on (1 core, 1 torch thread; warm-up steps not timed)")
     print(
-        f"{'env':6s} {'agent':13s} {'features':9s} {'options':>7s} {'steps':>6s} {'steps/s':>9s} "
+        f"{'env':6s} {'agent':13s} {'features':9s} {'option rule':11s} {'options':>7s} {'steps':>6s} {'steps/s':>9s} "
         f"{'peak MiB':>9s}  target"
     )
-    for size, agent, features in CONFIGS:
+    for size, agent, features, rule in CONFIGS:
         n, w = steps[size, agent], warmup[size, agent]
-        cmd = [sys.executable, __file__, "--one", size, agent, features, str(n), str(w), str(cpu)]
+        cmd = [sys.executable, __file__, "--one", size, agent, features, rule, str(n), str(w), str(cpu)]
         out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
         r = json.loads(out.strip().splitlines()[-1])
         target = ""
@@ -126,8 +140,8 @@ def throughput_table(steps: dict[tuple[str, str], int], warmup: dict[tuple[str, 
             text, check = TARGETS[size, agent, features]
             target = f"{text}: {'met' if check(r) else 'MISSED'}"
         print(
-            f"{size:6s} {agent:13s} {features:9s} {r['options']:7d} {r['steps']:6d} {r['sps']:9,.0f} "
-            f"{r['peak_mib']:9,.0f}  {target}".rstrip()
+            f"{size:6s} {agent:13s} {features:9s} {rule if r['options'] else '-':11s} {r['options']:7d} "
+            f"{r['steps']:6d} {r['sps']:9,.0f} {r['peak_mib']:9,.0f}  {target}".rstrip()
         )
 
 
@@ -186,12 +200,13 @@ def main() -> None:
     parser.add_argument("--explore-steps", type=int, default=20_000, help="steps per run of table 2")
     parser.add_argument("--throughput-only", action="store_true", help="table 1 only (about 3 minutes)")
     parser.add_argument(
-        "--one", nargs=6, metavar=("SIZE", "AGENT", "FEATURES", "STEPS", "WARMUP", "CPU"), help=argparse.SUPPRESS
+        "--one", nargs=7, metavar=("SIZE", "AGENT", "FEATURES", "RULE", "STEPS", "WARMUP", "CPU"),
+        help=argparse.SUPPRESS,
     )  # internal: one configuration of table 1, as a JSON line
     args = parser.parse_args()
     if args.one:
-        size, agent, features, steps, warmup, cpu = args.one
-        print(json.dumps(measure_one(size, agent, features, int(steps), int(warmup), int(cpu))))
+        size, agent, features, rule, steps, warmup, cpu = args.one
+        print(json.dumps(measure_one(size, agent, features, rule, int(steps), int(warmup), int(cpu))))
         return
     steps = {
         ("10x10", "surprise"): 5000,

@@ -1,10 +1,12 @@
 """How fast the option learning rule reaches the exact option models, in the true model.
 
-Run: ``python benchmarks/check_options.py [--map household_10x10] [--updates 1 2 5 10 20]``.
+Run: ``python benchmarks/check_options.py [--map household_10x10] [--updates 1 2 5 10 20] [--old]``.
 
 Every subgoal option of the map is discovered and ``OptionSet.update`` is called with the true
-transition model (``TransitionModel.exact``) and the run defaults (30 value-iteration sweeps and
-5 TD sweeps an update, γ = 0.99, 6 successors), as a ``hel-train`` run does every T steps. After
+transition model (``TransitionModel.exact``) and the run defaults (value iteration and TD sweeps
+until their residuals are within ``options.value_tolerance`` and ``model_tolerance``, γ = 0.99, 6
+successors; simulated backups), as a ``hel-train`` run does every T steps; ``--old``: the rule
+before issue 13 instead, exactly 30 value-iteration and 5 TD sweeps an update. After
 each number of updates in ``--updates``, the options are checked against dynamic programming
 (:mod:`hel_torch.option_check`): printed, the worst and the median over options of each error,
 and after the first update the whole table. What is left is then the learning rule's own error,
@@ -21,6 +23,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from hel_torch.config import OptionsConfig  # noqa: E402
 from hel_torch.envs import World  # noqa: E402
 from hel_torch.option_check import METRICS, check_options, table  # noqa: E402
 from hel_torch.options import OptionSet  # noqa: E402
@@ -32,9 +35,16 @@ def main() -> None:
     parser.add_argument("--map", default="household_2x2", help="built-in map name or map file")
     parser.add_argument("--slip", type=float, default=0.2)
     parser.add_argument("--updates", type=int, nargs="+", default=[1, 2, 3, 5, 10, 20])
+    parser.add_argument("--old", action="store_true", help="exactly 30 value and 5 TD sweeps an update")
     args = parser.parse_args()
     world = World.from_map(args.map, slip=args.slip)
-    options = OptionSet(world, 6, 0.99, successors=6, iterations=30, model_iterations=5, lr=1.0, min_value=0.05)
+    c = OptionsConfig()
+    if args.old:
+        c.iterations, c.model_iterations, c.value_tolerance, c.model_tolerance = 30, 5, 0.0, 0.0
+    options = OptionSet(
+        world, 6, 0.99, successors=6, iterations=c.iterations, model_iterations=c.model_iterations, lr=1.0,
+        min_value=0.05, value_tolerance=c.value_tolerance, model_tolerance=c.model_tolerance,
+    )  # fmt: skip
     for cell in world.subgoals.values():
         options.discover(cell)
     model = TransitionModel.exact(world)

@@ -108,7 +108,7 @@ def main() -> None:
     shown = [f"{SHORT[h.split()[0]]} {h.split()[1]}" for h in errors] + extra
     for map_name in args.maps:
         for seed in args.seeds:
-            print(f"\n{map_name}, seed {seed}, {args.steps} steps; errors over options (mean, max); last update's sweeps")
+            print(f"\n{map_name}, seed {seed}, {args.steps} steps: errors over options (mean, max)")
             print(f"{'setting':28s}" + "".join(f"{h:>12s}" for h in shown), flush=True)
             for name in args.settings:
                 row = run(map_name, seed, SETTINGS[name], args.steps)

@@ -17,20 +17,33 @@ uses: memory is bounded by the initiation set, not by the world (SPEC: "an optio
 needs its initiation set"), and the termination values of the intra-option policy can be held
 fixed exactly.
 
-**Learning, with simulation** (§4.4 step 4, "with simulation"). Every T steps, in order of
-increasing initiation set (so inner options are current when outer ones use them):
+**Learning** (§4.4 step 4). Every T steps, in order of increasing initiation set (so inner
+options are current when outer ones use them):
 
 1. *Intra-option policy* (Alg. 2 lines 20–29): gradient value iteration on the pseudo-reward
    over primitives and the options usable inside (those whose initiation set is strictly inside
-   I^o). The option ends at its goal with value 1 and outside I^o with value 0; the value of a
-   choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a) for a primitive a,
-   [P^c φ(s)]_{s'} for an inner option c, executed call-and-return).
-2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets, with the successors of
-   each state under the option's policy taken from the learned transition model — expected
-   backups over its ``successors`` most likely next states (the rest of its mass is dropped). We simulate rather
-   than replay real transitions because the explorer rarely follows the option's policy: real
-   transitions consistent with π_o cover I^o too thinly and change whenever π_o does, while the
-   model gives every state of I^o a backup at every update.
+   I^o), planned in the learned model. The option ends at its goal with value 1 and outside I^o
+   with value 0; the value of a choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a)
+   for a primitive a, [P^c φ(s)]_{s'} for an inner option c, executed call-and-return).
+2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets under the option's
+   policy, with one of two sources of steps (``model_learning``):
+
+   * ``simulated`` ("with simulation"): expected backups over the learned transition model's
+     ``successors`` most likely next states (the rest of its mass is dropped);
+   * ``replayed``: intra-option, off-policy learning from the agent's replay (Sutton, Precup &
+     Singh 1999): every replayed (s, a, s') with a = π_o(s) is a step of the option, whoever was
+     acting; the model fills in where the replay has no such transition.
+
+   Either way a step that calls an inner option c is composed from c's model (occupancy U^c φ(s),
+   successors P^c φ(s)).
+
+Both sweeps are warm-started from the last update and repeated until converged: the value
+iteration until max |backup − V_o| ≤ ``value_tolerance``, the TD until its residual max |target −
+current| (relative to the largest target entry) ≤ ``model_tolerance``, for U^o and P^o, each with
+a cap (``iterations``, ``model_iterations``); ``Option.value_residual`` and ``td_residual`` say
+where they stopped. A fixed few sweeps an update would leave the models far from the policy they
+describe (issue 13: after one update of 5 sweeps in the true model, P^o was off by 80–90% on
+household 10x10), and the policy changes between updates, so they would never catch up.
 """
 
 from __future__ import annotations
