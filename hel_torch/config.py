@@ -94,10 +94,13 @@ class OptionsConfig:
         "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations",
     )
     model_learning: Literal["replayed", "simulated"] = field_range(
-        "simulated",
-        help="what the TD of U^o and P^o backs up: simulated, the expected successors of the option's policy in the "
-        "learned model (§4.4 'with simulation'); replayed, every replayed transition (s, a, s') with a = pi_o(s) "
-        "(intra-option, off-policy), the model only where the replay has none and for inner-option calls",
+        "replayed",
+        help="what the TD of U^o and P^o backs up: replayed, every transition of the whole replay (s, a, s') with "
+        "a = pi_o(s) (intra-option, off-policy), the model only where the replay has none; simulated, the expected "
+        "successors of the option's policy in the learned model (§4.4 'with simulation'). Inner-option calls use "
+        "the inner model either way. replayed is the default: at 20k steps its models are 2-4x closer to the true "
+        "ones where options may start (household 10x10, 5 seeds; benchmarks/compare_option_learning.py) for the "
+        "same update time; the model's backups drop ~2% of the mass per step (top successors), so U^o falls short",
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(

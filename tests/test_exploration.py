@@ -169,8 +169,8 @@ def learned_agent(world: World, explorer: str) -> ExplorationAgent:
     agent.model = TransitionModel.exact(world)
     for cell in world.subgoals.values():
         agent.options.discover(cell)
-    agent.options.update(agent.model)
-    agent.options.update(agent.model)
+    agent.options.update(agent.model, transitions=agent.replay.transitions())  # empty: the model backs up all
+    agent.options.update(agent.model, transitions=agent.replay.transitions())
     return agent
 
 

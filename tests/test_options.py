@@ -113,7 +113,7 @@ def train(env_id, steps, seed=0):
                 record["first_visit"].setdefault(name, step)
         for name in agent.options.options:
             record["created"].setdefault(name, step)
-    agent.options.update(agent.model)
+    agent.options.update(agent.model, agent.tries, agent.replay.transitions())
     return trainer, record
 
 
