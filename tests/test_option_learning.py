@@ -147,21 +147,30 @@ def true_replay(world: World, per_pair: int, seed: int) -> tuple[np.ndarray, np.
     return cells, actions, world.step_cells(cells, actions, rng)
 
 
-@pytest.mark.parametrize("per_pair, limits", [(20, (0.3, 0.01, 0.03)), (2000, (0.03, 2e-3, 5e-3))])
+@pytest.mark.parametrize("per_pair, limits", [(20, (0.3, 0.05, 0.03)), (2000, (0.03, 3e-3, 3e-3))])
 def test_replayed_learning_on_a_long_replay_converges_to_the_exact_model(house, per_pair, limits):
-    """household_2x2, policies planned in the true model, models learned by replayed TD only from
-    ``per_pair`` sampled true transitions of every pair (inner options' calls composed from their
-    own replayed models): the fixed point is the model under the replay's empirical next-state
-    frequencies, so its error falls with the sample as about 1/√n. Measured (seed 0), worst over
-    options, rel. L1 of U / rel. L1 of P / E[γᵏ] error: 0.22 / 0.0065 / 0.016 at 20 a pair,
-    0.020 / 0.0008 / 0.0016 at 2,000 (and U 0.005 at 20,000). U's relative error is the larger
-    because its mass is spread over every cell the option crosses, P's is mostly at the goal."""
-    options = option_set(house, iterations=300, model_iterations=300, model_learning="replayed")
-    options.update(TransitionModel.exact(house), transitions=true_replay(house, per_pair, seed=0))
-    checks = check_options(options)
-    errors = [worst(checks, m) for m in ("u_rel_l1", "p_rel_l1", "gamma_k_error")]
-    assert all(e <= limit for e, limit in zip(errors, limits)), errors
-    assert max(o.td_residual for o in options) <= 1e-4
+    """household_2x2 (slip 0.2), models learned by replayed TD only from ``per_pair`` sampled true
+    transitions of every pair (inner options' calls composed from their own replayed models); the
+    policies are planned in a wrong model, the house without slip, so that only the replay can
+    teach the true dynamics (simulated backups in that model are off by more than 5 times the
+    limits at 2,000 a pair: 0.32 / 0.053 / 0.035, the last check).
+    The fixed point is the model under the replay's empirical next-state frequencies, so its error
+    falls with the sample as about 1/√n. Measured (seed 0), worst over options, rel. L1 of U /
+    rel. L1 of P / E[γᵏ] error: 0.22 / 0.039 / 0.019 at 20 a pair, 0.020 / 0.0021 / 0.0016 at
+    2,000 (U 0.005 at 20,000 with the policies of the true model). U's relative error is the larger because its mass is spread
+    over every cell the option crosses, P's is mostly at the goal."""
+    no_slip = TransitionModel.exact(World.from_map("household_2x2", slip=0.0))
+    replay = true_replay(house, per_pair, seed=0)
+    errors = {}
+    for learning in ("replayed", "simulated"):
+        options = option_set(house, iterations=300, model_iterations=300, model_learning=learning)
+        options.update(no_slip, transitions=replay)
+        checks = check_options(options)
+        errors[learning] = [worst(checks, m) for m in ("u_rel_l1", "p_rel_l1", "gamma_k_error")]
+        assert max(o.td_residual for o in options) <= 1e-4
+    assert all(e <= limit for e, limit in zip(errors["replayed"], limits)), errors
+    if per_pair == 2000:
+        assert all(e > 5 * limit for e, limit in zip(errors["simulated"], limits)), errors
 
 
 def test_a_run_logs_how_far_each_option_update_got():
