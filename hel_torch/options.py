@@ -35,7 +35,11 @@ options are current when outer ones use them):
      acting; the model fills in where the replay has no such transition.
 
    Either way a step that calls an inner option c is composed from c's model (occupancy U^c φ(s),
-   successors P^c φ(s)).
+   successors P^c φ(s)). Runs replay by default: with the same update time, their models are
+   2–4 times closer to the true ones where the options may start (``hel-check-options``; 20k
+   steps, benchmarks/compare_option_learning.py). One reason, measured: the model's backups drop
+   the mass outside its top successors (its uniform remainder over unseen next states), about 2%
+   a step on household 10x10 at 20k steps, so U^o falls short on long options.
 
 Both sweeps are warm-started from the last update and repeated until converged: the value
 iteration until max |backup − V_o| ≤ ``value_tolerance``, the TD until its residual max |target −
@@ -296,7 +300,7 @@ class OptionSet:
         trust_visits: float = 0.0,
         value_tolerance: float = OptionsConfig.value_tolerance,
         model_tolerance: float = OptionsConfig.model_tolerance,
-        model_learning: str = "simulated",
+        model_learning: str = "simulated",  # runs take options.model_learning (replayed); by hand, no replay needed
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
@@ -362,8 +366,8 @@ class OptionSet:
         the model says of pairs it has seen little: planning weighs a primitive's successors by
         n / (n + ``trust_visits``). A pair tried once has a next-state distribution learned from
         one sample (all its mass on what happened once, a slip say), and a skill that counts on
-        it bumps a wall waiting for that slip. The option's model is still learned from the
-        model's full P (it predicts what the policy does); None trusts the model fully.
+        it bumps a wall waiting for that slip. The option's model is still learned without that
+        doubt (it predicts what the policy does); None trusts the model fully.
 
         ``transitions`` (cells, actions, next cells: the whole replay) are what the option models
         learn from with ``model_learning="replayed"`` (see :meth:`_replayed`); required then.
