@@ -98,9 +98,9 @@ class OptionsConfig:
         help="what the TD of U^o and P^o backs up: replayed, every transition of the whole replay (s, a, s') with "
         "a = pi_o(s) (intra-option, off-policy), the model only where the replay has none; simulated, the expected "
         "successors of the option's policy in the learned model (§4.4 'with simulation'). Inner-option calls use "
-        "the inner model either way. replayed is the default: at 20k steps its models are 2-4x closer to the true "
-        "ones where options may start (household 10x10, 5 seeds; benchmarks/compare_option_learning.py) for the "
-        "same update time; the model's backups drop ~2% of the mass per step (top successors), so U^o falls short",
+        "the inner model either way. replayed is the default: at 20k steps and the same update time, where options may "
+        "start its P^o is 3x and its E[gamma^k] 4-5x closer to the true ones, U^o 1.3x (household 10x10, 5 seeds; "
+        "2-6x on household 2x2; benchmarks/compare_option_learning.py); the model's backups drop ~2% of the mass a step",
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(
