@@ -100,7 +100,7 @@ class OptionsConfig:
         "successors of the option's policy in the learned model (§4.4 'with simulation'). Inner-option calls use "
         "the inner model either way. replayed is the default: at 20k steps and the same update time, where options may "
         "start its P^o is 3x and its E[gamma^k] 4-5x closer to the true ones, U^o 1.3x (household 10x10, 5 seeds; "
-        "2-6x on household 2x2; benchmarks/compare_option_learning.py); the model's backups drop ~2% of the mass a step",
+        "2-6x on 2x2; benchmarks/compare_option_learning.py); the model's backups lose ~2% of the mass a step",
     )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(
