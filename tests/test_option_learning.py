@@ -157,8 +157,8 @@ def test_replayed_learning_on_a_long_replay_converges_to_the_exact_model(house, 
     The fixed point is the model under the replay's empirical next-state frequencies, so its error
     falls with the sample as about 1/√n. Measured (seed 0), worst over options, rel. L1 of U /
     rel. L1 of P / E[γᵏ] error: 0.22 / 0.039 / 0.019 at 20 a pair, 0.020 / 0.0021 / 0.0016 at
-    2,000 (U 0.005 at 20,000 with the policies of the true model). U's relative error is the larger because its mass is spread
-    over every cell the option crosses, P's is mostly at the goal."""
+    2,000 (U 0.005 at 20,000 with the policies of the true model). U's relative error is the
+    larger because its mass is spread over every cell the option crosses, P's is mostly at the goal."""
     no_slip = TransitionModel.exact(World.from_map("household_2x2", slip=0.0))
     replay = true_replay(house, per_pair, seed=0)
     errors = {}
