@@ -37,7 +37,8 @@ options are current when outer ones use them):
    Either way a step that calls an inner option c is composed from c's model (occupancy U^c φ(s),
    successors P^c φ(s)). Runs replay by default: with the same update time, where the options may
    start, P^o is 3 times and E[γᵏ] 4–5 times closer to the true ones, U^o 1.3 times (household
-   10x10, 20k steps, 5 seeds, ``hel-check-options``'s errors; benchmarks/compare_option_learning.py). One reason, measured: the model's backups drop
+   10x10, 20k steps, 5 seeds, ``hel-check-options``'s errors; benchmarks/compare_option_learning.py).
+   One reason, measured: the model's backups drop
    the mass outside its top successors (its uniform remainder over unseen next states), about 2%
    a step on household 10x10 at 20k steps, so U^o falls short on long options.
 

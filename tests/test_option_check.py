@@ -238,4 +238,5 @@ def test_cli_bad_run_directory_is_one_line_and_exit_2(run_dir, tmp_path, capsys)
     (half / "checkpoint.pt").write_bytes(b"not a checkpoint")
     assert main([str(half), "--json"]) == 2
     captured = capsys.readouterr()
-    assert captured.out == "" and captured.err.count("\n") == 1 and "checkpoint.pt: not a hel_torch checkpoint" in captured.err
+    assert captured.out == "" and captured.err.count("\n") == 1
+    assert "checkpoint.pt: not a hel_torch checkpoint" in captured.err
