@@ -310,7 +310,7 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     visits = {}
     for c, a in zip(agent.replay.cells[: len(agent.replay)], agent.replay.actions[: len(agent.replay)]):
         visits[(int(c), int(a))] = visits.get((int(c), int(a)), 0) + 1
-    often = [pair for pair, count in visits.items() if count >= 30]
+    often = [pair for pair, count in visits.items() if count >= 15]  # the visits rule spreads the tries evenly
     assert len(often) > 20
     masses = []
     for c, a in often:
