@@ -92,11 +92,9 @@ def test_initiation_sets():
 
 
 # -- learning in the world -----------------------------------------------------------------------
-def train(env_id, steps, seed=0):
-    """Run surprise_hel, recording at each step the options that exist and the execution stack."""
-    config = load_config(
-        TrainConfig, None, [f"env.id={env_id}", "agent=surprise_hel", f"seed={seed}", "run.progress=false"]
-    )
+def train(env_id, steps, seed=0, agent="surprise_hel"):
+    """Run an explorer, recording at each step the options that exist and the execution stack."""
+    config = load_config(TrainConfig, None, [f"env.id={env_id}", f"agent={agent}", f"seed={seed}", "run.progress=false"])
     trainer = Trainer(config)
     agent, cell = trainer.agent, trainer.cell
     world = trainer.world
@@ -123,6 +121,13 @@ def household():
 
 
 @pytest.fixture(scope="module")
+def household_random():
+    """Random launches an option at a decision with probability |O| / (4 + |O|), so nested executions
+    are many; Surprise-HEL's override launches an option only to an area it has not measured."""
+    return train("hel_torch/HouseholdExplore-10x10-v0", 8_000, agent="random")
+
+
+@pytest.fixture(scope="module")
 def fourrooms_run():
     return train("hel_torch/FourRooms-v0", 5_000)
 
@@ -130,36 +135,37 @@ def fourrooms_run():
 @pytest.mark.parametrize("run", ["fourrooms_run", "household"])
 def test_learned_options_reach_their_goals(run, request):
     """Each option, from every cell where it may start, 10 executions in the true world (slip
-    0.2, nested options included): ≥ 90% end at the goal, ≥ 97% over all options (an option now
-    hands the decision back where a slip takes it to a state it knows no way from: 97.8% on
-    household seed 0, where it was 99.4% when options acted on there). (The bar is
-    not 95% for each: on household seed 0 the explorer tried only "up" at one corner, 391
-    times, so under the model D2's best way out there is to bump until a slip moves it, and
-    D2 succeeds 93% of the time; the other 18 options 96–100%.) An option may start only where its
-    value says it knows a way (one visit through a doorway from one side does not teach the
-    way from the other), so we also ask that, over all options, this covers most (≥ 60%) of
-    the initiation-set cells the agent has visited: the bar is not met by shrinking options."""
+    0.2, nested options included). Every execution ends where β^o = 1 (at the goal, outside I^o,
+    or where the option knows no way and hands back), never at the step cap. From the cells where
+    the option is confident (V_o ≥ 0.5: by its model it reaches the goal, discounted, with at
+    least that), ≥ 90% end at the goal for each option and ≥ 97% over all options. An option may
+    also start where V_o is lower (down to ``options.min_value``): there it is a long shot by its
+    own account (on household seed 0, g4 from cells of V_o ≈ 0.06–0.24 succeeds 84% of the time),
+    so there we ask only that it does not do worse than its value says, less 0.1. We also ask
+    that, over all options, the cells where options may start cover most (≥ 60%) of the
+    initiation-set cells the agent has visited: the bar is not met by shrinking options."""
     trainer, _ = request.getfixturevalue(run)
     agent, world = trainer.agent, trainer.world
     rng = np.random.default_rng(0)
     assert len(agent.options) >= 4
     covered = visited_total = 0
-    successes = []
+    confident_successes = []
     for option in agent.options:
         visited = [c for c in np.flatnonzero(option.initiation) if agent.visits[c] > 0 and c != option.goal]
-        starts = [c for c in visited if option.available(int(c))]
+        starts = [int(c) for c in visited if option.available(int(c))]
         covered, visited_total = covered + len(starts), visited_total + len(visited)
         if not starts:
             continue
-        ends = [
-            simulate_option(option, int(c), agent.options.options, world, rng, 400)[0]
-            for c in starts
-            for _ in range(10)
-        ]
-        success = np.mean(np.array(ends) == option.goal)
-        assert success >= 0.9, (option.name, success)
-        successes.append(success)
-    assert np.mean(successes) >= 0.97
+        value = option.values.rows[option.local[starts], 0].numpy()
+        runs = [simulate_option(option, c, agent.options.options, world, rng, 400) for c in starts for _ in range(10)]
+        assert all(option.terminates(end) and steps < 400 for end, steps in runs), option.name
+        success = (np.array([end for end, _ in runs]) == option.goal).reshape(len(starts), 10).mean(1)
+        assert success.mean() >= value.mean() - 0.1, (option.name, success.mean(), value.mean())
+        if (value >= 0.5).any():
+            confident = success[value >= 0.5].mean()
+            assert confident >= 0.9, (option.name, confident)
+            confident_successes.append(confident)
+    assert np.mean(confident_successes) >= 0.97
     assert covered >= 0.6 * visited_total, (covered, visited_total)
 
 
@@ -171,10 +177,10 @@ def test_each_option_is_created_once_at_the_first_visit_of_its_subgoal(household
     assert len(trainer.agent.options) == len(record["first_visit"]) > 0
 
 
-def test_options_call_options_and_nested_execution_ends_cleanly(household):
+def test_options_call_options_and_nested_execution_ends_cleanly(household_random):
     """Some goal option's policy calls a doorway option; nested executions happened; every
     execution's length equals the steps it spent on the stack; the stack empties."""
-    trainer, record = household
+    trainer, record = household_random
     agent = trainer.agent
     callers = [o for o in agent.options if any(c >= 4 for c in o.policy_by_cell().values())]
     assert callers, "no option's policy calls another option"

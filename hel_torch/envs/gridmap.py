@@ -213,7 +213,7 @@ def parse_map(text: str, name: str = "<map>") -> GridMap:
             raise fail(line, f"door {lab.name!r} must join exactly two rooms, it touches {len(neighbours)}")
         if lab.kind == "goal" and room_grid[lab.row, lab.col] == 0:
             raise fail(line, f"goal {lab.name!r} is not inside a room")
-        if lab.kind == "goal" and _splits_room(room_grid, lab.row, lab.col):
+        if lab.kind == "goal" and _in_a_wall_gap(walls, lab.row, lab.col) and _splits_room(room_grid, lab.row, lab.col):
             raise fail(
                 line,
                 f"goal {lab.name!r} at column {lab.col + 1} is the only passage between two parts of room "
@@ -256,6 +256,22 @@ def _neighbour_rooms(room_grid: np.ndarray, row: int, col: int) -> set[int]:
     rooms = {int(room_grid[row + dr, col + dc]) for dr, dc in _MOVES}
     rooms.discard(0)
     return rooms
+
+
+def _in_a_wall_gap(walls: np.ndarray, row: int, col: int) -> bool:
+    """Whether (row, col) sits in a one-cell gap of a wall: walls on two opposite sides, and on the two
+    other sides cells that open out (each has a free cell beside it across the passage). A cell of a
+    one-wide corridor has walls on two sides too, but its neighbours along the corridor do not open out."""
+    for (dr, dc), across in (((0, 1), (1, 0)), ((1, 0), (0, 1))):
+        ar, ac = across
+        if not (walls[row + ar, col + ac] and walls[row - ar, col - ac]):
+            continue
+        sides = [(row + dr, col + dc), (row - dr, col - dc)]
+        if all(
+            not walls[r, c] and (not walls[r + ar, c + ac] or not walls[r - ar, c - ac]) for r, c in sides
+        ):
+            return True
+    return False
 
 
 def _splits_room(room_grid: np.ndarray, row: int, col: int) -> bool:
