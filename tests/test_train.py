@@ -180,6 +180,7 @@ BAD = {
     "unknown key": (["model.lrr=0.5"], "hel-train: override: unknown key 'model.lrr' (did you mean 'model.lr'?)"),
     "wrong type": (["model.lr=fast"], "hel-train: override: model.lr must be a number, got 'fast'"),
     "out of range": (["env.slip=1.5"], "hel-train: override: env.slip must be <= 1.0, got 1.5"),
+    "overflowing step": (["model.lr=1e39"], "hel-train: override: model.lr must be <= 1000.0, got 1e+39"),
     "bad choice": (
         ["agent=greedy"],
         "hel-train: override: agent must be one of 'surprise_hel', 'surprise_options', 'surprise', 'count_hel', "
