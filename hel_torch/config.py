@@ -28,7 +28,7 @@ class EnvConfig:
 class ModelConfig:
     features: Literal["onehot", "compact"] = "onehot"
     lr: float = field_range(
-        1.0, gt=0.0, le=1000.0, help="SGD step of the transition model's log-likelihood (above 1e3 float32 logits overflow)"
+        1.0, gt=0.0, le=1000.0, help="SGD step of the model's log-likelihood (above 1e3 float32 logits overflow)"
     )
     batch_size: int = field_range(32, ge=1, help="replayed transitions per model update (one update per step)")
     prob_floor: float = field_range(1e-12, gt=0.0, lt=1.0, help="log-probabilities are floored at log(prob_floor)")

@@ -94,7 +94,8 @@ def test_initiation_sets():
 # -- learning in the world -----------------------------------------------------------------------
 def train(env_id, steps, seed=0, agent="surprise_hel"):
     """Run an explorer, recording at each step the options that exist and the execution stack."""
-    config = load_config(TrainConfig, None, [f"env.id={env_id}", f"agent={agent}", f"seed={seed}", "run.progress=false"])
+    overrides = [f"env.id={env_id}", f"agent={agent}", f"seed={seed}", "run.progress=false"]
+    config = load_config(TrainConfig, None, overrides)
     trainer = Trainer(config)
     agent, cell = trainer.agent, trainer.cell
     world = trainer.world
