@@ -377,11 +377,12 @@ class OptionSet:
             raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
         replayed = None if self.model_learning == "simulated" else _count_transitions(*transitions)
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
-            inner = [self._inner_successors(option, c) for c in self.usable_inside(option)]
+            usable = self.usable_inside(option)
+            inner = [self._inner_successors(option, c) for c in usable]
             primitives = self._primitive_successors(option, model)
             planned = primitives if tries is None else self._doubted(option, primitives, tries)
             self._plan(option, planned + inner)
-            option.inner = [c.name for c in self.usable_inside(option)]
+            option.inner = [c.name for c in usable]
             self._learn_model(option, primitives + inner, replayed)
             option.learned = True
 
