@@ -133,7 +133,14 @@ def hparams_markdown(config: TrainConfig) -> str:
 
 
 # The HParams tab lists these scalars next to each run's settings, so sweeps can be sorted by them.
-HPARAM_METRICS = ("model/loss", "model/accuracy", "model/kl", "explore/visited_states", "options/count")
+HPARAM_METRICS = (
+    "model/loss",
+    "model/accuracy",
+    "model/kl",
+    "explore/visited_states",
+    "explore/untried_pairs",
+    "options/count",
+)
 
 # The custom-scalars tab: the quantities of the paper's Figure 4 (and the intrinsic drive), one
 # chart each, every run of the log directory overlaid, so explorers compare on one screen.
@@ -148,6 +155,8 @@ DASHBOARD = {
         "surprise": ["Multiline", ["^intrinsic/surprise$"]],
         "mean intrinsic reward": ["Multiline", ["^intrinsic/reward_mean$"]],
         "options": ["Multiline", ["^options/count$"]],
+        "untried state-action pairs": ["Multiline", ["^explore/untried_pairs$"]],
+        "steps in options stopped by the cap": ["Multiline", ["^options/capped_steps$"]],
     },
 }
 

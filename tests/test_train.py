@@ -104,6 +104,11 @@ def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
         "model accuracy": ["^model/accuracy$"],
         "visited states": ["^explore/visited_states$"],
     }
+    exploration = next(c for c in layout.category if c.title == "Exploration")
+    charts = {chart.title: list(chart.multiline.tag) for chart in exploration.chart}
+    assert charts["untried state-action pairs"] == ["^explore/untried_pairs$"]
+    assert charts["steps in options stopped by the cap"] == ["^options/capped_steps$"]
+    assert "explore/untried_pairs" in {m.name.tag for m in experiment.metric_infos}
 
 
 def test_surprise_hel_logs_options(tmp_path):
