@@ -84,17 +84,6 @@ def make_trainer(size: str, agent: str, features: str, seed: int, steps: int, ru
     return Trainer(load_config(TrainConfig, None, overrides))
 
 
-def run_steps(trainer, steps: int) -> None:
-    """The loop of ``Trainer.train`` without logging or checkpoints: act, step, learn."""
-    cell, agent, env = trainer.cell, trainer.agent, trainer.env
-    for _ in range(steps):
-        action = agent.act(cell)
-        next_cell, *_ = env.step(action)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
-    trainer.cell = cell
-
-
 def measure_one(size: str, agent: str, features: str, rule: str, steps: int, warmup: int, cpu: int) -> dict:
     """Runs in a fresh subprocess: steps/s after ``warmup`` untimed steps, and this process's peak RSS."""
     pin(cpu)
@@ -102,14 +91,14 @@ def measure_one(size: str, agent: str, features: str, rule: str, steps: int, war
 
     trainer = make_trainer(size, agent, features, seed=0, steps=warmup + steps, rule=rule)
     assert torch.get_num_threads() == 1
-    run_steps(trainer, warmup)
+    trainer.take_steps(warmup)
     options = trainer.agent.options
     if trainer.agent.uses_options:
         for goal in trainer.world.subgoals.values():
             options.discover(goal)
         options.update(trainer.agent.model, trainer.agent.tries, trainer.agent.replay.transitions())
     start = time.perf_counter()
-    run_steps(trainer, steps)
+    trainer.take_steps(steps)
     elapsed = time.perf_counter() - start
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
     return {
@@ -159,7 +148,7 @@ def explore(task: tuple[str, int, int]) -> dict:
     trainer = make_trainer("10x10", agent, "onehot", seed, steps)
     visited, accuracy, done = {}, {}, 0
     for mark in milestones(steps):
-        run_steps(trainer, mark - done)
+        trainer.take_steps(mark - done)
         done = mark
         visited[mark] = trainer.agent.visited_states()
         accuracy[mark] = trainer.evaluator(trainer.agent.model)["accuracy"]

@@ -64,7 +64,7 @@ def startable_errors(option, option_set) -> dict[str, float]:
 def run(map_name: str, seed: int, overrides: list[str], steps: int) -> dict:
     common = ["agent=surprise_hel", f"seed={seed}", f"run.total_steps={steps}", "run.threads=1", "run.progress=false"]
     trainer = Trainer(load_config(TrainConfig, None, MAPS[map_name] + common + overrides))
-    agent, env, cell = trainer.agent, trainer.env, trainer.cell
+    agent = trainer.agent
     update, seconds = agent.options.update, [0.0]
 
     def timed(*args, **kwargs):
@@ -73,11 +73,7 @@ def run(map_name: str, seed: int, overrides: list[str], steps: int) -> dict:
         seconds[0] += time.perf_counter() - start
 
     agent.options.update = timed  # what ExplorationAgent.observe calls every options.every steps
-    for _ in range(steps):
-        action = agent.act(cell)
-        next_cell, *_ = env.step(action)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
+    trainer.take_steps(steps)
     checks = check_options(agent.options)
     options = [o for o in agent.options if o.learned]
     row = {f"{k} {f}": getattr(np, f)([c[k] for c in checks.values()]) for k in ERRORS for f in ("mean", "max")}

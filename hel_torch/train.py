@@ -307,6 +307,18 @@ class Trainer:
         return metrics
 
     # -- the loop ------------------------------------------------------------------------------
+    def take_steps(self, steps: int) -> None:
+        """``steps`` environment steps of Alg. 1, without logging or checkpoints: act, step, learn
+        (the loop of :meth:`train`; tests and benchmarks walk an agent with it)."""
+        for _ in range(steps):
+            action = self.agent.act(self.cell)
+            if self.agent.explorer.generative:  # the oracle: the pair it drew, wherever the robot was
+                self.cell = self.env.unwrapped.cell = self.agent.explorer.cell
+            next_cell, *_ = self.env.step(action)
+            self.window_surprise += self.agent.observe(self.cell, action, next_cell)
+            self.window_steps += 1
+            self.cell = next_cell
+
     def train(self, on_eval: Callable[[int], None] | None = None) -> dict[str, float]:
         """Run to ``run.total_steps``; ``on_eval(step)`` is called after each evaluation (a sweep's
         progress display listens there)."""
@@ -333,13 +345,7 @@ class Trainer:
         )
         clock, clock_step = time.perf_counter(), self.step
         while self.step < cfg.total_steps:
-            action = self.agent.act(self.cell)
-            if self.agent.explorer.generative:  # the oracle: the pair it drew, wherever the robot was
-                self.cell = self.env.unwrapped.cell = self.agent.explorer.cell
-            next_cell, *_ = self.env.step(action)
-            self.window_surprise += self.agent.observe(self.cell, action, next_cell)
-            self.window_steps += 1
-            self.cell = next_cell
+            self.take_steps(1)
             bar.update(1)
             if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
                 sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)

@@ -88,13 +88,7 @@ def trained(agent_name: str, steps: int) -> Trainer:
         ],
     )
     trainer = Trainer(config)
-    cell = trainer.cell
-    for _ in range(steps):
-        action = trainer.agent.act(cell)
-        next_cell, *_ = trainer.env.step(action)
-        trainer.agent.observe(cell, action, next_cell)
-        cell = next_cell
-    trainer.cell = cell
+    trainer.take_steps(steps)
     return trainer
 
 

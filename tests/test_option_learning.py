@@ -181,12 +181,7 @@ def test_a_run_logs_how_far_each_option_update_got():
                             "run.progress=false", "eval.images=false"],
     )  # fmt: skip
     trainer = Trainer(config)
-    agent, cell = trainer.agent, trainer.cell
-    for _ in range(1000):
-        action = agent.act(cell)
-        next_cell, *_ = trainer.env.step(action)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
+    trainer.take_steps(1000)
     metrics = trainer.metrics()
     names = [o.name for o in trainer.agent.options if o.learned]
     assert names

@@ -307,12 +307,8 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     """m(s, a) = Σ_{s' seen} P(s'|s, a) → 1 for pairs the agent has visited often."""
     config = load_config(TrainConfig, SMOKE, ["run.progress=false"])
     trainer = Trainer(config)
-    agent, cell = trainer.agent, trainer.cell
-    for _ in range(6000):
-        action = agent.act(cell)
-        next_cell, *_ = trainer.env.step(action)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
+    trainer.take_steps(6000)
+    agent = trainer.agent
     visits = {}
     for c, a in zip(agent.replay.cells[: len(agent.replay)], agent.replay.actions[: len(agent.replay)]):
         visits[(int(c), int(a))] = visits.get((int(c), int(a)), 0) + 1
