@@ -1,7 +1,8 @@
 # The paper's experiment on household 10x10 with the literal reading of the method, as it stood before
 # the readings that make it work (docs/results/README.md): Eq. 10 with Eq. 11's alpha (r_int stops falling once
 # the model is right), the override measured by a replay sample's KL, options that act everywhere in I^o,
-# trusting every pair of the model. docs/results/paper_10x10_literal/ holds its results.
+# trusting every pair of the model in the exploration plan and in the skills, option models learned by
+# simulation in the learned model. docs/results/paper_10x10_literal/ holds its results.
 #   hel-sweep --config configs/paper_10x10_literal.yaml
 sweep:
   explorers: [surprise_hel, surprise, ex2, count, random]
@@ -14,11 +15,14 @@ train:
     slip: 0.2
   intrinsic:
     rule: paper
+  planning:
+    trust_visits: 0.0
   options:
     every: 1000
     area_measure: kl
     stop_where_lost: false
     trust_visits: 0.0
+    model_learning: simulated
     known_below: 0.0
   eval:
     every: 1000

@@ -276,10 +276,21 @@ class ExplorationAgent:
         return self._primitive_q(cells)(self.values.all_values())
 
     def _primitive_q(self, cells: torch.Tensor):
-        """Q_int(s, a) at a batch of cells as a function of V_all (the model's rows read once)."""
-        gamma = self.config.planning.gamma
+        """Q_int(s, a) at a batch of cells as a function of V_all (the model's rows read once).
+
+        With κ = ``planning.trust_visits`` > 0 the model of a pair tried n times is trusted by
+        n / (n + κ), and the rest of its mass leads to the optimistic value initial / (1 − γ) (θ_int^0,
+        what an unvisited state is worth): E[V(s')] = n/(n+κ) E_P[V(s')] + κ/(n+κ) V_opt. A pair
+        tried once has all its learned mass on what happened once (a slip against a doorway, say),
+        and without the doubt the plan forgets that the doorway was ever there."""
+        p = self.config.planning
         rewards, next_values = self.intrinsic(cells), self.model.next_values(cells)
-        return lambda v_all: rewards + gamma * next_values(v_all)
+        if p.trust_visits == 0:
+            return lambda v_all: rewards + p.gamma * next_values(v_all)
+        n = torch.from_numpy(self.tries[cells.numpy()]).to(rewards.dtype)
+        trust = n / (n + p.trust_visits)
+        unknown = (1.0 - trust) * self.config.intrinsic.initial / (1.0 - p.gamma)
+        return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
 
     def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;

@@ -64,6 +64,13 @@ class PlanningConfig:
     optimistic: bool = field_range(
         True, help="θ_int^0 gives every state the value of r_int = initial forever, initial/(1-γ)"
     )
+    trust_visits: float = field_range(
+        1.0,
+        ge=0.0,
+        help="κ: the plan trusts the model of a pair tried n times by n/(n + κ) and sends the rest of its mass to "
+        "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
+        "the reading before this setting)",
+    )
 
 
 @dataclass
@@ -112,10 +119,18 @@ class OptionsConfig:
         True, help="an option also ends (hands the decision back) where V_o < min_value, instead of acting there"
     )
     trust_visits: float = field_range(
-        1.0,
+        0.0,
         ge=0.0,
         help="κ: intra-option planning weighs a pair's model by n/(n + κ), n its tries, so that skills do not count "
-        "on pairs seen once (0 trusts the model fully)",
+        "on pairs seen once (0 trusts the model fully: with model_learning=replayed the policies are planned in the "
+        "replay's own frequencies, and a doubt that compounds along a route makes skills 5 to 50 percent slower)",
+    )
+    call_within: float = field_range(
+        0.01,
+        ge=0.0,
+        lt=1.0,
+        help="an option's policy calls an inner option instead of the best primitive where the call is worth at "
+        "least (1 - this) of the best choice (§4.4 step 5; in an exact model a call is never worth more)",
     )
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")

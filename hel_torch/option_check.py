@@ -32,12 +32,25 @@ maximises the discounted probability of ending at the goal (1 there, 0 on ending
 else), by value iteration in the true world. Its expected steps are the yardstick of the own
 policy's (``step_ratio``).
 
-**What is reported**, per learned option, over its acting states: ``u_rel_l1`` = Σ|U_learned −
+**What is reported**, per learned option, over the states where it acts and goes on
+(:func:`live_states`: β^o < 1; not where it is lost and hands back): ``u_rel_l1`` = Σ|U_learned −
 U_true| / Σ|U_true|, ``p_rel_l1`` the same for P, ``u_max_abs`` and ``p_max_abs`` the largest
 entry error, ``gamma_k_error`` = max_s |Σ_{s'} P_learned(s, s') − Σ_{s'} P_true(s, s')| (the error
 in E[γᵏ]); and over the states where it may start (``option.startable``; all acting states if
 none): ``step_ratio`` = the mean of own / optimal expected steps, ``worst_step_ratio`` and the
 cell where it is worst, the mean own and optimal steps. A bad run directory: one line, exit 2.
+
+**What the data allows.** A learner can be no closer to the truth than its data. The run's
+replay defines a world of its own, :class:`ReplayDynamics`: each pair's next states with their
+replayed frequencies (the maximum-likelihood model of the replay; the true ones for a pair never
+replayed, so this part is a lower bound of the data's error). In it the same exact solutions give
+
+* ``u_rel_l1_data``, ``p_rel_l1_data``, ``gamma_k_error_data``: the errors of the option models
+  that are *exact for the data*, against the truth: what sampling error alone leaves;
+* ``u_rel_l1_rule``, ``p_rel_l1_rule``: the learned models against those: the learning rule's
+  own error (TD not converged, backups that drop mass, a model that is not the replay's);
+* ``step_ratio_data``: the option planned optimally in the data's world, run in the true one,
+  over the optimal option: the step ratio the data allows.
 """
 
 from __future__ import annotations
@@ -59,6 +72,10 @@ from hel_torch.options import Option, OptionSet
 
 # The keys of one option's check, in the order the table shows them (the JSON has them all).
 METRICS = ("u_rel_l1", "p_rel_l1", "u_max_abs", "p_max_abs", "gamma_k_error", "step_ratio")
+# With the run's replay (ReplayDynamics): what the data allows, and the rule's own error.
+DATA_METRICS = (
+    "u_rel_l1_data", "p_rel_l1_data", "gamma_k_error_data", "step_ratio_data", "u_rel_l1_rule", "p_rel_l1_rule",
+)  # fmt: skip
 
 
 def learned_model(option: Option) -> tuple[np.ndarray, np.ndarray]:
@@ -194,9 +211,56 @@ def optimal_policy(option: Option, world: World, gamma: float, tol: float = 1e-1
     return policy
 
 
-def check_option(option: Option, options: dict[str, Option], world: World, gamma: float) -> dict[str, object]:
-    """The errors of one learned option's models and the cost of its policy (see module doc)."""
+class ReplayDynamics:
+    """A world whose dynamics are a replay's: ``true_transitions`` gives each pair's replayed
+    next-state frequencies, and the true Q for a pair the replay never holds (module doc). It
+    stands for the world wherever the checks read the dynamics; the rest is the world's."""
+
+    def __init__(self, world: World, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray):
+        self.world = world
+        true_next, true_probs = world.true_transitions()
+        counts = np.zeros(true_probs.shape)
+        for k in range(true_next.shape[-1]):  # each next cell is one slot of the sparse Q
+            hit = (true_next[cells, actions, k] == next_cells) & (true_probs[cells, actions, k] > 0)
+            np.add.at(counts, (cells[hit], actions[hit], k), 1.0)
+        tries = counts.sum(-1, keepdims=True)
+        self.untried = int((tries == 0).sum())
+        self._next, self._probs = true_next, np.where(tries > 0, counts / np.maximum(tries, 1.0), true_probs)
+
+    def true_transitions(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._next, self._probs
+
+    def __getattr__(self, name: str):
+        return getattr(self.world, name)
+
+
+def replay_dynamics(run_dir: Path, world: World) -> ReplayDynamics:
+    """The replay of the ``hel-train`` run in ``run_dir`` (its checkpoint's) as a world."""
+    from hel_torch.train import load_checkpoint
+
+    replay = load_checkpoint(run_dir / "checkpoint.pt")["agent"]["replay"]
+    return ReplayDynamics(world, replay["cells"], replay["actions"], replay["next_cells"])
+
+
+def _rel_l1(estimate: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.abs(estimate - truth).sum() / np.abs(truth).sum())
+
+
+def live_states(option: Option) -> np.ndarray:
+    """The local cells where the option acts and goes on (β^o < 1): the rows of its models it
+    can ever use. Where it is lost (V_o < min_value with ``options.stop_where_lost``) it hands
+    back on arrival, so its rows there describe nothing it does. All acting states if none."""
     acting = option.states.numpy()
+    live = acting[option.beta.numpy()[acting] < 1.0]
+    return live if len(live) else acting
+
+
+def check_option(
+    option: Option, options: dict[str, Option], world: World, gamma: float, data: ReplayDynamics | None = None
+) -> dict[str, object]:
+    """The errors of one learned option's models and the cost of its policy (see module doc);
+    with ``data`` (the run's replay as a world) also what the data allows and the rule's own error."""
+    acting = live_states(option)
     u_true, p_true = exact_option_model(option, options, world, gamma)
     u_learned, p_learned = learned_model(option)
     u_err, p_err = u_learned[acting] - u_true[acting], p_learned[acting] - p_true[acting]
@@ -206,7 +270,7 @@ def check_option(option: Option, options: dict[str, Option], world: World, gamma
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = own[starts] / best[starts]
     worst = int(np.argmax(ratio))
-    return {
+    result = {
         "u_rel_l1": float(np.abs(u_err).sum() / np.abs(u_true[acting]).sum()),
         "p_rel_l1": float(np.abs(p_err).sum() / np.abs(p_true[acting]).sum()),
         "u_max_abs": float(np.abs(u_err).max()),
@@ -220,14 +284,43 @@ def check_option(option: Option, options: dict[str, Option], world: World, gamma
         "own_steps": float(own[starts].mean()),
         "optimal_steps": float(best[starts].mean()),
     }
+    if data is not None:
+        result |= _data_checks(option, options, world, gamma, data, u_true, p_true, best[starts])
+    return result
 
 
-def check_options(option_set: OptionSet) -> dict[str, dict[str, object]]:
-    """:func:`check_option` for every learned option of ``option_set``, in order of discovery, in
-    its own world and with its own γ."""
+def _data_checks(
+    option: Option,
+    options: dict[str, Option],
+    world: World,
+    gamma: float,
+    data: ReplayDynamics,
+    u_true: np.ndarray,
+    p_true: np.ndarray,
+    best_steps: np.ndarray,
+) -> dict[str, float]:
+    acting = live_states(option)
+    u_data, p_data = exact_option_model(option, options, data, gamma)
+    u_learned, p_learned = learned_model(option)
+    data_policy = optimal_policy(option, data, gamma)
+    starts = np.flatnonzero(option.startable) if option.startable.any() else acting
+    with np.errstate(invalid="ignore", divide="ignore"):
+        data_ratio = expected_steps(option, options, world, data_policy)[starts] / best_steps
     return {
-        o.name: check_option(o, option_set.options, option_set.world, option_set.gamma) for o in option_set if o.learned
+        "u_rel_l1_data": _rel_l1(u_data[acting], u_true[acting]),
+        "p_rel_l1_data": _rel_l1(p_data[acting], p_true[acting]),
+        "gamma_k_error_data": float(np.abs(p_data[acting].sum(1) - p_true[acting].sum(1)).max()),
+        "u_rel_l1_rule": _rel_l1(u_learned[acting], u_data[acting]),
+        "p_rel_l1_rule": _rel_l1(p_learned[acting], p_data[acting]),
+        "step_ratio_data": float(data_ratio.mean()),
     }
+
+
+def check_options(option_set: OptionSet, data: ReplayDynamics | None = None) -> dict[str, dict[str, object]]:
+    """:func:`check_option` for every learned option of ``option_set``, in order of discovery, in
+    its own world and with its own γ (and ``data``, the run's replay as a world, if given)."""
+    world, gamma = option_set.world, option_set.gamma
+    return {o.name: check_option(o, option_set.options, world, gamma, data) for o in option_set if o.learned}
 
 
 def table(checks: dict[str, dict[str, object]]) -> str:
@@ -238,6 +331,11 @@ def table(checks: dict[str, dict[str, object]]) -> str:
         row, col = c["worst_cell"]
         cells = [f"{name:<8}", f"{c['initiation']:>14}"] + [f"{c[k]:>14.4g}" for k in METRICS]
         lines.append("".join(cells) + f"   {c['worst_step_ratio']:>11.4g} ({row}, {col})")
+    if all(DATA_METRICS[0] in c for c in checks.values()):
+        lines += ["", "what the run's replay allows (models exact for the data) and the learning rule's own error:"]
+        lines.append(f"{'option':<8}" + "".join(f"{h:>20}" for h in DATA_METRICS))
+        for name, c in checks.items():
+            lines.append(f"{name:<8}" + "".join(f"{c[k]:>20.4g}" for k in DATA_METRICS))
     return "\n".join(lines)
 
 
@@ -258,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         option_set, _ = load_option_set(args.run_dir, where=str(args.run_dir))
-        checks = check_options(option_set)
+        checks = check_options(option_set, replay_dynamics(args.run_dir, option_set.world))
     except (ConfigError, MapError, ValueError) as err:
         print(f"hel-check-options: {err}", file=sys.stderr)
         return 2

@@ -302,6 +302,7 @@ class OptionSet:
         value_tolerance: float = OptionsConfig.value_tolerance,
         model_tolerance: float = OptionsConfig.model_tolerance,
         model_learning: str = "simulated",  # runs take options.model_learning (replayed); by hand, no replay needed
+        call_within: float = OptionsConfig.call_within,
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
@@ -318,6 +319,7 @@ class OptionSet:
         self.value_tolerance = value_tolerance
         self.model_tolerance = model_tolerance
         self.model_learning = model_learning
+        self.call_within = call_within
         self.options: dict[str, Option] = {}
 
     @classmethod
@@ -325,7 +327,7 @@ class OptionSet:
         c = config
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
-            c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning,
+            c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -380,10 +382,12 @@ class OptionSet:
             usable = self.usable_inside(option)
             inner = [self._inner_successors(option, c) for c in usable]
             primitives = self._primitive_successors(option, model)
-            planned = primitives if tries is None else self._doubted(option, primitives, tries)
+            if replayed is not None:
+                primitives = self._replayed(option, replayed, primitives)
+            planned = primitives if tries is None or self.trust_visits == 0 else self._doubted(option, primitives, tries)
             self._plan(option, planned + inner)
             option.inner = [c.name for c in usable]
-            self._learn_model(option, primitives + inner, replayed)
+            self._learn_model(option, primitives + inner)
             option.learned = True
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
@@ -424,7 +428,11 @@ class OptionSet:
         u_rows = torch.zeros(len(states_global), outer.size)
         p_rows[at[:, None], into_outer[None, :]] = inner.p.rows[rows]
         u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
-        top = p_rows.topk(min(self.k, outer.size), dim=-1)
+        # Every cell where c may end, not the ``successors`` most likely: c ends only at its goal,
+        # outside I^c or where it is lost, so the rows are short, and a cut would drop mass that
+        # the outer option's U^o and V_o then never see (2-3% of U^o on household_2x2 at 20k steps).
+        width = max(int((p_rows > 0).sum(1).max()), 1) if len(p_rows) else 1
+        top = p_rows.topk(width, dim=-1)
         return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
 
     def _plan(self, option: Option, choices: list[Successors]) -> None:
@@ -447,7 +455,21 @@ class OptionSet:
         startable = np.zeros(option.size, dtype=bool)
         startable[states.numpy()] = (option.values.rows[states, 0] >= self.min_value).numpy()
         option.set_startable(startable, self.stop_where_lost)
-        option.policy[states.numpy()] = q.argmax(1).numpy()  # q is of the final V_o: no step after it
+        option.policy[states.numpy()] = self._choose(q)  # q is of the final V_o: no step after it
+
+    def _choose(self, q: torch.Tensor) -> np.ndarray:
+        """π_o from the choice values ``[S, C]`` (primitives first, then inner options): the best
+        choice, except that an inner option worth at least (1 − ``call_within``) of the best is
+        taken instead (the last such, so the widest). In a model as exact as the replay's, calling a
+        skill is never strictly better than the primitives it is made of, only as good where its
+        route is the outer option's, and the hierarchy of §4.4 step 5 is there to be used then."""
+        best = q.argmax(1)
+        options = q[:, N_ACTIONS:]
+        if options.shape[1] == 0:
+            return best.numpy()
+        near = options >= (1.0 - self.call_within) * q.max(1, keepdim=True).values
+        last = options.shape[1] - 1 - near.flip(1).int().argmax(1)
+        return torch.where(near.any(1), N_ACTIONS + last, best).numpy()
 
     @staticmethod
     def _choice_values(option: Option, stacked: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
@@ -456,12 +478,12 @@ class OptionSet:
         cells, weights, available = stacked
         return (weights * option.values.rows[:, 0][cells]).sum(-1).masked_fill(~available, -torch.inf)
 
-    def _learn_model(self, option: Option, choices: list[Successors], replayed: Counts | None) -> None:
+    def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy: the step of each acting state
-        is the expected one over its successors in the model (simulated), or, with ``replayed``,
-        the mean over the replayed transitions that follow the policy there (:meth:`_replayed`);
-        a call of an inner option c is composed from c's model (occupancy U^c φ(s), successors
-        P^c φ(s)) either way."""
+        is the expected one over the successors of its chosen choice, the ones its policy was
+        planned with (the replay's empirical next states, or the model's, see :meth:`update`); a
+        call of an inner option c is composed from c's model (occupancy U^c φ(s), successors
+        P^c φ(s))."""
         states = option.states
         chosen = torch.from_numpy(option.policy[states.numpy()])
         rows = torch.arange(len(states))
@@ -472,8 +494,6 @@ class OptionSet:
             calls = chosen == j
             occupancy[calls] = succ.occupancy[calls]
         steps, cells, weights = rows.repeat_interleave(cells.shape[1]), cells.flatten(), weights.flatten()
-        if replayed is not None:
-            steps, cells, weights = self._replayed(option, replayed, steps, cells, weights)
         beta = option.beta[cells]
         where = torch.stack([steps, cells])
         shape = (len(states), option.size)
@@ -481,33 +501,48 @@ class OptionSet:
         stops = torch.zeros(shape).index_put_(tuple(where), weights * beta, accumulate=True)
         self._td(option, occupancy, continues, stops)
 
-    def _replayed(
-        self, option: Option, replayed: Counts, steps: torch.Tensor, cells: torch.Tensor, weights: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _replayed(self, option: Option, replayed: Counts, primitives: list[Successors]) -> list[Successors]:
         """Intra-option, off-policy (Sutton, Precup & Singh 1999): every replayed transition
-        (s, a, s') with s an acting state and a = π_o(s) is a step of the option, whatever the agent
-        was running; its TD target is Eqs. 19–20 with the sampled s' (one successor of weight γ).
-        With the normalised step of :class:`FeatureLinear` a state's update is the mean over its
-        transitions, so all of them at once are the backup over the replay's empirical next
-        states, weight γ n(s, a, s') / n(s, a): returned as (step row, local cell, weight)
-        triplets in place of the simulated ones (``steps, cells, weights``) of those states.
-        Rows without such a transition (the policy's pair never tried, or an inner option's call)
-        keep the simulated ones."""
+        (s, a, s') from an acting state s is a step of any option whose policy takes a at s,
+        whoever was acting; its TD target is Eqs. 19–20 with the sampled s' (one successor of
+        weight γ). With the normalised step of :class:`FeatureLinear` a state's update is the mean
+        over its transitions, so all of them at once are the backup over the replay's empirical
+        next states, weight γ n(s, a, s') / n(s, a). Those replace the model's successors of every
+        pair the replay holds, for planning the policy as well as for its model: the policy is
+        then the best one for the very dynamics U^o and P^o describe, and the maximum-likelihood
+        estimate from all the data is a better model to plan in than the transition model's
+        constant-step SGD, which weighs its last few samples most (household 10x10, 50k steps:
+        options planned in the model took 5–75% more steps than the optimal option for their
+        goal, planned in the replay 1–3%; hel-check-options). Pairs without a replayed transition
+        keep the model's successors."""
         s, a, s2, n = replayed
         local, local_next = option.local[s], option.local[s2]
         row_of = np.full(option.size, -1)
         row_of[option.states.numpy()] = np.arange(len(option.states))
         row = row_of[local.clip(min=0)]
-        keep = (local >= 0) & (row >= 0) & (option.policy[local.clip(min=0)] == a) & (local_next >= 0)
-        row, local_next, n = row[keep], local_next[keep], n[keep]
-        tried = np.bincount(row, weights=n, minlength=len(option.states))
-        replay = torch.from_numpy(tried > 0)
-        simulated = ~replay[steps]
-        return (
-            torch.cat([steps[simulated], torch.from_numpy(row)]),
-            torch.cat([cells[simulated], torch.from_numpy(local_next)]),
-            torch.cat([weights[simulated], torch.from_numpy(self.gamma * n / tried[row]).float()]),
-        )
+        keep = (local >= 0) & (row >= 0) & (local_next >= 0)
+        row, a, local_next, n = row[keep], a[keep], local_next[keep], n[keep]
+        out = []
+        for action, model_succ in enumerate(primitives):
+            mine = a == action
+            r, nxt, cnt = row[mine], local_next[mine], n[mine]
+            tried = np.bincount(r, minlength=len(option.states))  # distinct next states per row
+            if not len(r):
+                out.append(model_succ)
+                continue
+            total = np.bincount(r, weights=cnt, minlength=len(option.states))
+            order = np.argsort(r, kind="stable")
+            r, nxt, cnt = r[order], nxt[order], cnt[order]
+            slot = np.arange(len(r)) - np.searchsorted(r, r)  # position of each next state within its row
+            width = max(int(tried.max()), model_succ.cells.shape[1])
+            cells = nn.functional.pad(model_succ.cells, (0, width - model_succ.cells.shape[1])).clone()
+            weights = nn.functional.pad(model_succ.weights, (0, width - model_succ.cells.shape[1])).clone()
+            has_data = torch.from_numpy(tried > 0)
+            cells[has_data], weights[has_data] = 0, 0.0
+            cells[r, slot] = torch.from_numpy(nxt)
+            weights[r, slot] = torch.from_numpy(self.gamma * cnt / total[r]).float()
+            out.append(Successors(cells, weights, model_succ.available))
+        return out
 
     def _td(self, option: Option, occupancy: torch.Tensor, continues: torch.Tensor, stops: torch.Tensor) -> None:
         """Semi-gradient TD sweeps (Eqs. 19–20 as :func:`uom_targets`), warm-started from the last

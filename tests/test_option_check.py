@@ -222,7 +222,11 @@ def test_cli_table_has_one_row_per_learned_option(run_dir, capsys):
     assert main([str(run_dir)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert "u_rel_l1" in lines[1] and "step_ratio" in lines[1]
-    assert [line.split()[0] for line in lines[2:]] == names
+    blank = lines.index("")
+    assert [line.split()[0] for line in lines[2:blank]] == names
+    # what the replay allows: a header, then one row per option again
+    assert "u_rel_l1_data" in lines[blank + 2] and "step_ratio_data" in lines[blank + 2]
+    assert [line.split()[0] for line in lines[blank + 3 :]] == names
 
 
 def test_cli_bad_run_directory_is_one_line_and_exit_2(run_dir, tmp_path, capsys):

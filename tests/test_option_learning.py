@@ -14,7 +14,7 @@ import torch
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs import World, parse_map
-from hel_torch.option_check import check_options
+from hel_torch.option_check import ReplayDynamics, check_options
 from hel_torch.options import OptionSet
 from hel_torch.train import Trainer
 from hel_torch.transition_model import TransitionModel
@@ -89,15 +89,17 @@ UP, DOWN, LEFT, RIGHT = range(4)
 def test_replayed_td_step_by_hand():
     """A corridor (1,1)..(1,5) with the goal at (1,4), radius 1: the option's local cells are
     (1,2) [outside, local 0], (1,3) [acts, 1], (1,4) [goal, 2], (1,5) [acts, 3]. γ = 0.9, η = 0.5,
-    one sweep. The policy planned in the true model goes right at (1,3), left at (1,5). Replay:
+    one sweep. The policy is planned in the replay (half of the tries of right at (1,3) and of
+    left at (1,5) reach the goal): right at (1,3), left at (1,5). Replay:
 
     * (1,3) right -> (1,4), the goal: U target φ1, P target γ φ2;
     * (1,3) right -> (1,3) (a slip into the wall): U target φ1 + γ U φ1, P target γ P φ1;
     * (1,3) left -> (1,2): not the policy's action, ignored; (1,1) right -> (1,2) and the
       goal's (1,4) left -> (1,3): not states where the option acts, ignored;
+    * (1,5) left -> (1,4): U target φ3, P target γ φ2;
     * (1,5) left -> (1,5): U target φ3 + γ U φ3, P target γ P φ3.
 
-    A state's step is η (mean of its targets − current): row 1 averages its two transitions."""
+    A state's step is η (mean of its targets − current): each row averages its two transitions."""
     world = World(parse_map(CORRIDOR, name="corridor.txt"))
     options = OptionSet(
         world, 1, 0.9, successors=6, iterations=300, model_iterations=1, lr=0.5, min_value=0.05,
@@ -118,6 +120,7 @@ def test_replayed_td_step_by_hand():
             (c[3], LEFT, c[2]),
             (c[1], RIGHT, c[2]),
             (c[4], LEFT, c[3]),
+            (c[5], LEFT, c[4]),
             (c[5], LEFT, c[5]),
         ]
     ).T
@@ -125,9 +128,10 @@ def test_replayed_td_step_by_hand():
     assert option.policy[[1, 3]].tolist() == [RIGHT, LEFT]
     # row 1: U targets [0, 1, 0, 0] and [.09, 2.08, 0, .27], mean [.045, 1.54, 0, .135];
     #        P targets [0, 0, .9, 0] and [.045, 0, .54, 0], mean [.0225, 0, .72, 0]
-    # row 3: U target [0, .36, 0, 1.99]; P target [0, 0, .45, .09]
-    expected_u = torch.tensor([[0, 0, 0, 0], [0.0725, 1.37, 0, 0.2175], [0, 0, 0, 0], [0, 0.38, 0, 1.545]])
-    expected_p = torch.tensor([[0, 0, 0, 0], [0.03625, 0, 0.66, 0], [0, 0, 0, 0], [0, 0, 0.475, 0.095]])
+    # row 3: U targets [0, 0, 0, 1] and [0, .36, 0, 1.99], mean [0, .18, 0, 1.495];
+    #        P targets [0, 0, .9, 0] and [0, 0, .45, .09], mean [0, 0, .675, .045]
+    expected_u = torch.tensor([[0, 0, 0, 0], [0.0725, 1.37, 0, 0.2175], [0, 0, 0, 0], [0, 0.29, 0, 1.2975]])
+    expected_p = torch.tensor([[0, 0, 0, 0], [0.03625, 0, 0.66, 0], [0, 0, 0, 0], [0, 0, 0.5875, 0.0725]])
     torch.testing.assert_close(option.u.rows, expected_u)
     torch.testing.assert_close(option.p.rows, expected_p)
 
@@ -188,3 +192,47 @@ def test_a_run_logs_how_far_each_option_update_got():
     for name in names:
         assert metrics[f"options/{name}/td_residual"] <= config.options.model_tolerance
         assert metrics[f"options/{name}/value_residual"] <= config.options.value_tolerance
+
+
+# -- what the data allows: hel-check-options' split of the error ----------------------------------
+def test_replay_dynamics_are_the_replayed_frequencies(house):
+    """ReplayDynamics by hand: a pair tried 4 times (3 to one cell, 1 to another) gets 3/4 and 1/4;
+    a pair never replayed keeps the true Q; each row still sums to 1."""
+    true_next, true_probs = house.true_transitions()
+    s, a = house.cell(2, 2), 1
+    outcomes = true_next[s, a][true_probs[s, a] > 0]
+    assert len(outcomes) >= 2
+    replay = np.array([(s, a, outcomes[0])] * 3 + [(s, a, outcomes[1])]).T
+    data = ReplayDynamics(house, *replay)
+    next_cells, probs = data.true_transitions()
+    np.testing.assert_array_equal(next_cells, true_next)
+    got = {int(c): p for c, p in zip(next_cells[s, a], probs[s, a]) if p > 0}
+    assert got == {int(outcomes[0]): 0.75, int(outcomes[1]): 0.25}
+    np.testing.assert_array_equal(probs[s, 0], true_probs[s, 0])
+    np.testing.assert_allclose(probs.sum(-1), 1.0)
+    assert data.untried == house.n_cells * 4 - 1 and data.n_cells == house.n_cells
+
+
+def test_replayed_options_are_exact_for_their_data_and_planned_in_it(house):
+    """Replayed learning from 20 true transitions a pair, the policies planned in a wrong model
+    (no slip) where the replay is silent: the learned models equal the models exact for the
+    replay (rule error ≤ 1e-3; all that is left against the truth is the data's error), and every
+    policy is as fast as the option planned optimally in the replay's world (step_ratio within
+    1e-3 of step_ratio_data), because it is planned there. Simulated learning in the wrong model
+    is far from the replay's models (rule error > 0.1): the split tells the two apart."""
+    no_slip = TransitionModel.exact(World.from_map("household_2x2", slip=0.0))
+    replay = true_replay(house, 20, seed=0)
+    data = ReplayDynamics(house, *replay)
+    for learning in ("replayed", "simulated"):
+        options = option_set(house, iterations=300, model_iterations=300, model_learning=learning)
+        options.update(no_slip, transitions=replay)
+        checks = check_options(options, data)
+        rule = max(c["u_rel_l1_rule"] for c in checks.values())
+        if learning == "simulated":
+            assert rule > 0.1, rule
+            continue
+        assert rule <= 1e-3 and max(c["p_rel_l1_rule"] for c in checks.values()) <= 1e-3, checks
+        for name, c in checks.items():
+            assert c["u_rel_l1"] == pytest.approx(c["u_rel_l1_data"], abs=1e-3), name
+            assert c["step_ratio"] == pytest.approx(c["step_ratio_data"], abs=1e-3), name
+            assert c["u_rel_l1_data"] > 0.01, name  # 20 a pair: not the truth

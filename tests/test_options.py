@@ -92,9 +92,9 @@ def test_initiation_sets():
 
 
 # -- learning in the world -----------------------------------------------------------------------
-def train(env_id, steps, seed=0, agent="surprise_hel"):
+def train(env_id, steps, seed=0, agent="surprise_hel", overrides=()):
     """Run an explorer, recording at each step the options that exist and the execution stack."""
-    overrides = [f"env.id={env_id}", f"agent={agent}", f"seed={seed}", "run.progress=false"]
+    overrides = [f"env.id={env_id}", f"agent={agent}", f"seed={seed}", "run.progress=false", *overrides]
     config = load_config(TrainConfig, None, overrides)
     trainer = Trainer(config)
     agent, cell = trainer.agent, trainer.cell
@@ -124,8 +124,10 @@ def household():
 @pytest.fixture(scope="module")
 def household_random():
     """Random launches an option at a decision with probability |O| / (4 + |O|), so nested executions
-    are many; Surprise-HEL's override launches an option only to an area it has not measured."""
-    return train("hel_torch/HouseholdExplore-10x10-v0", 8_000, agent="random")
+    are many; Surprise-HEL's override launches an option only to an area it has not measured.
+    Seed 1: on seed 0 the walk never leaves the room of g2 in 8,000 steps (random launches g2, which
+    brings it back, at about one decision in five there), so no door option is ever on its way."""
+    return train("hel_torch/HouseholdExplore-10x10-v0", 8_000, seed=1, agent="random")
 
 
 @pytest.fixture(scope="module")
