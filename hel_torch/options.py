@@ -22,9 +22,11 @@ options are current when outer ones use them):
 
 1. *Intra-option policy* (Alg. 2 lines 20–29): gradient value iteration on the pseudo-reward
    over primitives and the options usable inside (those whose initiation set is strictly inside
-   I^o), planned in the learned model. The option ends at its goal with value 1 and outside I^o
-   with value 0; the value of a choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a)
-   for a primitive a, [P^c φ(s)]_{s'} for an inner option c, executed call-and-return).
+   I^o). The option ends at its goal with value 1 and outside I^o with value 0; the value of a
+   choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a) for a primitive a,
+   [P^c φ(s)]_{s'} for an inner option c, executed call-and-return). P is the dynamics its model
+   is learned in (below): with ``replayed``, each pair's replayed next-state frequencies, the
+   learned transition model's only where the replay has none.
 2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets under the option's
    policy, with one of two sources of steps (``model_learning``):
 
@@ -32,7 +34,9 @@ options are current when outer ones use them):
      ``successors`` most likely next states (the rest of its mass is dropped);
    * ``replayed``: intra-option, off-policy learning from the agent's replay (Sutton, Precup &
      Singh 1999): every replayed (s, a, s') with a = π_o(s) is a step of the option, whoever was
-     acting; the model fills in where the replay has no such transition.
+     acting; the model fills in where the replay has no such transition. The models are then
+     exact for the data (``hel-check-options``: rule error ≤ 2e-3 of U on household 10x10), and
+     what is left against the truth is the data's own sampling error.
 
    Either way a step that calls an inner option c is composed from c's model (occupancy U^c φ(s),
    successors P^c φ(s)). Runs replay by default: with the same update time, where the options may

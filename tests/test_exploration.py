@@ -303,3 +303,27 @@ def test_override_never_sends_the_robot_back_to_an_area_it_has_measured(house):
     restored = HierarchicalExplorer()
     restored.load_state_dict(state, agent.options)
     assert restored.measured == agent.explorer.measured
+
+
+# -- the exploration plan's doubt of little-tried pairs (planning.trust_visits) -------------------------
+@pytest.mark.parametrize("kappa", [0.0, 1.0, 3.0])
+def test_plan_doubts_a_pair_by_its_tries(house, kappa):
+    """Q_int(s, a) = r + γ [n/(n+κ) E_P[V(s')] + κ/(n+κ) V_opt] by hand: a cell whose four pairs were
+    tried 0, 1, 2 and 5 times; V is 3 everywhere, so E_P[V] = 3 whatever the model says; V_opt =
+    initial/(1 − γ) = 100 at the defaults. κ = 0 is the model alone: r + 3γ for every pair."""
+    config = TrainConfig(agent="surprise")
+    config.planning.trust_visits = kappa
+    agent = ExplorationAgent(config, house)
+    cell = house.cell(2, 2)
+    agent.tries[cell] = [0, 1, 2, 5]
+    set_r_int(agent, [cell], 0.5)
+    with torch.no_grad():
+        agent.values.theta.rows.fill_(3.0)
+    gamma, v_opt = config.planning.gamma, 1.0 / (1.0 - config.planning.gamma)
+    n = np.array([0.0, 1.0, 2.0, 5.0])
+    trust = n / (n + kappa) if kappa else np.ones(4)
+    expected = 0.5 + gamma * (trust * 3.0 + (1.0 - trust) * v_opt)
+    got = agent.q_values(torch.tensor([cell]))[0].numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    if kappa:
+        assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
