@@ -434,8 +434,8 @@ class OptionSet:
         u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
         # Every cell where c may end, not the ``successors`` most likely: c ends only at its goal,
         # outside I^c or where it is lost, so the rows are short, and a cut would drop mass that
-        # the outer option's U^o and V_o would then never see (a door option of household 10x10
-        # can end at its goal and at up to six other doorways).
+        # the outer option's U^o and V_o would then never see (a door option ends at its goal, at
+        # the other doorways of its two rooms and where it is lost).
         width = max(int((p_rows > 0).sum(1).max()), 1) if len(p_rows) else 1
         top = p_rows.topk(width, dim=-1)
         return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
