@@ -123,7 +123,8 @@ class OptionsConfig:
         ge=0.0,
         help="κ: intra-option planning weighs a pair's model by n/(n + κ), n its tries, so that skills do not count "
         "on pairs seen once (0 trusts the model fully: with model_learning=replayed the policies are planned in the "
-        "replay's own frequencies, and a doubt that compounds along a route makes skills 5 to 50 percent slower)",
+        "replay's own frequencies; a doubt compounds along a route: with 1 the options of a 50k-step run took a "
+        "median 11 percent more steps than the optimal ones, against 2.7 with 0)",
     )
     call_within: float = field_range(
         0.01,

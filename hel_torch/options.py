@@ -516,10 +516,10 @@ class OptionSet:
         pair the replay holds, for planning the policy as well as for its model: the policy is
         then the best one for the very dynamics U^o and P^o describe, and the maximum-likelihood
         estimate from all the data is a better model to plan in than the transition model's
-        constant-step SGD, which weighs its last few samples most (household 10x10, 50k steps:
-        options planned in the model took 5–75% more steps than the optimal option for their
-        goal, planned in the replay 1–3%; hel-check-options). Pairs without a replayed transition
-        keep the model's successors."""
+        constant-step SGD, which weighs its last few samples most (household 10x10, 50k steps,
+        hel-check-options: options planned in the model took 5–75% more steps than the optimal
+        option for their goal; planned in the replay, the default run's took 0.8–2.4% more).
+        Pairs without a replayed transition keep the model's successors."""
         s, a, s2, n = replayed
         local, local_next = option.local[s], option.local[s2]
         row_of = np.full(option.size, -1)
