@@ -517,8 +517,9 @@ class OptionSet:
         then the best one for the very dynamics U^o and P^o describe, and the maximum-likelihood
         estimate from all the data is a better model to plan in than the transition model's
         constant-step SGD, which weighs its last few samples most (household 10x10, 50k steps,
-        hel-check-options: options planned in the model took 5–75% more steps than the optimal
-        option for their goal; planned in the replay, the default run's took 0.8–2.4% more).
+        hel-check-options: options planned in the model, with options.trust_visits = 1, took 5–75%
+        more steps than the optimal option for their goal; planned in the replay without that
+        doubt, the default run's took 0.8–2.4% more).
         Pairs without a replayed transition keep the model's successors."""
         s, a, s2, n = replayed
         local, local_next = option.local[s], option.local[s2]
