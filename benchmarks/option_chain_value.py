@@ -1,0 +1,88 @@
+"""The best return a chain of a run's options can reach on the Pickup-and-Place task, exactly.
+
+Run: ``python benchmarks/option_chain_value.py RUN_DIR [--config configs/plan_10x10.yaml]``.
+
+Option-based MCTS (``hel-plan``) chooses among primitives and the learned options. Where it levels
+off short of V*, is the search to blame or the options? This solves, by value iteration in the
+true world, the task's semi-Markov decision problem whose choices are the run's options only
+(each with its *true* model under its own learned policy, :func:`hel_torch.option_check._exact`,
+undiscounted: expected steps and the termination distribution), primitives only at cells where no
+option may start. Rewards as in the task (−1 a step, +10 on entering the object's cell without
+it, +10 on entering the destination with it); a pickup is counted only where an option ends, not
+on a cell it passes. Printed: that optimum from the start cell, to compare with V* (every primitive
+everywhere; hel-plan prints it, −55.7 on the paper's 10x10 task).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from hel_torch.configtools import load_config  # noqa: E402
+from hel_torch.option_check import _exact  # noqa: E402
+from hel_torch.plan import load_option_set, make_task_env  # noqa: E402
+from hel_torch.plan_config import PlanConfig  # noqa: E402
+
+
+def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:
+    """V[held, cell] of the options-only task (module doc), undiscounted, to a change below 1e-9."""
+    world = option_set.world
+    n = world.n_cells
+    models = []
+    for option in option_set:
+        if option.learned:
+            u, p = _exact(option, option.policy, option_set.options, world, 1.0, {})
+            models.append((option, u.sum(1), p))
+    next_cells, probs = world.true_transitions()
+    values = np.zeros((2, n))
+
+    def arrive(held: int, cells: np.ndarray) -> np.ndarray:
+        if held:
+            return np.where(cells == destination, bonus, values[1, cells])
+        return np.where(cells == object_cell, bonus + values[1, cells], values[0, cells])
+
+    for _ in range(100_000):
+        new = np.full((2, n), -np.inf)
+        for held in (0, 1):
+            for option, steps, p in models:
+                cells = np.flatnonzero(option.available_at(np.arange(n)))
+                local = option.local[cells]
+                ends = p[local].sum(1)
+                sure = np.isfinite(steps[local]) & (ends > 1 - 1e-9)  # it ends, surely
+                value = step * steps[local] + p[local] @ arrive(held, option.cells)
+                new[held, cells[sure]] = np.maximum(new[held, cells[sure]], value[sure])
+            primitive = (step + (probs * arrive(held, next_cells)).sum(-1)).max(1)
+            none = ~np.isfinite(new[held])
+            new[held, none] = primitive[none]
+        new[1, destination] = 0.0
+        change = np.abs(new - values).max()
+        values = new
+        if change < 1e-9:
+            break
+    return values
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path, help="a hel-train run with learned options")
+    parser.add_argument("--config", default="configs/plan_10x10.yaml", help="the hel-plan task config")
+    args = parser.parse_args()
+    config = load_config(PlanConfig, args.config)
+    env = make_task_env(config)
+    option_set, _ = load_option_set(args.run_dir, env.world)
+    t = config.task
+    world = env.world
+    values = option_chain_value(
+        option_set, world.subgoals[t.object_at], world.subgoals[t.destination], t.step_reward, t.pickup_reward
+    )
+    start = world.start_cell
+    print(f"options only (true models, undiscounted), from {world.rc(start)}: {values[0, start]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
