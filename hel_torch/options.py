@@ -388,7 +388,8 @@ class OptionSet:
             primitives = self._primitive_successors(option, model)
             if replayed is not None:
                 primitives = self._replayed(option, replayed, primitives)
-            planned = primitives if tries is None or self.trust_visits == 0 else self._doubted(option, primitives, tries)
+            doubt = tries is not None and self.trust_visits > 0
+            planned = self._doubted(option, primitives, tries) if doubt else primitives
             self._plan(option, planned + inner)
             option.inner = [c.name for c in usable]
             self._learn_model(option, primitives + inner)
