@@ -94,9 +94,7 @@ def measure_one(size: str, agent: str, features: str, rule: str, steps: int, war
     trainer.take_steps(warmup)
     options = trainer.agent.options
     if trainer.agent.uses_options:
-        for goal in trainer.world.subgoals.values():
-            options.discover(goal)
-        options.update(trainer.agent.model, trainer.agent.tries, trainer.agent.replay.transitions())
+        options.discover_all().update(trainer.agent.model, trainer.agent.tries, trainer.agent.replay.transitions())
     start = time.perf_counter()
     trainer.take_steps(steps)
     elapsed = time.perf_counter() - start

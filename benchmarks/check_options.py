@@ -44,9 +44,7 @@ def main() -> None:
     options = OptionSet(
         world, 6, 0.99, successors=6, iterations=c.iterations, model_iterations=c.model_iterations, lr=1.0,
         min_value=0.05, value_tolerance=c.value_tolerance, model_tolerance=c.model_tolerance,
-    )  # fmt: skip
-    for cell in world.subgoals.values():
-        options.discover(cell)
+    ).discover_all()  # fmt: skip
     model = TransitionModel.exact(world)
     print(f"{args.map} (slip {args.slip}): {len(options)} options; worst / median over options")
     print(f"{'updates':>8}" + "".join(f"{m:>22}" for m in METRICS) + f"{'check s':>9}")

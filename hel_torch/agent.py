@@ -29,7 +29,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.features import make_features
 from hel_torch.intrinsic_reward import IntrinsicReward
-from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
+from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated, visit_trust
 from hel_torch.replay import ReplayBuffer
 from hel_torch.transition_model import TransitionModel
 from hel_torch.value_iteration import LinearValues
@@ -285,11 +285,8 @@ class ExplorationAgent:
         and without the doubt the plan forgets that the doorway was ever there."""
         p = self.config.planning
         rewards, next_values = self.intrinsic(cells), self.model.next_values(cells)
-        if p.trust_visits == 0:
-            return lambda v_all: rewards + p.gamma * next_values(v_all)
-        n = torch.from_numpy(self.tries[cells.numpy()]).to(rewards.dtype)
-        trust = n / (n + p.trust_visits)
-        unknown = (1.0 - trust) * self.config.intrinsic.initial / (1.0 - p.gamma)
+        trust = visit_trust(self.tries[cells.numpy()], p.trust_visits)
+        unknown = (1.0 - trust) * self.config.intrinsic.initial / (1.0 - p.gamma)  # V_opt, as θ_int^0
         return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
 
     def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):

@@ -242,10 +242,6 @@ def replay_dynamics(run_dir: Path, world: World) -> ReplayDynamics:
     return ReplayDynamics(world, replay["cells"], replay["actions"], replay["next_cells"])
 
 
-def _rel_l1(estimate: np.ndarray, truth: np.ndarray) -> float:
-    return float(np.abs(estimate - truth).sum() / np.abs(truth).sum())
-
-
 def live_states(option: Option) -> np.ndarray:
     """The local cells where the option acts and goes on (β^o < 1): the rows of its models it
     can ever use. Where it is lost (V_o < min_value with ``options.stop_where_lost``) it hands
@@ -255,65 +251,60 @@ def live_states(option: Option) -> np.ndarray:
     return live if len(live) else acting
 
 
+def _errors(u: np.ndarray, p: np.ndarray, u_ref: np.ndarray, p_ref: np.ndarray) -> tuple[float, float, float]:
+    """Relative L1 of U and of P against the reference, and the largest error in E[γᵏ] (row sums of P)."""
+
+    def rel_l1(x: np.ndarray, ref: np.ndarray) -> float:
+        return float(np.abs(x - ref).sum() / np.abs(ref).sum())
+
+    return rel_l1(u, u_ref), rel_l1(p, p_ref), float(np.abs(p.sum(1) - p_ref.sum(1)).max())
+
+
 def check_option(
     option: Option, options: dict[str, Option], world: World, gamma: float, data: ReplayDynamics | None = None
 ) -> dict[str, object]:
     """The errors of one learned option's models and the cost of its policy (see module doc);
     with ``data`` (the run's replay as a world) also what the data allows and the rule's own error."""
     acting = live_states(option)
-    u_true, p_true = exact_option_model(option, options, world, gamma)
-    u_learned, p_learned = learned_model(option)
-    u_err, p_err = u_learned[acting] - u_true[acting], p_learned[acting] - p_true[acting]
-    own = expected_steps(option, options, world)
-    best = expected_steps(option, options, world, optimal_policy(option, world, gamma))
     starts = np.flatnonzero(option.startable) if option.startable.any() else acting
+    u_true, p_true = (m[acting] for m in exact_option_model(option, options, world, gamma))
+    u_learned, p_learned = (m[acting] for m in learned_model(option))
+    own = expected_steps(option, options, world)[starts]
+    best = expected_steps(option, options, world, optimal_policy(option, world, gamma))[starts]
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = own[starts] / best[starts]
+        ratio = own / best
     worst = int(np.argmax(ratio))
+    u_rel_l1, p_rel_l1, gamma_k_error = _errors(u_learned, p_learned, u_true, p_true)
     result = {
-        "u_rel_l1": float(np.abs(u_err).sum() / np.abs(u_true[acting]).sum()),
-        "p_rel_l1": float(np.abs(p_err).sum() / np.abs(p_true[acting]).sum()),
-        "u_max_abs": float(np.abs(u_err).max()),
-        "p_max_abs": float(np.abs(p_err).max()),
-        "gamma_k_error": float(np.abs(p_learned[acting].sum(1) - p_true[acting].sum(1)).max()),
+        "u_rel_l1": u_rel_l1,
+        "p_rel_l1": p_rel_l1,
+        "u_max_abs": float(np.abs(u_learned - u_true).max()),
+        "p_max_abs": float(np.abs(p_learned - p_true).max()),
+        "gamma_k_error": gamma_k_error,
         "step_ratio": float(ratio.mean()),
         "worst_step_ratio": float(ratio[worst]),
         "worst_cell": list(world.rc(int(option.cells[starts[worst]]))),
         "initiation": int(option.initiation.sum()),
         "startable": int(option.startable.sum()),
-        "own_steps": float(own[starts].mean()),
-        "optimal_steps": float(best[starts].mean()),
+        "own_steps": float(own.mean()),
+        "optimal_steps": float(best.mean()),
     }
     if data is not None:
-        result |= _data_checks(option, options, world, gamma, data, u_true, p_true, best[starts])
+        u_data, p_data = (m[acting] for m in exact_option_model(option, options, data, gamma))
+        u_data_err, p_data_err, gamma_k_data_err = _errors(u_data, p_data, u_true, p_true)
+        u_rule_err, p_rule_err, _ = _errors(u_learned, p_learned, u_data, p_data)
+        planned_in_data = expected_steps(option, options, world, optimal_policy(option, data, gamma))[starts]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio_data = planned_in_data / best
+        result |= {
+            "u_rel_l1_data": u_data_err,
+            "p_rel_l1_data": p_data_err,
+            "gamma_k_error_data": gamma_k_data_err,
+            "step_ratio_data": float(ratio_data.mean()),
+            "u_rel_l1_rule": u_rule_err,
+            "p_rel_l1_rule": p_rule_err,
+        }
     return result
-
-
-def _data_checks(
-    option: Option,
-    options: dict[str, Option],
-    world: World,
-    gamma: float,
-    data: ReplayDynamics,
-    u_true: np.ndarray,
-    p_true: np.ndarray,
-    best_steps: np.ndarray,
-) -> dict[str, float]:
-    acting = live_states(option)
-    u_data, p_data = exact_option_model(option, options, data, gamma)
-    u_learned, p_learned = learned_model(option)
-    data_policy = optimal_policy(option, data, gamma)
-    starts = np.flatnonzero(option.startable) if option.startable.any() else acting
-    with np.errstate(invalid="ignore", divide="ignore"):
-        data_ratio = expected_steps(option, options, world, data_policy)[starts] / best_steps
-    return {
-        "u_rel_l1_data": _rel_l1(u_data[acting], u_true[acting]),
-        "p_rel_l1_data": _rel_l1(p_data[acting], p_true[acting]),
-        "gamma_k_error_data": float(np.abs(p_data[acting].sum(1) - p_true[acting].sum(1)).max()),
-        "u_rel_l1_rule": _rel_l1(u_learned[acting], u_data[acting]),
-        "p_rel_l1_rule": _rel_l1(p_learned[acting], p_data[acting]),
-        "step_ratio_data": float(data_ratio.mean()),
-    }
 
 
 def check_options(option_set: OptionSet, data: ReplayDynamics | None = None) -> dict[str, dict[str, object]]:
@@ -356,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         option_set, _ = load_option_set(args.run_dir, where=str(args.run_dir))
-        checks = check_options(option_set, replay_dynamics(args.run_dir, option_set.world))
+        data = replay_dynamics(args.run_dir, option_set.world)
+        checks = check_options(option_set, data)
     except (ConfigError, MapError, ValueError) as err:
         print(f"hel-check-options: {err}", file=sys.stderr)
         return 2
@@ -367,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         world, gamma = option_set.world, option_set.gamma
         print(f"{args.run_dir}: {len(checks)} learned options on {world.map.name}, slip {world.slip}, γ {gamma}")
         print(table(checks))
+        pairs = world.n_cells * N_ACTIONS
+        print(f"(the replay never holds {data.untried} of the {pairs} pairs: the data's world takes the true Q there)")
     return 0
 
 

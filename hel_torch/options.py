@@ -123,6 +123,13 @@ def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch
     return cells, weights, torch.stack([succ.available for succ in choices], 1)
 
 
+def visit_trust(tries: np.ndarray, kappa: float) -> torch.Tensor:
+    """n / (n + κ) for pairs tried n times (``tries``, any shape): how far a plan trusts what the
+    model learned of a pair (options.trust_visits, planning.trust_visits); 1 everywhere if κ = 0."""
+    n = torch.from_numpy(tries).float()
+    return n / (n + kappa) if kappa > 0 else torch.ones_like(n)
+
+
 # Distinct replayed transitions and how often each occurs: cells, actions, next cells, counts.
 Counts = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -348,6 +355,13 @@ class OptionSet:
                 return self.options[name]
         return None
 
+    def discover_all(self) -> OptionSet:
+        """Create the option of every subgoal not yet discovered, as if each had been visited (for
+        checks and benchmarks that need the whole option set); returns the set."""
+        for cell in self.world.subgoals.values():
+            self.discover(cell)
+        return self
+
     def usable_inside(self, outer: Option) -> list[Option]:
         """Options outer's policy may call: learned, with initiation set strictly inside I^outer."""
         return [
@@ -388,16 +402,14 @@ class OptionSet:
             primitives = self._primitive_successors(option, model)
             if replayed is not None:
                 primitives = self._replayed(option, replayed, primitives)
-            doubt = tries is not None and self.trust_visits > 0
-            planned = self._doubted(option, primitives, tries) if doubt else primitives
+            planned = primitives if tries is None else self._doubted(option, primitives, tries)
             self._plan(option, planned + inner)
             option.inner = [c.name for c in usable]
             self._learn_model(option, primitives + inner)
             option.learned = True
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
-        n = torch.from_numpy(tries[option.cells[option.states.numpy()]]).float()  # [S, 4]
-        trust = n / (n + self.trust_visits)
+        trust = visit_trust(tries[option.cells[option.states.numpy()]], self.trust_visits)  # [S, 4]
         return [Successors(s.cells, s.weights * trust[:, a, None], s.available) for a, s in enumerate(primitives)]
 
     def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
@@ -433,10 +445,9 @@ class OptionSet:
         u_rows = torch.zeros(len(states_global), outer.size)
         p_rows[at[:, None], into_outer[None, :]] = inner.p.rows[rows]
         u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
-        # Every cell where c may end, not the ``successors`` most likely: c ends only at its goal,
-        # outside I^c or where it is lost, so the rows are short, and a cut would drop mass that
-        # the outer option's U^o and V_o would then never see (a door option ends at its goal, at
-        # the other doorways of its two rooms and where it is lost).
+        # Every cell where P^c puts mass, not only the ``successors`` most likely: a cut would drop
+        # mass that the outer option's V_o and U^o then never see. Where the replay holds c's pairs
+        # its rows end at its goal alone; where the model fills in, they spread thinly.
         width = max(int((p_rows > 0).sum(1).max()), 1) if len(p_rows) else 1
         top = p_rows.topk(width, dim=-1)
         return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
@@ -532,19 +543,18 @@ class OptionSet:
         out = []
         for action, model_succ in enumerate(primitives):
             mine = a == action
-            r, nxt, cnt = row[mine], local_next[mine], n[mine]
-            tried = np.bincount(r, minlength=len(option.states))  # distinct next states per row
-            if not len(r):
+            if not mine.any():
                 out.append(model_succ)
                 continue
+            order = np.argsort(row[mine], kind="stable")
+            r, nxt, cnt = row[mine][order], local_next[mine][order], n[mine][order]
+            distinct = np.bincount(r, minlength=len(option.states))  # next states per row
             total = np.bincount(r, weights=cnt, minlength=len(option.states))
-            order = np.argsort(r, kind="stable")
-            r, nxt, cnt = r[order], nxt[order], cnt[order]
             slot = np.arange(len(r)) - np.searchsorted(r, r)  # position of each next state within its row
-            width = max(int(tried.max()), model_succ.cells.shape[1])
-            cells = nn.functional.pad(model_succ.cells, (0, width - model_succ.cells.shape[1])).clone()
-            weights = nn.functional.pad(model_succ.weights, (0, width - model_succ.cells.shape[1])).clone()
-            has_data = torch.from_numpy(tried > 0)
+            pad = (0, max(int(distinct.max()), model_succ.cells.shape[1]) - model_succ.cells.shape[1])
+            cells = nn.functional.pad(model_succ.cells, pad).clone()
+            weights = nn.functional.pad(model_succ.weights, pad).clone()
+            has_data = torch.from_numpy(distinct > 0)
             cells[has_data], weights[has_data] = 0, 0.0
             cells[r, slot] = torch.from_numpy(nxt)
             weights[r, slot] = torch.from_numpy(self.gamma * cnt / total[r]).float()

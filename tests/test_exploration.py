@@ -14,6 +14,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.envs import World
 from hel_torch.features import OneHotFeatures
 from hel_torch.intrinsic_reward import IntrinsicReward
+from hel_torch.option_check import check_option, live_states
 from hel_torch.options import OptionSet, simulate_option
 from hel_torch.transition_model import TransitionModel
 
@@ -162,15 +163,37 @@ def test_an_option_ends_where_it_knows_no_way(house, stop_where_lost):
             assert option.terminates(end) and steps < 400
 
 
+def test_the_dp_check_leaves_out_the_rows_where_an_option_is_lost(house):
+    """hel-check-options measures an option's models only where it acts and goes on (β^o < 1):
+    g1 on the model that knows only room 1 is lost in the other rooms of I^o, hands back on
+    arrival there, and its rows there describe nothing it does. Corrupting those rows changes no
+    error; corrupting one live row does."""
+    options = OptionSet(house, 6, 0.99, 6, 60, 40, 1.0, 0.05, True)
+    options.discover(house.subgoals["g1"])
+    option = options.options["g1"]
+    options.update(partly_known_model(house, np.flatnonzero(house.cell_room == house.room(option.goal))))
+    acting = option.states.numpy()
+    lost = acting[option.beta.numpy()[acting] == 1.0]
+    live = live_states(option)
+    assert len(lost) and np.array_equal(np.sort(np.concatenate([live, lost])), np.sort(acting))
+    assert np.array_equal(live, np.flatnonzero(option.startable))
+    before = check_option(option, options.options, house, 0.99)
+    with torch.no_grad():
+        option.u.rows[lost] += 5.0
+        option.p.rows[lost] += 0.5
+    after = check_option(option, options.options, house, 0.99)
+    assert after == before
+    with torch.no_grad():
+        option.u.rows[live[0]] += 5.0
+    assert check_option(option, options.options, house, 0.99)["u_rel_l1"] > before["u_rel_l1"] + 1e-3
+
+
 # -- the override of Alg. 2 -----------------------------------------------------------------------------
 def learned_agent(world: World, explorer: str) -> ExplorationAgent:
     """An agent with the true model and every option discovered and learned on it."""
     agent = make_agent(world, explorer)
     agent.model = TransitionModel.exact(world)
-    for cell in world.subgoals.values():
-        agent.options.discover(cell)
-    agent.options.update(agent.model, transitions=agent.replay.transitions())  # empty: the model backs up all
-    agent.options.update(agent.model, transitions=agent.replay.transitions())
+    agent.options.discover_all().update(agent.model, transitions=agent.replay.transitions())  # empty replay: the model
     return agent
 
 

@@ -55,9 +55,7 @@ def true_model(world):
 def learned_options(world):
     """All subgoal options, learned by OptionSet.update from the true model (γ = 0.99)."""
     options = OptionSet(world, 6, 0.99, successors=6, iterations=40, model_iterations=1, lr=1.0, min_value=0.05)
-    for cell in world.subgoals.values():
-        options.discover(cell)
-    options.update(true_model(world))
+    options.discover_all().update(true_model(world))
     return options
 
 

@@ -23,6 +23,7 @@ from hel_torch.option_check import (
     learned_model,
     main,
     optimal_policy,
+    replay_dynamics,
 )
 from hel_torch.options import OptionSet, simulate_option
 from hel_torch.transition_model import TransitionModel
@@ -33,13 +34,10 @@ GAMMA = 0.99
 def option_set(world: World) -> OptionSet:
     """Every subgoal option of ``world``, not yet learned: 30 value and 5 TD sweeps an update,
     all of them (tolerance 0), so that 10 updates are the 50 sweeps the tests below count on."""
-    options = OptionSet(
+    return OptionSet(
         world, 6, GAMMA, successors=6, iterations=30, model_iterations=5, lr=1.0, min_value=0.05,
         value_tolerance=0.0, model_tolerance=0.0,
-    )  # fmt: skip
-    for cell in world.subgoals.values():
-        options.discover(cell)
-    return options
+    ).discover_all()  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -226,7 +224,11 @@ def test_cli_table_has_one_row_per_learned_option(run_dir, capsys):
     assert [line.split()[0] for line in lines[2:blank]] == names
     # what the replay allows: a header, then one row per option again
     assert "u_rel_l1_data" in lines[blank + 2] and "step_ratio_data" in lines[blank + 2]
-    assert [line.split()[0] for line in lines[blank + 3 :]] == names
+    assert [line.split()[0] for line in lines[blank + 3 : -1]] == names
+    # and how many pairs the replay never holds (its world takes the true Q there)
+    world = World.from_map("household_2x2", slip=0.2)
+    untried = replay_dynamics(run_dir, world).untried
+    assert lines[-1].startswith(f"(the replay never holds {untried} of the {world.n_cells * 4} pairs")
 
 
 def test_cli_bad_run_directory_is_one_line_and_exit_2(run_dir, tmp_path, capsys):

@@ -23,12 +23,9 @@ GAMMA = 0.99
 TOLERANCE = 1e-3  # what "the models match DP" means below: rel. L1 of U and P, and the E[γᵏ] error
 
 
-def option_set(world: World, **kwargs) -> OptionSet:
+def option_set(world: World, successors: int = 6, **kwargs) -> OptionSet:
     """Every subgoal option of ``world``, not yet learned (the run's other defaults)."""
-    options = OptionSet(world, 6, GAMMA, successors=6, lr=1.0, min_value=0.05, **kwargs)
-    for cell in world.subgoals.values():
-        options.discover(cell)
-    return options
+    return OptionSet(world, 6, GAMMA, successors=successors, lr=1.0, min_value=0.05, **kwargs).discover_all()
 
 
 @pytest.fixture(scope="module")
@@ -236,3 +233,41 @@ def test_replayed_options_are_exact_for_their_data_and_planned_in_it(house):
             assert c["u_rel_l1"] == pytest.approx(c["u_rel_l1_data"], abs=1e-3), name
             assert c["step_ratio"] == pytest.approx(c["step_ratio_data"], abs=1e-3), name
             assert c["u_rel_l1_data"] > 0.01, name  # 20 a pair: not the truth
+
+
+def test_an_inner_call_keeps_all_the_mass_of_the_inner_model(house):
+    """``options.successors`` cuts the model's backups, never an inner option's P^c: with one
+    successor kept, a door option whose P^c row (by hand) ends at three cells still offers the goal
+    option that calls it all three, with their weights."""
+    options = option_set(house, successors=1, iterations=300, model_iterations=300)
+    options.update(TransitionModel.exact(house))
+    outer, inner = options.options["g1"], options.options["D1"]
+    assert inner in options.usable_inside(outer)
+    start = int(inner.cells[np.flatnonzero(inner.startable)[0]])
+    ends = [inner.goal] + [int(c) for c in inner.cells[inner.outside.numpy()] if c != inner.goal][:2]
+    assert all(outer.local[c] >= 0 for c in ends) and outer.local[start] >= 0
+    with torch.no_grad():
+        inner.p.rows[inner.local[start]] = 0.0
+        inner.p.rows[inner.local[start], inner.local[ends]] = torch.tensor([0.6, 0.2, 0.1])
+    succ = options._inner_successors(outer, inner)
+    row = int(np.flatnonzero(outer.states.numpy() == outer.local[start])[0])
+    got = {int(outer.cells[c]): float(w) for c, w in zip(succ.cells[row], succ.weights[row]) if w > 0}
+    assert got == pytest.approx({ends[0]: 0.6, ends[1]: 0.2, ends[2]: 0.1})
+
+
+def test_an_inner_option_is_called_where_it_is_nearly_as_good(house):
+    """π_o by hand (``OptionSet._choose``, call_within = 0.01): the best choice, unless an inner
+    option is worth at least 99% of it; among such calls the last (widest). Values per row:
+    primitives 0–3, then inner options 4 and 5."""
+    options = option_set(house, iterations=1, model_iterations=1)
+    q = torch.tensor(
+        [
+            [0.50, 0.40, 0.0, 0.0, 0.496, 0.30],  # option 4 within 1% of the best primitive: call it
+            [0.50, 0.40, 0.0, 0.0, 0.480, 0.30],  # 4% short: the primitive
+            [0.50, 0.40, 0.0, 0.0, 0.499, 0.60],  # option 5 is the best outright (and the widest near one)
+            [0.50, 0.40, 0.0, 0.0, 0.497, 0.498],  # both within 1%: the last
+            [0.10, 0.90, 0.0, 0.0, -torch.inf, -torch.inf],  # no inner option available here
+        ]
+    )
+    assert options._choose(q).tolist() == [4, 0, 5, 5, 1]
+    assert options._choose(q[:, :4]).tolist() == [0, 0, 0, 0, 1]  # no inner options at all

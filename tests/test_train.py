@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -309,14 +310,9 @@ def test_seen_mass_tends_to_one_as_the_model_learns():
     trainer = Trainer(config)
     trainer.take_steps(6000)
     agent = trainer.agent
-    visits = {}
-    for c, a in zip(agent.replay.cells[: len(agent.replay)], agent.replay.actions[: len(agent.replay)]):
-        visits[(int(c), int(a))] = visits.get((int(c), int(a)), 0) + 1
-    often = [pair for pair, count in visits.items() if count >= 15]  # the visits rule spreads the tries evenly
+    often = np.argwhere(agent.tries >= 15).tolist()  # the visits rule spreads the tries evenly
     assert len(often) > 20
-    masses = []
-    for c, a in often:
-        masses.append(math.exp(agent.model.log_mass(c, a, list(agent.seen_next[(c, a)]))))
+    masses = [math.exp(agent.model.log_mass(c, a, list(agent.seen_next[(c, a)]))) for c, a in often]
     assert min(masses) > 0.8 and sum(masses) / len(masses) > 0.95
 
 
