@@ -65,11 +65,11 @@ class PlanningConfig:
         True, help="θ_int^0 gives every state the value of r_int = initial forever, initial/(1-γ)"
     )
     trust_visits: float = field_range(
-        1.0,
+        3.0,
         ge=0.0,
         help="κ: the plan trusts the model of a pair tried n times by n/(n + κ) and sends the rest of its mass to "
         "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
-        "the reading before this setting)",
+        "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
 
 
