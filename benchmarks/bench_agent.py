@@ -66,7 +66,7 @@ def pin(cpu: int) -> None:
 def make_trainer(size: str, agent: str, features: str, seed: int, steps: int, rule: str = "default"):
     from hel_torch.config import TrainConfig
     from hel_torch.configtools import load_config
-    from hel_torch.train import Trainer
+    from hel_torch.experiments.train import Trainer
 
     overrides = [
         f"env.id={ENV_IDS[size]}",

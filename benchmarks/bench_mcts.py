@@ -26,11 +26,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from hel_torch.envs import PickPlaceEnv, PickPlaceSimulator, World  # noqa: E402
-from hel_torch.mcts import MCTS  # noqa: E402
-from hel_torch.options import OptionSet  # noqa: E402
-from hel_torch.plan import load_options, play_episode, run_seeds  # noqa: E402
-from hel_torch.plan_config import MCTSConfig  # noqa: E402
-from hel_torch.transition_model import TransitionModel  # noqa: E402
+from hel_torch.experiments.plan import load_options, play_episode, run_seeds  # noqa: E402
+from hel_torch.learning.transition_model import TransitionModel  # noqa: E402
+from hel_torch.planning.mcts import MCTS  # noqa: E402
+from hel_torch.planning.plan_config import MCTSConfig  # noqa: E402
+from hel_torch.skills.options import OptionSet  # noqa: E402
 
 
 def true_model_options(world: World) -> list:

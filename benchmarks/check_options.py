@@ -8,7 +8,7 @@ until their residuals are within ``options.value_tolerance`` and ``model_toleran
 successors; simulated backups), as a ``hel-train`` run does every T steps; ``--old``: the rule
 before issue 13 instead, exactly 30 value-iteration and 5 TD sweeps an update. After
 each number of updates in ``--updates``, the options are checked against dynamic programming
-(:mod:`hel_torch.option_check`): printed, the worst and the median over options of each error,
+(:mod:`hel_torch.experiments.option_check`): printed, the worst and the median over options of each error,
 and after the first update the whole table. What is left is then the learning rule's own error,
 not the learned transition model's; ``hel-check-options RUN_DIR`` measures both together on a run.
 """
@@ -25,9 +25,9 @@ import numpy as np  # noqa: E402
 
 from hel_torch.config import OptionsConfig  # noqa: E402
 from hel_torch.envs import World  # noqa: E402
-from hel_torch.option_check import METRICS, check_options, table  # noqa: E402
-from hel_torch.options import OptionSet  # noqa: E402
-from hel_torch.transition_model import TransitionModel  # noqa: E402
+from hel_torch.experiments.option_check import METRICS, check_options, table  # noqa: E402
+from hel_torch.learning.transition_model import TransitionModel  # noqa: E402
+from hel_torch.skills.options import OptionSet  # noqa: E402
 
 
 def main() -> None:

@@ -5,7 +5,7 @@ Run: ``python benchmarks/compare_option_learning.py [--maps household_2x2 househ
 
 For each map, seed and setting of ``SETTINGS``, surprise_hel explores ``--steps`` steps (one-hot,
 the run defaults but for the setting's overrides; the loop of ``Trainer.train`` without logging),
-and its options are checked as ``hel-check-options`` does (:func:`hel_torch.option_check.check_options`,
+and its options are checked as ``hel-check-options`` does (:func:`hel_torch.experiments.option_check.check_options`,
 exact U^o, P^o of each option's own policy in the true world). Printed per run: the mean and the
 worst over options of ``u_rel_l1``, ``p_rel_l1`` and ``gamma_k_error``, over the states where each
 option acts (as ``hel-check-options``) and, on a second line, over those where it may start (where
@@ -29,8 +29,8 @@ import numpy as np  # noqa: E402
 
 from hel_torch.config import TrainConfig  # noqa: E402
 from hel_torch.configtools import load_config  # noqa: E402
-from hel_torch.option_check import check_options, exact_option_model, learned_model  # noqa: E402
-from hel_torch.train import Trainer  # noqa: E402
+from hel_torch.experiments.option_check import check_options, exact_option_model, learned_model  # noqa: E402
+from hel_torch.experiments.train import Trainer  # noqa: E402
 
 OLD = ["options.model_iterations=5", "options.model_tolerance=0", "options.iterations=30", "options.value_tolerance=0"]
 SETTINGS = {

@@ -5,7 +5,7 @@ Run: ``python benchmarks/option_chain_value.py RUN_DIR [--config configs/plan_10
 Option-based MCTS (``hel-plan``) chooses among primitives and the learned options. Where it levels
 off short of V*, is the search to blame or the options? This solves, by value iteration in the
 true world, the task's semi-Markov decision problem whose choices are the run's options only
-(each with its *true* model under its own learned policy, :func:`hel_torch.option_check.exact_option_model`,
+(each with its *true* model under its own learned policy, :func:`hel_torch.experiments.option_check.exact_option_model`,
 undiscounted: expected steps and the termination distribution), primitives only at cells where no
 option may start. Rewards as in the task (−1 a step, +10 on entering the object's cell without
 it, +10 on entering the destination with it); a pickup is counted only where an option ends, not
@@ -24,9 +24,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from hel_torch.configtools import load_config  # noqa: E402
-from hel_torch.option_check import exact_option_model  # noqa: E402
-from hel_torch.plan import load_option_set, make_task_env  # noqa: E402
-from hel_torch.plan_config import PlanConfig  # noqa: E402
+from hel_torch.experiments.option_check import exact_option_model  # noqa: E402
+from hel_torch.experiments.plan import load_option_set, make_task_env  # noqa: E402
+from hel_torch.planning.plan_config import PlanConfig  # noqa: E402
 
 
 def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:

@@ -12,7 +12,7 @@ from typing import Literal, get_args
 
 from hel_torch.configtools import field_range
 
-# The explorers (hel_torch.agent.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
+# The explorers (hel_torch.explorers.agent.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
 Explorer = Literal["surprise_hel", "surprise_options", "surprise", "count_hel", "ex2", "count", "random", "oracle"]
 EXPLORER_NAMES = list(get_args(Explorer))
 
@@ -149,6 +149,14 @@ class OptionsConfig:
     )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
     max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")
+    overrun: float = field_range(
+        3.0,
+        ge=0.0,
+        help="an execution is also stopped (the decision handed back) once it has taken this many times the steps "
+        "its option's value expects from where it started, log V_o(s0) / log γ, and at least options.overrun_min "
+        "(0: only options.max_steps)",
+    )
+    overrun_min: int = field_range(10, ge=1, help="the fewest steps options.overrun allows an execution")
 
 
 @dataclass

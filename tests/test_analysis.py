@@ -18,11 +18,11 @@ from tensorboard.backend.event_processing.event_file_loader import EventFileLoad
 from tensorboard.util import tensor_util
 from torch.utils.tensorboard import SummaryWriter
 
-from hel_torch import analysis
-from hel_torch import plan as plan_module
 from hel_torch.configtools import load_config
-from hel_torch.report import main as hel_report
-from hel_torch.sweep import SweepConfig, run_sweep
+from hel_torch.experiments import analysis
+from hel_torch.experiments import plan as plan_module
+from hel_torch.experiments.report import main as hel_report
+from hel_torch.experiments.sweep import SweepConfig, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE_SWEEP = ROOT / "configs" / "smoke_sweep.yaml"

@@ -8,14 +8,14 @@ import pytest
 import scipy.stats
 import torch
 
-from hel_torch.agent import EXPLORERS, GreedyExplorer, HierarchicalExplorer, RandomExplorer
-from hel_torch.bonuses import CountBonus, Ex2Bonus
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs.world import World
-from hel_torch.features import CompactFeatures, OneHotFeatures
-from hel_torch.replay import ReplayBuffer
-from hel_torch.train import Trainer
+from hel_torch.experiments.train import Trainer
+from hel_torch.explorers.agent import EXPLORERS, GreedyExplorer, HierarchicalExplorer, RandomExplorer
+from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
+from hel_torch.learning.features import CompactFeatures, OneHotFeatures
+from hel_torch.learning.replay import ReplayBuffer
 
 
 def test_count_bonus_is_beta_over_root_n_by_hand():
@@ -75,7 +75,7 @@ def test_each_explorer_says_what_drives_it():
     }
 
 
-def trained(agent_name: str, steps: int) -> Trainer:
+def trained(agent_name: str, steps: int, *overrides: str) -> Trainer:
     config = load_config(
         TrainConfig,
         "configs/smoke.yaml",
@@ -85,6 +85,7 @@ def trained(agent_name: str, steps: int) -> Trainer:
             "options.every=300",
             "eval.images=false",
             "run.progress=false",
+            *overrides,
         ],
     )
     trainer = Trainer(config)
@@ -130,9 +131,12 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
 
 def test_ex2_bonus_follows_replay_frequencies_on_a_real_run():
     """After 3,000 steps the bonus table ranks the replayed states roughly as −log of their replay
-    counts do. Over seeds 0–4 the rank correlation was 0.32–0.61; with ``ex2.exemplars=recent``
-    it was −0.36–0.09 (a state not visited lately keeps a stale bonus)."""
-    agent = trained("ex2", 3000).agent
+    counts do. With the plan trusting the model fully (``planning.trust_visits=0``: the replay's
+    frequencies vary most, which is what the ranking is measured on) the rank correlation was
+    0.34–0.64 over seeds 0–4 (0.23–0.39 with κ = 1, −0.01–0.45 with the default κ = 3, whose
+    visits are nearly even); with ``ex2.exemplars=recent`` it was −0.36–0.09 (a state not
+    visited lately keeps a stale bonus)."""
+    agent = trained("ex2", 3000, "planning.trust_visits=0").agent
     r = agent.intrinsic_table()
     replayed = np.bincount(agent.replay.next_cells[: len(agent.replay)], minlength=agent.world.n_cells)
     seen = np.flatnonzero(replayed)

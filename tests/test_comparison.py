@@ -1,12 +1,12 @@
-"""Explorers at equal steps and against the oracle (hel_torch.comparison), on hand-made curves."""
+"""Explorers at equal steps and against the oracle (hel_torch.experiments.comparison), on hand-made curves."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hel_torch import comparison
-from hel_torch.analysis import ACCURACY, KL, VISITED, Run, Series
+from hel_torch.experiments import comparison
+from hel_torch.experiments.analysis import ACCURACY, KL, VISITED, Run, Series
 
 STEPS = np.array([0, 1000, 2000, 3000, 4000])
 CEILING = 0.6

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from hel_torch.agent import EXPLORERS, ExplorationAgent, HierarchicalExplorer
-from hel_torch.bonuses import CountBonus
 from hel_torch.config import TrainConfig
 from hel_torch.envs import World
-from hel_torch.features import OneHotFeatures
-from hel_torch.intrinsic_reward import IntrinsicReward
-from hel_torch.option_check import check_option, live_states
-from hel_torch.options import OptionSet, simulate_option
-from hel_torch.transition_model import TransitionModel
+from hel_torch.experiments.option_check import check_option, live_states
+from hel_torch.explorers.agent import EXPLORERS, ExplorationAgent, HierarchicalExplorer
+from hel_torch.explorers.bonuses import CountBonus
+from hel_torch.learning.features import OneHotFeatures
+from hel_torch.learning.intrinsic_reward import IntrinsicReward
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.options import OptionSet, simulate_option
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +282,7 @@ def test_the_oracle_samples_every_pair_in_turn(tmp_path):
     """Two passes on the 68-cell house: every state–action pair drawn exactly twice, each s' from
     the true dynamics; the same learner as the explorers', so its KL is the walk-free limit."""
     from hel_torch.configtools import load_config
-    from hel_torch.train import Trainer
+    from hel_torch.experiments.train import Trainer
 
     world = World.from_map("household_2x2")
     pairs = world.n_cells * 4
@@ -350,3 +350,35 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa):
     np.testing.assert_allclose(got, expected, rtol=1e-5)
     if kappa:
         assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
+
+
+# -- options that finish: an execution hands back after a few times its expected length ---------------
+@pytest.mark.parametrize("overrun", [3.0, 0.0])
+def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):
+    """A policy that walks into a wall (no slip) never reaches its goal nor leaves I^o. With
+    ``options.overrun`` = 3 its execution ends after max(10, ⌈3 log V_o(s0) / log γ⌉) steps, the
+    value's expected steps three times over, computed here by hand; with 0 only the safety cap
+    (``options.max_steps``) ends it. Either way the steps count as capped."""
+    world = World.from_map("household_2x2", slip=0.0)
+    agent = learned_agent(world, "random")
+    agent.config.options.overrun, agent.config.options.max_steps = overrun, 120
+    door = agent.options.options["D1"]
+    cell = next(
+        int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any()
+    )
+    value = float(door.values.rows[door.local[cell], 0])
+    own = max(10, math.ceil(3.0 * math.log(value) / math.log(agent.config.planning.gamma)))
+    assert own < 120
+    limit = own if overrun else 120
+    door.policy[door.local[cell]] = int(np.flatnonzero(world.move[cell] == cell)[0])  # into the wall
+    agent.explorer.decide = lambda agent, cell: door
+    steps = 0
+    while steps == 0 or agent.explorer.stack:
+        next_cell = world.step_cell(cell, agent.act(cell), np.random.default_rng(steps))
+        assert next_cell == cell
+        steps += 1
+        agent.steps += 1
+        agent.explorer.after_step(agent, next_cell)
+    assert steps == limit
+    assert door.stats.executions == 1 and door.stats.successes == 0
+    assert door.stats.capped_steps == limit and agent.capped_steps == limit

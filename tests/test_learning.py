@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from hel_torch.envs import World
-from hel_torch.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
-from hel_torch.intrinsic_reward import IntrinsicReward, alpha_rule
-from hel_torch.replay import ReplayBuffer
-from hel_torch.transition_model import TransitionModel
-from hel_torch.value_iteration import LinearValues
+from hel_torch.learning.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
+from hel_torch.learning.intrinsic_reward import IntrinsicReward, alpha_rule
+from hel_torch.learning.replay import ReplayBuffer
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.learning.value_iteration import LinearValues
 
 
 class DenseOneHot(Features):

@@ -19,11 +19,11 @@ import pytest
 
 from hel_torch.configtools import load_config
 from hel_torch.envs import HELD, NOT_HELD, PickPlaceEnv, PickPlaceSimulator, World, pickplace_rule
-from hel_torch.mcts import MCTS
-from hel_torch.options import OptionSet, simulate_option
-from hel_torch.plan import bootstrap_ci, main, play_episode, run_seeds
-from hel_torch.plan_config import MCTSConfig, PlanConfig, budgets, validate
-from hel_torch.transition_model import TransitionModel
+from hel_torch.experiments.plan import bootstrap_ci, main, play_episode, run_seeds
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.planning.mcts import MCTS
+from hel_torch.planning.plan_config import MCTSConfig, PlanConfig, budgets, validate
+from hel_torch.skills.options import OptionSet, simulate_option
 
 TINY = """\
 ######
@@ -248,7 +248,7 @@ def test_same_seed_same_plans(map_file, options_by_slip):
 @pytest.fixture(scope="module")
 def options_run(map_file, tmp_path_factory):
     """A real hel-train run (Surprise-HEL, 3000 steps) on the four-room map: its options."""
-    from hel_torch.train import main as hel_train
+    from hel_torch.experiments.train import main as hel_train
 
     out = tmp_path_factory.mktemp("train")
     args = ["agent=surprise_hel", f"env.map_file={map_file}", "run.total_steps=3000", "options.every=500"]

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from hel_torch.envs import World
-from hel_torch.option_check import (
+from hel_torch.experiments.option_check import (
     METRICS,
     check_option,
     check_options,
@@ -25,8 +25,8 @@ from hel_torch.option_check import (
     optimal_policy,
     replay_dynamics,
 )
-from hel_torch.options import OptionSet, simulate_option
-from hel_torch.transition_model import TransitionModel
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.options import OptionSet, simulate_option
 
 GAMMA = 0.99
 
@@ -192,7 +192,7 @@ def test_errors_are_measured_on_the_learned_rows(learned, world):
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     """A real hel-train run: Surprise-HEL, 3000 steps on household_2x2."""
-    from hel_torch.train import main as hel_train
+    from hel_torch.experiments.train import main as hel_train
 
     out = tmp_path_factory.mktemp("train")
     args = ["agent=surprise_hel", "env.map_file=household_2x2", "run.total_steps=3000", "options.every=500"]

@@ -1,7 +1,7 @@
 """How options learn (issue 13): one update converges its models and values to a tolerance, and the
 replayed rule (intra-option TD on replayed transitions) by hand and in the limit of a long replay.
 
-Exact models: :func:`hel_torch.option_check.exact_option_model` (the linear systems of the option's
+Exact models: :func:`hel_torch.experiments.option_check.exact_option_model` (the linear systems of the option's
 policy in the true world), the reference of ``hel-check-options``.
 """
 
@@ -14,10 +14,10 @@ import torch
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs import World, parse_map
-from hel_torch.option_check import ReplayDynamics, check_options
-from hel_torch.options import OptionSet
-from hel_torch.train import Trainer
-from hel_torch.transition_model import TransitionModel
+from hel_torch.experiments.option_check import ReplayDynamics, check_options
+from hel_torch.experiments.train import Trainer
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.options import OptionSet
 
 GAMMA = 0.99
 TOLERANCE = 1e-3  # what "the models match DP" means below: rel. L1 of U and P, and the E[γᵏ] error

@@ -8,11 +8,11 @@ import torch
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs import World
-from hel_torch.features import FeatureLinear, OneHotFeatures
-from hel_torch.option_model import uom_targets
-from hel_torch.options import OptionSet, initiation_set, simulate_option
-from hel_torch.train import Trainer
-from hel_torch.transition_model import TransitionModel
+from hel_torch.experiments.train import Trainer
+from hel_torch.learning.features import FeatureLinear, OneHotFeatures
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.option_model import uom_targets
+from hel_torch.skills.options import OptionSet, initiation_set, simulate_option
 
 # -- Eqs. 19 and 20: one TD step by hand ---------------------------------------------------------
 U_ROWS = [[0.5, 0.1, 0.0], [0.2, 0.3, 0.1], [0.0, 0.0, 1.0]]  # U φ(s) for s = 0, 1, 2

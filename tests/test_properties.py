@@ -18,9 +18,9 @@ from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config
 from hel_torch.envs import MapError, World, load_map, parse_map
 from hel_torch.envs.render import ansi_map
-from hel_torch.sweep import SweepConfig
-from hel_torch.train import flat_config
-from hel_torch.train import main as hel_train
+from hel_torch.experiments.sweep import SweepConfig
+from hel_torch.experiments.train import flat_config
+from hel_torch.experiments.train import main as hel_train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"

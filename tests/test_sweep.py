@@ -16,7 +16,15 @@ from filelock import FileLock
 
 from hel_torch.configtools import ConfigError, load_config
 from hel_torch.envs import ENV_IDS
-from hel_torch.sweep import EXPLORER_NAMES, SweepConfig, SweepError, check_sweep, plan_runs, run_sweep, status
+from hel_torch.experiments.sweep import (
+    EXPLORER_NAMES,
+    SweepConfig,
+    SweepError,
+    check_sweep,
+    plan_runs,
+    run_sweep,
+    status,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE_SWEEP = ROOT / "configs" / "smoke_sweep.yaml"
@@ -25,7 +33,7 @@ SHORT = ["train.run.total_steps=400", "train.options.every=200", "train.eval.ima
 
 
 def hel_sweep(*args, check=True):
-    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", *map(str, args)]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.sweep", "--no-progress", *map(str, args)]
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
     if check:
         assert out.returncode == 0, out.stderr
@@ -76,7 +84,7 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
     args = ["--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", "sweep.seeds=3", "sweep.workers=1"]
     args += ["sweep.explorers=[surprise]", "train.run.total_steps=2000", "train.run.checkpoint_every=500"]
     args.append("train.eval.images=false")
-    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", *args]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.sweep", "--no-progress", *args]
     process = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     first = tmp_path / "FourRooms-v0" / "surprise" / "seed_0" / "final_metrics.json"
     deadline = time.monotonic() + 300
@@ -168,7 +176,7 @@ def test_runs_on_a_map_file_are_named_after_the_map(tmp_path):
 
 def test_a_ray_cluster_that_is_not_there_is_one_line(tmp_path):
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
-    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", "--config", str(SMOKE_SWEEP)]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.sweep", "--no-progress", "--config", str(SMOKE_SWEEP)]
     cmd += [f"sweep.out_dir={tmp_path}", "sweep.engine=ray", "sweep.ray_address=auto", "sweep.seeds=1"]
     result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
@@ -191,7 +199,7 @@ def test_a_directory_holding_other_settings_is_refused(tmp_path):
 
 
 def test_an_interrupted_sweep_says_so_in_one_line(monkeypatch, capsys):
-    import hel_torch.sweep as sweep
+    import hel_torch.experiments.sweep as sweep
 
     def interrupted(config, progress):
         raise KeyboardInterrupt
@@ -279,7 +287,7 @@ def test_kill_9_of_a_sweep_ends_its_workers_and_frees_its_directory(tmp_path):
     psutil = pytest.importorskip("psutil")
     args = ["--config", SMOKE_SWEEP, f"sweep.out_dir={tmp_path}", "sweep.seeds=2", "sweep.explorers=[surprise]"]
     args += ["sweep.workers=2", "train.run.total_steps=1000000", "train.eval.images=false"]
-    cmd = [sys.executable, "-m", "hel_torch.sweep", "--no-progress", *args]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.sweep", "--no-progress", *args]
     process = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     started = [tmp_path / "FourRooms-v0" / "surprise" / f"seed_{k}" / "config.yaml" for k in (0, 1)]
     descendants = []

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from hel_torch import preflight
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config
-from hel_torch.runfiles import RunFileError, atomic_write_text
-from hel_torch.train import Trainer, load_checkpoint, new_run_dir, start_run
+from hel_torch.experiments import preflight
+from hel_torch.experiments.runfiles import RunFileError, atomic_write_text
+from hel_torch.experiments.train import Trainer, load_checkpoint, new_run_dir, start_run
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -37,7 +37,7 @@ SCALAR_TAGS = {
 
 
 def hel_train(*args, check=True):
-    cmd = [sys.executable, "-m", "hel_torch.train", *map(str, args)]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.train", *map(str, args)]
     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     if check:
         assert out.returncode == 0, out.stderr
@@ -155,7 +155,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, agent):
     hel_train(*args, f"run.out_dir={tmp_path / 'whole'}")
     whole = only_run(tmp_path / "whole")
 
-    cmd = [sys.executable, "-m", "hel_torch.train", *map(str, args), f"run.out_dir={tmp_path / 'killed'}"]
+    cmd = [sys.executable, "-m", "hel_torch.experiments.train", *map(str, args), f"run.out_dir={tmp_path / 'killed'}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     checkpoint = None
@@ -443,7 +443,8 @@ def in_tmpfs(mount_options: str, mount_point: Path, command: str) -> str:
 def test_a_full_or_read_only_output_directory_is_one_line(tmp_path, options, message):
     """A real full (128 KiB: the first checkpoint does not fit) or read-only file system under run.out_dir."""
     disk = tmp_path / "disk"
-    train = f"{sys.executable} -m hel_torch.train --config {SMOKE} run.out_dir={disk}/runs run.progress=false"
+    train = f"{sys.executable} -m hel_torch.experiments.train --config {SMOKE}"
+    train += f" run.out_dir={disk}/runs run.progress=false"
     output = in_tmpfs(options, disk, f"{train} 2>&1; echo rc=$?; find {disk} -name '*.tmp'")
     lines = output.strip().splitlines()
     assert lines[-1] == "rc=2" and "Traceback" not in output, output  # and find listed no .tmp file

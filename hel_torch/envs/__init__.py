@@ -1,4 +1,7 @@
-"""The worlds: grid-world maps, their dynamics, and the gymnasium environments on them."""
+"""The worlds: grid-world maps, their dynamics, and the gymnasium environments on them.
+
+Imports nothing of the package outside :mod:`hel_torch.envs`: every other part may use the worlds.
+"""
 
 from pathlib import Path
 

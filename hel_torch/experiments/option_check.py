@@ -3,7 +3,7 @@
     hel-check-options runs/<a hel-train run>          # a table, one row per learned option
     hel-check-options runs/<a hel-train run> --json   # {"options": {NAME: {"u_rel_l1": ..., ...}}}
 
-An option (:mod:`hel_torch.options`) plans its policy and learns its models U^o, P^o in the
+An option (:mod:`hel_torch.skills.options`) plans its policy and learns its models U^o, P^o in the
 *learned* transition model, by a few TD sweeps every T steps. Planning with options (MCTS,
 Surprise-HEL's own choices) trusts both, so this module measures how far they are from the truth
 (issue 13: "option models and values accurate enough to plan with").
@@ -68,7 +68,7 @@ from scipy.sparse.csgraph import breadth_first_order
 
 from hel_torch.configtools import ConfigError
 from hel_torch.envs import N_ACTIONS, MapError, World
-from hel_torch.options import Option, OptionSet
+from hel_torch.skills.options import Option, OptionSet
 
 # The keys of one option's check, in the order the table shows them (the JSON has them all).
 METRICS = ("u_rel_l1", "p_rel_l1", "u_max_abs", "p_max_abs", "gamma_k_error", "step_ratio")
@@ -236,7 +236,7 @@ class ReplayDynamics:
 
 def replay_dynamics(run_dir: Path, world: World) -> ReplayDynamics:
     """The replay of the ``hel-train`` run in ``run_dir`` (its checkpoint's) as a world."""
-    from hel_torch.train import load_checkpoint
+    from hel_torch.experiments.train import load_checkpoint
 
     replay = load_checkpoint(run_dir / "checkpoint.pt")["agent"]["replay"]
     return ReplayDynamics(world, replay["cells"], replay["actions"], replay["next_cells"])
@@ -336,7 +336,7 @@ def _finite_or_none(value: object) -> object:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from hel_torch.plan import load_option_set  # hel-plan's loader, the one way a run's options are read
+    from hel_torch.experiments.plan import load_option_set  # hel-plan's loader, the one way a run's options are read
 
     parser = argparse.ArgumentParser(
         prog="hel-check-options",

@@ -57,6 +57,7 @@ household 10x10), and the policy changes between updates, so they would never ca
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,9 +66,9 @@ from torch import nn
 
 from hel_torch.config import OptionsConfig
 from hel_torch.envs.world import N_ACTIONS, World
-from hel_torch.features import FeatureLinear, OneHotFeatures
-from hel_torch.option_model import uom_targets
-from hel_torch.transition_model import TransitionModel
+from hel_torch.learning.features import FeatureLinear, OneHotFeatures
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.option_model import uom_targets
 
 # States per batch in an option's backups: bounds the transient memory on large initiation sets.
 _CHUNK = 512
@@ -95,7 +96,7 @@ class OptionStats:
     executions: int = 0
     steps: int = 0
     successes: int = 0
-    capped_steps: int = 0  # steps of the executions stopped by options.max_steps (not by β^o)
+    capped_steps: int = 0  # steps of the executions stopped by a cap (options.max_steps, options.overrun), not by β^o
 
 
 @dataclass
@@ -243,10 +244,28 @@ class Option:
 
 @dataclass
 class Frame:
-    """One running option on an execution stack and the primitive steps it has taken."""
+    """One running option on an execution stack, the primitive steps it has taken and the most it
+    may take (its own cap, see :func:`execution_limit`; the caller's ``max_steps`` caps it too)."""
 
     option: Option
     steps: int = 0
+    limit: float = math.inf
+
+
+def execution_limit(option: Option, cell: int, gamma: float, overrun: float, fewest: int) -> float:
+    """The most steps an execution of ``option`` started at ``cell`` may take (``options.overrun``):
+    ``overrun`` times the steps its value expects, log V_o(cell) / log γ (V_o = E[γ^K] of reaching
+    the goal, so this is the K with γ^K = V_o, at most the mean K by Jensen), and at least ``fewest``.
+    An option that loops where its policy was planned on too few samples hands the decision back
+    after a few times its expected length instead of running to the safety cap; ``overrun`` = 0: no
+    limit of its own."""
+    if overrun <= 0:
+        return math.inf
+    value = float(option.values.rows[option.local[cell], 0])
+    if value <= 0.0:
+        return float(fewest)
+    expected = math.log(min(value, 1.0)) / math.log(gamma)
+    return float(max(fewest, math.ceil(overrun * expected)))
 
 
 def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) -> int:
@@ -262,13 +281,16 @@ def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) ->
 
 def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]:
     """After a primitive step to ``cell``: count it for every running option, then end options
-    innermost first while they terminate (β^o(cell) = 1, or after ``max_steps``, a safety cap);
-    an option whose inner option ended only then checks its own termination. Returns the ended
-    frames, innermost first."""
-    for frame in stack:
+    innermost first while they terminate (β^o(cell) = 1); an option whose inner option ended only
+    then checks its own termination. A frame past its cap (its own ``limit`` or ``max_steps``, the
+    safety cap) ends with every frame inside it. Returns the ended frames, innermost first."""
+    capped = len(stack)
+    for depth, frame in enumerate(stack):
         frame.steps += 1
+        if capped == len(stack) and frame.steps >= min(frame.limit, max_steps):
+            capped = depth  # the outermost frame past its cap
     ended = []
-    while stack and (stack[-1].option.terminates(cell) or stack[-1].steps >= max_steps):
+    while len(stack) > capped or (stack and stack[-1].option.terminates(cell)):
         ended.append(stack.pop())
     return ended
 

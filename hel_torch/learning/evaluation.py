@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from hel_torch.envs.world import N_ACTIONS, World
-from hel_torch.transition_model import TransitionModel
+from hel_torch.learning.transition_model import TransitionModel
 
 
 class ModelEvaluator:

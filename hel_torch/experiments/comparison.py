@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from hel_torch.analysis import (
+from hel_torch.experiments.analysis import (
     ACCURACY,
     ANALYSIS_SEED,
     CONFIDENCE,
@@ -33,7 +33,6 @@ from hel_torch.analysis import (
     RESAMPLES,
     VISITED,
     Run,
-    _stream,
     curve_groups,
     domain_label,
     domain_sort_key,
@@ -42,6 +41,7 @@ from hel_torch.analysis import (
     explorer_sort_key,
     explorers_of,
 )
+from hel_torch.experiments.analysis.stats import _stream  # the bands' random streams, one per named cell
 
 ORACLE = "oracle"
 CEILING = "model/accuracy_ceiling"

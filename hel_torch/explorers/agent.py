@@ -10,7 +10,7 @@ decides what to do next:
   goal area the model knows worst;
 * ``surprise``: the flat explorer: greedy over primitives under the same Q_int, no options;
 * ``ex2`` and ``count``: greedy over primitives and options, with r_int replaced by the EX2
-  novelty bonus or by β/√n(s, a) (:mod:`hel_torch.bonuses`);
+  novelty bonus or by β/√n(s, a) (:mod:`hel_torch.explorers.bonuses`);
 * ``random``: uniform over primitives and available options.
 
 Greedy explorers re-plan every K steps (Alg. 1 l. 12). A chosen option runs to termination
@@ -24,15 +24,23 @@ import math
 import numpy as np
 import torch
 
-from hel_torch.bonuses import CountBonus, Ex2Bonus
 from hel_torch.config import TrainConfig
 from hel_torch.envs.world import N_ACTIONS, World
-from hel_torch.features import make_features
-from hel_torch.intrinsic_reward import IntrinsicReward
-from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated, visit_trust
-from hel_torch.replay import ReplayBuffer
-from hel_torch.transition_model import TransitionModel
-from hel_torch.value_iteration import LinearValues
+from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
+from hel_torch.learning.features import make_features
+from hel_torch.learning.intrinsic_reward import IntrinsicReward
+from hel_torch.learning.replay import ReplayBuffer
+from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.learning.value_iteration import LinearValues
+from hel_torch.skills.options import (
+    Frame,
+    Option,
+    OptionSet,
+    execution_limit,
+    next_primitive,
+    pop_terminated,
+    visit_trust,
+)
 
 # Ties in Q (common early, when many pairs are unvisited) are broken by noise this small.
 TIE_BREAK_NOISE = 1e-9
@@ -64,7 +72,9 @@ class RandomExplorer:
             choice = self.decide(agent, cell)
             if isinstance(choice, int):
                 return choice
-            self.stack.append(Frame(choice))
+            oc = agent.config.options
+            limit = execution_limit(choice, cell, agent.config.planning.gamma, oc.overrun, oc.overrun_min)
+            self.stack.append(Frame(choice, limit=limit))
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
@@ -82,10 +92,11 @@ class RandomExplorer:
             agent.plan()
 
     def state_dict(self) -> dict:
-        return {"stack": [(frame.option.name, frame.steps) for frame in self.stack]}
+        return {"stack": [(frame.option.name, frame.steps, frame.limit) for frame in self.stack]}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
-        self.stack = [Frame(options.options[name], steps) for name, steps in state["stack"]]
+        # (name, steps) entries come from checkpoints written before options.overrun: no limit of their own
+        self.stack = [Frame(options.options[name], *rest) for name, *rest in state["stack"]]
 
 
 class GreedyExplorer(RandomExplorer):

@@ -8,7 +8,7 @@ The task (paper §5.3.2): the object at g5, the destination g9, the robot at (1,
 step, +10 on picking up and +10 on placing, horizon 400. For each budget of 2^k simulations per
 decision and each planner (flat: primitives; option-based: primitives + the options learned by
 the ``hel-train`` run given by ``--options``), R episodes are played in the real env, each
-decision planned by :class:`hel_torch.mcts.MCTS` on the true simulator; an option chosen is then
+decision planned by :class:`hel_torch.planning.mcts.MCTS` on the true simulator; an option chosen is then
 executed in the env to its termination (call-and-return). Recorded per episode: the cumulative
 (undiscounted) reward and the mean compute time per decision ("per action").
 
@@ -40,11 +40,11 @@ import yaml
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
 from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlaceSimulator, World
-from hel_torch.mcts import MCTS
-from hel_torch.options import Frame, Option, OptionSet, next_primitive, pop_terminated
-from hel_torch.plan_config import PlanConfig, budgets, validate
-from hel_torch.runfiles import RunFileError
-from hel_torch.train import fresh_directory, load_checkpoint
+from hel_torch.experiments.runfiles import RunFileError
+from hel_torch.experiments.train import fresh_directory, load_checkpoint
+from hel_torch.planning.mcts import MCTS
+from hel_torch.planning.plan_config import PlanConfig, budgets, validate
+from hel_torch.skills.options import Frame, Option, OptionSet, next_primitive, pop_terminated
 
 PLANNER_LABELS = {"options": "option-based hierarchical MCTS", "flat": "flat MCTS"}
 EPISODE_FIELDS = (
@@ -208,7 +208,7 @@ def run_seeds(seed: int, run: int) -> tuple[int, np.random.SeedSequence]:
 # -- one episode -----------------------------------------------------------------------------------
 def execute(env: PickPlaceEnv, planner: MCTS, action: int) -> tuple[float, int, bool, bool]:
     """Take a planned action in the real env: a primitive, or an option run to its termination
-    with nested options executed call-and-return (:mod:`hel_torch.options`); stops early when
+    with nested options executed call-and-return (:mod:`hel_torch.skills.options`); stops early when
     the episode ends. Returns (reward, steps, terminated, truncated)."""
     if action < N_ACTIONS:
         _, reward, terminated, truncated, _ = env.step(action)

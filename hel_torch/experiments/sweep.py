@@ -44,7 +44,7 @@ from tqdm import tqdm
 from hel_torch.config import EXPLORER_NAMES, Explorer, TrainConfig
 from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
 from hel_torch.envs import ENV_IDS, MapError, World, world_name
-from hel_torch.runfiles import (
+from hel_torch.experiments.runfiles import (
     CHECKPOINT,
     CONFIG,
     MAP_DIGEST,
@@ -127,7 +127,7 @@ def status(run: RunSpec) -> Literal["done", "partial", "new"]:
     Refuses, in one line, a directory that holds a run of other settings or on another map (which would mix two
     experiments), and a run whose config or checkpoint is damaged (which would resume from wrong numbers).
     """
-    from hel_torch.train import map_digest
+    from hel_torch.experiments.train import map_digest
 
     run_dir = Path(run.run_dir)
     config_path = run_dir / CONFIG
@@ -173,7 +173,7 @@ def execute(run: RunSpec, report: Callable[[str, int, int], None] | None = None)
 
     ``report(name, start_step, step)`` is called after each evaluation.
     """
-    from hel_torch.train import Trainer, resume_run, write_run_files
+    from hel_torch.experiments.train import Trainer, resume_run, write_run_files
 
     run_dir = Path(run.run_dir)
     final = read_final_metrics(run_dir)
@@ -396,7 +396,7 @@ def _run_locked(config: SweepConfig, out: Path, progress: bool) -> dict[str, str
 def check_sweep(config: SweepConfig) -> None:
     """What would make every run fail, checked once before the first: an env id that is not a hel_torch world, a
     map file that is missing or malformed, runs that cannot fit in memory side by side, two domains on one world."""
-    from hel_torch.preflight import check_env_id, check_fits
+    from hel_torch.experiments.preflight import check_env_id, check_fits
 
     spec, base = config.sweep, config.train
     # Local runs go `workers` at a time on this machine; a Ray cluster given by address has its own memory.

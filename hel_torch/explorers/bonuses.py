@@ -1,6 +1,6 @@
 """Exploration rewards of the baselines (paper §5.2; SPEC "Baselines"), in place of r_int.
 
-Each is read like :class:`~hel_torch.intrinsic_reward.IntrinsicReward`: ``reward(cells)`` is the
+Each is read like :class:`~hel_torch.learning.intrinsic_reward.IntrinsicReward`: ``reward(cells)`` is the
 reward of every action at a batch of cells, ``[B, 4]``, in (0, 1] like r_int, so that the shared
 planning settings (γ, the optimistic θ⁰ = 1/(1 − γ)) mean the same for every explorer. Each learns
 from the real transitions through ``observe(cell, action, next_cell)``.
@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from hel_torch.features import Features
-from hel_torch.replay import ReplayBuffer
+from hel_torch.learning.features import Features
+from hel_torch.learning.replay import ReplayBuffer
 
 
 class CountBonus(nn.Module):

@@ -50,8 +50,8 @@ class Part:
 
 def run_parts(config: TrainConfig, world: World) -> list[Part]:
     """The large allocations of a run of ``config`` on ``world``, at their peak over the run."""
-    from hel_torch.agent import EXPLORERS
-    from hel_torch.options import initiation_set
+    from hel_torch.explorers.agent import EXPLORERS
+    from hel_torch.skills.options import initiation_set
 
     n = world.n_cells
     rows, cols = world.map.shape

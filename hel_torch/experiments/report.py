@@ -13,11 +13,12 @@ map, are another domain: ``FourRooms-v0 [env.slip=0.1]``, never averaged togethe
 * ``extra_metrics.png`` — the exact KL(Q‖P) and, for explorers with options, the options discovered;
 * ``curves.csv`` — every plotted point: metric, domain, explorer, step, runs, mean, band;
 * ``curves_at_steps.md`` — model accuracy and visited states of each explorer at 1/8, 1/4, 1/2 and all of the run;
-* ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see :mod:`hel_torch.analysis`),
-  a † where a maximum falls before the first option update;
+* ``table1.md`` and ``table1.csv`` — Table 1: Surprise-HEL against each baseline (see
+  :mod:`hel_torch.experiments.analysis`), a † where a maximum falls before the first option update;
 * ``gains_at_equal_steps.md`` — Surprise-HEL − each explorer at 1/4, 1/2 and all of the run, in accuracy,
   visited states and KL(Q‖P), with intervals; ``against_the_limit.md`` — the steps each explorer needs to reach
-  95% of the ceiling accuracy and a KL level, as multiples of the oracle's (see :mod:`hel_torch.comparison`).
+  95% of the ceiling accuracy and a KL level, as multiples of the oracle's
+  (see :mod:`hel_torch.experiments.comparison`).
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
 stderr and exit code 2, and so is an ``--out`` that already holds report files, unless ``--force`` (a report is
@@ -33,7 +34,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from hel_torch import analysis, comparison
+from hel_torch.experiments import analysis, comparison
 
 FIGURE4 = "figure4.png"
 EXTRA = "extra_metrics.png"
@@ -125,7 +126,10 @@ def write_figure5(plan_outputs: list[Path], out: Path, *, dpi: int = 120) -> lis
         return []
     import matplotlib.pyplot as plt
 
-    from hel_torch.plan import draw_figures, read_results  # torch is imported only when planning outputs exist
+    from hel_torch.experiments.plan import (  # torch is imported only when planning outputs exist
+        draw_figures,
+        read_results,
+    )
 
     written = []
     for plan_dir in plan_outputs:

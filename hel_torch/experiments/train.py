@@ -6,10 +6,10 @@
 Writes ``runs/<world>__<agent>__<seed>__<time>/`` (the world: the env id without its namespace,
 or the map file's stem): TensorBoard events, ``config.yaml`` (the resolved config), ``map.sha256``
 (the map's content), ``checkpoint.pt`` (every ``run.checkpoint_every`` steps, with its checksum) and,
-when the run ends, ``final_metrics.json``; every one of them atomically (:mod:`hel_torch.runfiles`).
+when the run ends, ``final_metrics.json``; every one of them atomically (:mod:`hel_torch.experiments.runfiles`).
 A bad config, override or map, a damaged checkpoint or an output directory that is full or not
 writable is one line on stderr and exit code 2, and so are an env id that is not a hel_torch world, a
-run that would not fit in memory (:mod:`hel_torch.preflight`) and a metric that turns NaN or infinite
+run that would not fit in memory (:mod:`hel_torch.experiments.preflight`) and a metric that turns NaN or infinite
 (at that evaluation). ``--resume`` of a finished run says so and leaves it untouched (exit code 0:
 the run is complete, as asked).
 """
@@ -35,15 +35,13 @@ from torch.utils.tensorboard.summary import hparams
 from tqdm import tqdm
 
 import hel_torch  # noqa: F401  (registers the environments)
-from hel_torch.agent import ExplorationAgent
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
 from hel_torch.envs import BUILTIN_MAPS, ENV_IDS, MapError, world_name
 from hel_torch.envs.gridmap import builtin_map_path
 from hel_torch.envs.render import draw_policy, draw_world
-from hel_torch.evaluation import ModelEvaluator
-from hel_torch.preflight import check_env_id, check_fits
-from hel_torch.runfiles import (
+from hel_torch.experiments.preflight import check_env_id, check_fits
+from hel_torch.experiments.runfiles import (
     CHECKPOINT,
     CONFIG,
     FINAL_METRICS,
@@ -56,6 +54,8 @@ from hel_torch.runfiles import (
     read_map_digest,
     write_checked,
 )
+from hel_torch.explorers.agent import ExplorationAgent
+from hel_torch.learning.evaluation import ModelEvaluator
 
 EVENTS_GLOB = "events.out.tfevents.*"
 

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from hel_torch.envs.world import N_ACTIONS, World
-from hel_torch.features import FeatureLinear, Features, OneHotFeatures
+from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 # Below this many cells next_values() multiplies the dense rows: fewer operations than the support path.
 _DENSE_BELOW = 16

@@ -12,7 +12,7 @@ and each sweep moves θ toward max_c Q(s, c) at every state of the sweep (Alg. 2
 Because (P^c φ(s))ᵀθ = Σ_{s'} [P^c]_{s'} V(s'), callers give Q as a function of the values of
 all cells (:meth:`LinearValues.all_values`), which works the same for every feature map and
 never builds next-feature tensors. The sweep is batched over states (a Jacobi sweep) with the
-per-feature normalised step of :class:`~hel_torch.features.FeatureLinear`; with one-hot
+per-feature normalised step of :class:`~hel_torch.learning.features.FeatureLinear`; with one-hot
 features and η = 1 it is exact value iteration on the model. For a primitive a, U^a φ(s) = φ(s)
 and P^a φ(s) = γ E_P[φ(s')|s, a]: γ is folded into P once (SPEC item 5).
 """
@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from hel_torch.features import FeatureLinear, Features
+from hel_torch.learning.features import FeatureLinear, Features
 
 
 class LinearValues(nn.Module):

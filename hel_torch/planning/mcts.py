@@ -8,7 +8,7 @@ One implementation, two planners (:class:`MCTS`):
   state (:meth:`Option.available`). Choosing an option runs its intra-option policy in the
   simulator until it terminates (at its goal, outside its initiation set, or after
   ``option_max_steps``), nested options call-and-return exactly as
-  :func:`hel_torch.options.next_primitive` / :func:`~hel_torch.options.pop_terminated` execute
+  :func:`hel_torch.skills.options.next_primitive` / :func:`~hel_torch.skills.options.pop_terminated` execute
   them in the real world, the task ending (object placed) or the horizon ending it early.
 
 The search is UCT (Kocsis & Szepesvári 2006) with a generative model, the true simulator
@@ -52,8 +52,8 @@ import numpy as np
 
 from hel_torch.envs.household import PickPlaceSimulator
 from hel_torch.envs.world import ACTION_NAMES, N_ACTIONS
-from hel_torch.options import Option
-from hel_torch.plan_config import MCTSConfig
+from hel_torch.planning.plan_config import MCTSConfig
+from hel_torch.skills.options import Option
 
 # Uniforms drawn from the generator at a time; a rollout or an option execution reserves what it
 # may need up front so its inner loop needs no bounds check.

@@ -42,7 +42,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hel_torch.features import FeatureLinear, Features
+from hel_torch.learning.features import FeatureLinear, Features
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:

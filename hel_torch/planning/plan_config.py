@@ -32,7 +32,7 @@ class TaskConfig:
 
 @dataclass
 class MCTSConfig:
-    """UCT with a generative model (Kocsis & Szepesvári 2006), flat or over options (see hel_torch.mcts)."""
+    """UCT with a generative model (Kocsis & Szepesvári 2006), flat or over options (see hel_torch.planning.mcts)."""
 
     # 0.5 rather than UCB1's sqrt(2): the normalising range spans failed rollouts (about -100) to
     # successes, so one step of difference is ~1% of it; on the 4-room test map c = 0.5 beat 1.0
