@@ -148,13 +148,19 @@ class OptionsConfig:
         "robot there",
     )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
+    stall_steps: int = field_range(
+        200,
+        ge=0,
+        help="after this many steps in which no pair was tried for the first time, the override may send the robot "
+        "again to areas its trips have measured (the greedy plan is stuck); 0: never",
+    )
     max_steps: int = field_range(400, ge=1, help="an option still running after this many steps is stopped")
     overrun: float = field_range(
-        3.0,
+        0.0,
         ge=0.0,
         help="an execution is also stopped (the decision handed back) once it has taken this many times the steps "
         "its option's value expects from where it started, log V_o(s0) / log γ, and at least options.overrun_min "
-        "(0: only options.max_steps)",
+        "(0, the default: only options.max_steps; 3 cut 48-64 steps a seed of executions that would have finished)",
     )
     overrun_min: int = field_range(10, ge=1, help="the fewest steps options.overrun allows an execution")
 

@@ -382,3 +382,32 @@ def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):
     assert steps == limit
     assert door.stats.executions == 1 and door.stats.successes == 0
     assert door.stats.capped_steps == limit and agent.capped_steps == limit
+
+
+def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
+    """g2's area was measured by a trip and still has untried pairs. While pairs are being tried
+    for the first time the override leaves it to the greedy plan; after ``options.stall_steps``
+    steps without a first try it may send the robot there again (never, with 0). A first try
+    moves the clock; a repeated try does not."""
+    agent = learned_agent(house, "surprise_hel")
+    cell, g2 = house.cell(1, 2), house.subgoals["g2"]
+    around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
+    agent.tries[:] = 1
+    agent.tries[around_g2, :1] = 0
+    agent.explorer.measured = {"g2": float(agent.area_surprise([g2])[0])}  # a trip ended there, nothing tried since
+    stall = agent.config.options.stall_steps
+    assert stall == 200
+    agent.steps, agent.last_first_try = 1_000 + stall - 1, 1_000
+    assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
+    agent.steps += 1  # stall_steps without a first try: the plan is stuck
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.config.options.stall_steps = 0
+    assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
+    agent.config.options.stall_steps = stall
+    # observe(): a pair tried for the first time moves the clock, a pair tried before does not
+    untried_cell = int(np.flatnonzero(around_g2)[0])
+    agent.observe(cell, 1, house.move[cell, 1])  # tried before (tries = 1)
+    assert agent.last_first_try == 1_000
+    agent.observe(untried_cell, 0, house.move[untried_cell, 0])
+    assert agent.last_first_try == agent.steps
+    assert agent.state_dict()["last_first_try"] == agent.steps

@@ -51,7 +51,9 @@ class RandomExplorer:
 
     The base of every explorer: it runs a chosen option to termination (its policy may call an
     inner option, which runs to its own termination before the caller chooses again); an option
-    stops at its goal, outside its initiation set, or after ``options.max_steps`` steps.
+    stops at its goal, outside its initiation set, where it knows no way (``options.stop_where_lost``),
+    after ``options.overrun`` (if > 0) times the steps its value expects from where it started, or after
+    ``options.max_steps`` steps.
     """
 
     uses_options = True  # whether the agent discovers and learns options for this explorer
@@ -136,8 +138,12 @@ class HierarchicalExplorer(GreedyExplorer):
     does): one trip measures an area; what the robot left there is the greedy plan's, which weighs
     it against everything else. Without this rule the two fight: the greedy plan walks off towards
     the frontier, the override pulls the robot back to the one untried pair of the area it has
-    just left, and so on for thousands of steps. Nor, finally, is one whose goal area is known (its
-    surprise at most ``options.known_below``).
+    just left, and so on for thousands of steps. That memory is set aside while the greedy plan is
+    stuck (``options.stall_steps`` steps without a pair tried for the first time): where the plan's
+    optimism is spread over every little-tried pair, untried pairs a few steps away weigh no more
+    than the known ones around the robot, and the robot may wander known rooms for thousands of
+    steps; a trip to the least known area is then what the hierarchy is for. Nor, finally, is one
+    whose goal area is known (its surprise at most ``options.known_below``).
     """
 
     def __init__(self, reward: str = "surprise") -> None:
@@ -156,8 +162,13 @@ class HierarchicalExplorer(GreedyExplorer):
             return choice
         current = cell if isinstance(choice, int) else choice.goal
         surprise = agent.area_surprise([current] + [o.goal for o in candidates])
-        # Not again to an area a trip has measured, unless it has become more surprising since.
-        fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
+        # Not again to an area a trip has measured, unless it has become more surprising since, or the
+        # greedy plan is stuck: no pair tried for the first time in options.stall_steps steps.
+        stall = agent.config.options.stall_steps
+        if stall and agent.steps - agent.last_first_try >= stall:
+            fresh = list(range(len(candidates)))
+        else:
+            fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
         if not fresh:
             return choice
         best = max(fresh, key=lambda i: surprise[1 + i])
@@ -252,6 +263,7 @@ class ExplorationAgent:
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
+        self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by options.max_steps
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         oc = config.options
@@ -372,6 +384,8 @@ class ExplorationAgent:
             self.intrinsic.observe(cell, action, next_cell)
         self.visits[next_cell] += 1
         self.tries[cell, action] += 1
+        if self.tries[cell, action] == 1:
+            self.last_first_try = self.steps + 1  # the step this observation completes
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
         self.steps += 1
@@ -466,6 +480,7 @@ class ExplorationAgent:
             "surprise_sum": self.surprise_sum.copy(),
             "surprise_count": self.surprise_count.copy(),
             "steps": self.steps,
+            "last_first_try": self.last_first_try,
             "capped_steps": self.capped_steps,
             "planning_residual": self.planning_residual,
             "options": self.options.state_dict(),
@@ -486,6 +501,7 @@ class ExplorationAgent:
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])
+        self.last_first_try = int(state.get("last_first_try", self.steps))  # older checkpoints: from now on
         self.capped_steps = int(state.get("capped_steps", 0))
         self.planning_residual = float(state["planning_residual"])
         self.options.load_state_dict(state["options"])
