@@ -88,6 +88,7 @@ _BOOKKEEPING_KEYS = (
     "eval.image_every",
 )
 
+
 class AnalysisError(Exception):
     """Runs cannot be analysed as asked; the message is one line saying why (and where)."""
 
@@ -127,6 +128,7 @@ class Run:
     @property
     def name(self) -> str:
         return self.path.name
+
 
 # -- finding and loading runs --------------------------------------------------------------------------------
 
@@ -393,6 +395,7 @@ def select_run(
     extra = " with map images (runs made with eval.images=false have none)" if with_images else ""
     raise AnalysisError(f"no run matches {asked}{extra}")
 
+
 # -- the tidy table ------------------------------------------------------------------------------------------
 
 TIDY_FIELDS = ("explorer", "domain", "seed", "run", "step", "metric", "value")
@@ -435,6 +438,7 @@ def write_csv(path: str | Path, header: Sequence[str], rows: Iterable[Sequence[o
         writer = csv.writer(handle)
         writer.writerow(header)
         writer.writerows(rows)
+
 
 # -- planning results ----------------------------------------------------------------------------------------
 

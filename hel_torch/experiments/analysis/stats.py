@@ -25,6 +25,7 @@ ANALYSIS_SEED = 0
 # × 9999 resamples stay within memory.
 _BATCH_ELEMENTS = 4_000_000
 
+
 @dataclass(frozen=True)
 class CurveGroup:
     """The runs of one explorer on one domain, one metric, aligned on the steps they all logged."""
@@ -51,6 +52,7 @@ class Band:
     low: np.ndarray
     high: np.ndarray
     n_runs: int
+
 
 # -- curves and bands ----------------------------------------------------------------------------------------
 

@@ -43,6 +43,7 @@ TABLE1_SECTIONS = {
     VISITED: ("The comparison in skill learning", "visited states", "states", 1.0),
 }
 
+
 @dataclass(frozen=True)
 class Table1Cell:
     """One baseline on one domain for one metric: Table 1's Difference and Increase, with intervals.
@@ -68,6 +69,7 @@ class Table1Cell:
     n_baseline: int
     n_steps: int
     first_option_update: int  # T of Surprise-HEL's runs: a maximum before it owes nothing to the hierarchy
+
 
 # -- Table 1 -------------------------------------------------------------------------------------------------
 
@@ -265,8 +267,10 @@ def table1_markdown(cells: Sequence[Table1Cell], *, confidence: float = CONFIDEN
                 if cell is None:
                     row += ["—", "—"]
                     continue
-                early = {step: " †" if step < cell.first_option_update else "" for step in (cell.difference_step,
-                                                                                          cell.increase_step)}
+                early = {
+                    step: " †" if step < cell.first_option_update else ""
+                    for step in (cell.difference_step, cell.increase_step)
+                }
                 row.append(
                     f"{cell.difference:.2f}{_interval(cell.difference_low, cell.difference_high)}"
                     f" at {cell.difference_step:,}{early[cell.difference_step]}"
