@@ -63,3 +63,11 @@ def test_every_module_belongs_to_a_part():
         if (PACKAGE / part).is_dir():
             doc = ast.get_docstring(ast.parse((PACKAGE / part / "__init__.py").read_text()))
             assert doc and "import" in doc.lower(), f"hel_torch/{part}/__init__.py: what lives there, what it imports"
+
+
+def test_the_import_reader_sees_top_level_and_lazy_imports():
+    """Else every rule above would hold vacuously: the agent's imports at the top of the module and
+    preflight's inside a function are both found."""
+    assert "hel_torch.skills.options" in imports_of(PACKAGE / "explorers" / "agent.py")
+    assert "hel_torch.explorers.agent" in imports_of(PACKAGE / "experiments" / "preflight.py")  # lazy
+    assert "hel_torch.experiments" in imports_of(PACKAGE / "experiments" / "report.py")  # from a package import

@@ -19,6 +19,7 @@ import pytest
 
 from hel_torch.configtools import load_config
 from hel_torch.envs import HELD, NOT_HELD, PickPlaceEnv, PickPlaceSimulator, World, pickplace_rule
+from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.plan import bootstrap_ci, main, play_episode, run_seeds
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.planning.mcts import MCTS
@@ -138,13 +139,15 @@ def test_flat_mcts_with_enough_simulations_finds_the_optimal_return(tmp_path):
 
 
 # -- options in the simulator ----------------------------------------------------------------------
-def test_option_execution_matches_the_options_module_draw_for_draw(map_file, options_by_slip):
+@pytest.mark.parametrize("cap", [400, 3])
+def test_option_execution_matches_the_options_module_draw_for_draw(map_file, options_by_slip, cap):
     """The planner's compiled call-and-return execution consumes one uniform per step, exactly as
     simulate_option (next_primitive / pop_terminated on World.step_cell): same end cell and length,
-    for every option from many cells, on one generator stream each."""
+    for every option from many cells, on one generator stream each; with a cap of 3 steps, which
+    ends most executions (nested ones included) part-way, the same too."""
     options = options_by_slip[0.2]
     _, sim = task(map_file, "g2", "g4", 0.2)
-    planner = MCTS(sim, MCTSConfig(), list(options), seed=11)
+    planner = MCTS(sim, MCTSConfig(), list(options), seed=11, option_max_steps=cap)
     reference = np.random.default_rng(11)
     by_name = options.options
     compared = 0
@@ -155,12 +158,41 @@ def test_option_execution_matches_the_options_module_draw_for_draw(map_file, opt
             # Object and destination on one cell is impossible, so no placement can end the run early
             # from a NOT_HELD state unless the option passes g2 then g4; those runs are skipped.
             state, _, _, k, done = planner.step(sim.state(int(cell)), 4 + j, 400)
-            end, steps = simulate_option(option, int(cell), by_name, sim.world, reference, 400)
+            end, steps = simulate_option(option, int(cell), by_name, sim.world, reference, cap)
             if done:
                 continue
             assert (sim.cell_status(state)[0], k) == (end, steps)
             compared += 1
     assert compared > 50
+
+
+@pytest.mark.parametrize("cap", [5, 10, 20])
+def test_a_nested_execution_cut_by_the_cap_matches_too(map_file, cap):
+    """g1 made by hand to call D1 wherever D1 may start, and started where it may not: D1 is
+    pushed part-way, so when the cap ends the execution the inner option has taken fewer steps
+    than the outer one. Both executions end the whole of it at the cap (outer frame's count), same
+    end cell and length draw for draw (an innermost-first cap disagreed on 14 of 18 starts)."""
+    world = World.from_map(map_file, slip=0.2)
+    options = learned_options(world)
+    g1, d1 = options.options["g1"], options.options["D1"]
+    g1.inner = [c.name for c in options.usable_inside(g1)]
+    calls = [s for s in g1.states.tolist() if d1.available(int(g1.cells[s]))]
+    g1.policy[calls] = N_ACTIONS + g1.inner.index("D1")
+    starts = [int(c) for c in np.flatnonzero(g1.initiation) if g1.available(int(c)) and not d1.available(int(c))]
+    _, sim = task(map_file, "g2", "g4", 0.2)
+    planner = MCTS(sim, MCTSConfig(), list(options), seed=11, option_max_steps=cap)
+    j = [o.name for o in planner.options].index("g1")
+    reference = np.random.default_rng(11)
+    compared = capped = 0
+    for cell in starts:
+        state, _, _, k, done = planner.step(sim.state(cell), N_ACTIONS + j, 400)
+        end, steps = simulate_option(g1, cell, options.options, world, reference, cap)
+        if done:
+            continue
+        assert (sim.cell_status(state)[0], k) == (end, steps)
+        compared += 1
+        capped += steps == cap
+    assert compared >= 10 and capped >= 5
 
 
 def test_smdp_backup_of_an_option_by_hand(map_file, options_by_slip):

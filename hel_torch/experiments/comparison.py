@@ -41,7 +41,7 @@ from hel_torch.experiments.analysis import (
     explorer_sort_key,
     explorers_of,
 )
-from hel_torch.experiments.analysis.stats import _stream  # the bands' random streams, one per named cell
+from hel_torch.experiments.analysis.stats import random_stream  # the bands' random streams, one per named cell
 
 ORACLE = "oracle"
 CEILING = "model/accuracy_ceiling"
@@ -112,7 +112,7 @@ def equal_step_gains(
                 for step in targets:
                     a = hel.values[:, int(np.flatnonzero(hel.steps == step)[0])]
                     b = other.values[:, int(np.flatnonzero(other.steps == step)[0])]
-                    rng = _stream("gain", metric, domain, other_name, step, seed=seed)
+                    rng = random_stream("gain", metric, domain, other_name, step, seed=seed)
                     low, high = _difference_interval(a, b, confidence, n_resamples, rng)
                     gains.append(
                         Gain(metric, domain, other_name, step, float(a.mean()), float(b.mean()),

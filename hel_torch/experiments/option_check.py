@@ -3,9 +3,10 @@
     hel-check-options runs/<a hel-train run>          # a table, one row per learned option
     hel-check-options runs/<a hel-train run> --json   # {"options": {NAME: {"u_rel_l1": ..., ...}}}
 
-An option (:mod:`hel_torch.skills.options`) plans its policy and learns its models U^o, P^o in the
-*learned* transition model, by a few TD sweeps every T steps. Planning with options (MCTS,
-Surprise-HEL's own choices) trusts both, so this module measures how far they are from the truth
+An option (:mod:`hel_torch.skills.options`) plans its policy and learns its models U^o, P^o from
+the run's data (the replay's next-state frequencies, the learned transition model where the replay
+has none; ``options.model_learning``) every T steps. Planning with options (MCTS, Surprise-HEL's
+own choices) trusts both, so this module measures how far they are from the truth
 (issue 13: "option models and values accurate enough to plan with").
 
 **Exact models.** On the option's local cells L^o, under a policy π over L^o (its own learned one,

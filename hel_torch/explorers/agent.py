@@ -264,7 +264,7 @@ class ExplorationAgent:
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
-        self.capped_steps = 0  # environment steps spent in option executions stopped by options.max_steps
+        self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         oc = config.options
         self.options = OptionSet.from_config(world, oc, p.gamma)
@@ -384,11 +384,11 @@ class ExplorationAgent:
             self.intrinsic.observe(cell, action, next_cell)
         self.visits[next_cell] += 1
         self.tries[cell, action] += 1
-        if self.tries[cell, action] == 1:
-            self.last_first_try = self.steps + 1  # the step this observation completes
         self.surprise_sum[cell] += surprise
         self.surprise_count[cell] += 1
         self.steps += 1
+        if self.tries[cell, action] == 1:
+            self.last_first_try = self.steps
         if self.uses_options:
             self.options.discover(next_cell)
             if self.steps % self.config.options.every == 0:

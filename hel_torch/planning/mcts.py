@@ -243,20 +243,19 @@ class MCTS:
         for at most ``limit`` steps, drawing one uniform per primitive step. The caller reserves
         ``limit`` uniforms. Same rule as ``next_primitive`` + ``pop_terminated``: the innermost
         option chooses (pushing any option it calls); after each step every running option has
-        taken one more step and options end innermost first while β = 1 or their step count
-        reaches ``option_max_steps``."""
+        taken one more step and options end innermost first while β = 1; once the execution has
+        taken ``option_max_steps`` steps it ends with every option in it."""
         policy, terminates, cell_of = self.compiled.policy, self.compiled.terminates, self._cell
         nxt, rew, done = self._next, self._reward, self._done
         t1, t2, gamma, max_steps = self._t1, self._t2, self.gamma, self.option_max_steps
         buf, i = self._buf, self._i
-        stack, pushed = [option], [0]  # running options and the step count when each was pushed
+        stack = [option]  # the running options, outermost first
         k, ret, disc, finished = 0, 0.0, 1.0, False
         while True:
             cell = cell_of[state]
             choice = policy[stack[-1]][cell]
             while choice >= N_ACTIONS:  # call-and-return: push the called option
                 stack.append(choice - N_ACTIONS)
-                pushed.append(k)
                 choice = policy[choice - N_ACTIONS][cell]
             if choice < 0:
                 raise RuntimeError(f"option {self.options[stack[-1]].name} has no choice at cell {cell}")
@@ -271,9 +270,10 @@ class MCTS:
                 finished = True
                 break
             cell = cell_of[state]
-            while stack and (terminates[stack[-1]][cell] or k - pushed[-1] >= max_steps):
+            if k >= max_steps:  # the execution's cap ends every option in it
+                break
+            while stack and terminates[stack[-1]][cell]:
                 stack.pop()
-                pushed.pop()
             if not stack or k >= limit:
                 break
         self._i = i

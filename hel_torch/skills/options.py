@@ -244,8 +244,9 @@ class Option:
 
 @dataclass
 class Frame:
-    """One running option on an execution stack, the primitive steps it has taken and the most it
-    may take (its own cap, see :func:`execution_limit`; the caller's ``max_steps`` caps it too)."""
+    """One running option on an execution stack and the primitive steps it has taken; the
+    outermost frame also holds the execution's own cap (:func:`execution_limit`; the caller's
+    ``max_steps`` caps it too)."""
 
     option: Option
     steps: int = 0
@@ -282,15 +283,17 @@ def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) ->
 def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]:
     """After a primitive step to ``cell``: count it for every running option, then end options
     innermost first while they terminate (β^o(cell) = 1); an option whose inner option ended only
-    then checks its own termination. A frame past its cap (its own ``limit`` or ``max_steps``, the
-    safety cap) ends with every frame inside it. Returns the ended frames, innermost first."""
-    capped = len(stack)
-    for depth, frame in enumerate(stack):
+    then checks its own termination. The execution (the outermost frame, which has taken every
+    step of the ones inside it) past its cap, its own ``limit`` or the safety cap ``max_steps``,
+    ends with every option in it. Returns the ended frames, innermost first."""
+    for frame in stack:
         frame.steps += 1
-        if capped == len(stack) and frame.steps >= min(frame.limit, max_steps):
-            capped = depth  # the outermost frame past its cap
+    if stack and stack[0].steps >= min(stack[0].limit, max_steps):
+        ended = stack[::-1]
+        stack.clear()
+        return ended
     ended = []
-    while len(stack) > capped or (stack and stack[-1].option.terminates(cell)):
+    while stack and stack[-1].option.terminates(cell):
         ended.append(stack.pop())
     return ended
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 
 from hel_torch.experiments.analysis.runs import (
-    _IMAGES_IN_FULL,
     EXPLORER_COLORS,
     EXTRA_METRICS,
     FIGURE4_METRICS,
@@ -28,6 +27,9 @@ from hel_torch.experiments.analysis.stats import (
     Band,
     compute_bands,
 )
+
+# Keep every image (0 = no limit) and one of everything else: map pictures need no scalars.
+_IMAGES_IN_FULL = {"scalars": 1, "images": 0, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
 
 # -- figures -------------------------------------------------------------------------------------------------
 

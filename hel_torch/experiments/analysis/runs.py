@@ -72,7 +72,6 @@ OPTION_POLICY_TAG = re.compile(r"options/(?P<name>[^/]+)/policy")
 # Keep every scalar (0 = no limit): EventAccumulator's default guidance keeps only a reservoir sample of each
 # tag's points. Images and tensors are not needed for curves; one of each is kept.
 _SCALARS_IN_FULL = {"scalars": 0, "images": 1, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
-_IMAGES_IN_FULL = {"scalars": 1, "images": 0, "tensors": 1, "histograms": 1, "compressedHistograms": 1, "audio": 1}
 # Config keys that may differ between the seeds of one curve without making them different experiments (the
 # explorer and the domain are the curve's own; the map is compared by its content, not its path).
 _BOOKKEEPING_KEYS = (
@@ -322,7 +321,7 @@ def _split_by_settings(runs: Sequence[Run]) -> list[Run]:
     return split
 
 
-def _groups(runs: Iterable[Run]) -> dict[tuple[str, str], list[Run]]:
+def runs_by_curve(runs: Iterable[Run]) -> dict[tuple[str, str], list[Run]]:
     groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for run in runs:
         groups[run.domain, run.explorer].append(run)
@@ -331,7 +330,7 @@ def _groups(runs: Iterable[Run]) -> dict[tuple[str, str], list[Run]]:
 
 def group_sizes(runs: Iterable[Run]) -> dict[tuple[str, str], int]:
     """How many runs each (domain, explorer) has, in the order of ``runs``."""
-    return {key: len(group) for key, group in _groups(runs).items()}
+    return {key: len(group) for key, group in runs_by_curve(runs).items()}
 
 
 def explorer_sort_key(explorer: str) -> tuple[int, str]:
@@ -365,7 +364,7 @@ def domains_of(runs: Iterable[Run]) -> list[str]:
 def describe_runs(runs: Sequence[Run]) -> str:
     """A Markdown table: per domain and explorer, how many runs, their seeds and the last step of all of them."""
     lines = ["| domain | explorer | runs | seeds | steps (common to all) |", "|---|---|---|---|---|"]
-    for (domain, explorer), group in _groups(runs).items():
+    for (domain, explorer), group in runs_by_curve(runs).items():
         seeds = ", ".join(str(run.seed) for run in group)
         last = min(int(run.scalars[LOSS].steps[-1]) if LOSS in run.scalars else 0 for run in group)
         finished = sum(run.finished for run in group)

@@ -15,7 +15,7 @@ from hel_torch.experiments.analysis.runs import (
     FIGURE4_METRICS,
     AnalysisError,
     Run,
-    _groups,
+    runs_by_curve,
 )
 
 CONFIDENCE = 0.95
@@ -65,7 +65,7 @@ def curve_groups(runs: Sequence[Run], metric: str, *, skip_missing: bool = False
     some explorers log, like ``options/count``), which leaves it out.
     """
     groups = {}
-    for (domain, explorer), group in _groups(runs).items():
+    for (domain, explorer), group in runs_by_curve(runs).items():
         present = [run for run in group if metric in run.scalars]
         if len(present) < len(group) and not skip_missing:
             missing = next(run for run in group if metric not in run.scalars)
@@ -97,12 +97,12 @@ def curve_groups(runs: Sequence[Run], metric: str, *, skip_missing: bool = False
     return groups
 
 
-def _stream(*names: object, seed: int) -> np.random.Generator:
+def random_stream(*names: object, seed: int) -> np.random.Generator:
     """A random stream fixed by the analysis seed and the name of what it resamples."""
     return np.random.default_rng([seed, zlib.crc32(repr(names).encode())])
 
 
-def _batch(n_numbers_per_resample: int) -> int:
+def resample_batch(n_numbers_per_resample: int) -> int:
     return max(1, _BATCH_ELEMENTS // max(1, n_numbers_per_resample))
 
 
@@ -120,10 +120,10 @@ def mean_band(
             axis=0,
             vectorized=True,
             n_resamples=n_resamples,
-            batch=_batch(group.values.size),
+            batch=resample_batch(group.values.size),
             confidence_level=confidence,
             method="percentile",  # BCa is undefined where all runs agree (e.g. at step 0)
-            rng=_stream("band", group.metric, group.domain, group.explorer, seed=seed),
+            rng=random_stream("band", group.metric, group.domain, group.explorer, seed=seed),
         )
         low, high = result.confidence_interval.low, result.confidence_interval.high
     return Band(group.domain, group.explorer, group.metric, group.steps, mean, low, high, group.values.shape[0])

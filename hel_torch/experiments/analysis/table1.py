@@ -18,13 +18,13 @@ from hel_torch.experiments.analysis.runs import (
     VISITED,
     AnalysisError,
     Run,
-    _groups,
     domain_label,
     domain_sort_key,
     domains_of,
     explorer_label,
     explorer_sort_key,
     explorers_of,
+    runs_by_curve,
     write_csv,
 )
 from hel_torch.experiments.analysis.stats import (
@@ -32,9 +32,9 @@ from hel_torch.experiments.analysis.stats import (
     CONFIDENCE,
     RESAMPLES,
     Band,
-    _batch,
-    _stream,
     curve_groups,
+    random_stream,
+    resample_batch,
 )
 
 TABLE1_METRICS = (ACCURACY, VISITED)  # Table 1: "model learning" and "skill learning"
@@ -123,7 +123,7 @@ def _max_gap_interval(
         vectorized=True,
         paired=False,
         n_resamples=n_resamples,
-        batch=_batch(hel.size + baseline.size),
+        batch=resample_batch(hel.size + baseline.size),
         confidence_level=confidence,
         method="percentile",  # BCa's jackknife is undefined when all runs agree
         rng=rng,
@@ -168,7 +168,7 @@ def table1(
                     if min(hel.shape[0], base.shape[0]) < 2:  # a single run has no spread to resample from
                         intervals.append((np.nan, np.nan))
                         continue
-                    rng = _stream("table1", metric, domain, baseline, relative, seed=seed)
+                    rng = random_stream("table1", metric, domain, baseline, relative, seed=seed)
                     intervals.append(
                         _max_gap_interval(hel, base, relative, confidence=confidence, n_resamples=n_resamples, rng=rng)
                     )
@@ -194,7 +194,7 @@ def table1(
                     )
                 )
     if not cells:
-        have = ", ".join(f"{explorer} on {domain}" for domain, explorer in _groups(runs)) or "nothing"
+        have = ", ".join(f"{explorer} on {domain}" for domain, explorer in runs_by_curve(runs)) or "nothing"
         raise AnalysisError(f"Table 1 needs {HEL} runs and runs of a baseline on the same domain; found {have}")
     return cells
 
