@@ -113,8 +113,7 @@ def test_refresh_area_surprise_sums_the_replay_sample_by_cell(house, measure):
     up, slip_left = house.cell(1, 2), house.cell(2, 1)
     for nxt in [up, up, up, slip_left]:
         agent.replay.add(cell, 0, nxt)
-        seen = agent.seen_next.setdefault((cell, 0), {})
-        seen[nxt] = seen.get(nxt, 0) + 1
+        agent.population.count_seen(agent.index, np.array([cell]), np.array([0]), np.array([nxt]))
     agent.refresh_area_surprise()
     sampled = agent.area_surprise_count[cell]
     assert sampled == 4000 and agent.area_surprise_count.sum() == 4000

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from hel_torch.config import TrainConfig
+from hel_torch.configtools import to_dict
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
 from hel_torch.learning.features import make_features
@@ -90,8 +91,6 @@ class RandomExplorer:
                 stats.capped_steps += frame.steps
                 capped = frame.steps
         agent.capped_steps += capped
-        if self.plans and agent.steps % agent.config.planning.every == 0:
-            agent.plan()
 
     def state_dict(self) -> dict:
         return {"stack": [(frame.option.name, frame.steps, frame.limit) for frame in self.stack]}
@@ -240,58 +239,59 @@ EXPLORERS = {
 }
 
 
+def explore_q(rewards: torch.Tensor, next_values, tries: np.ndarray, config: TrainConfig):
+    """Q_int(s, a) = r_int(s, a) + γ [n/(n+κ) E_P[V(s')|s, a] + κ/(n+κ) V_opt] over primitives at a
+    batch of cells, as a function of V_all (``next_values``: the model's, read once; ``tries``: n of
+    each pair, ``[B, 4]``); κ = ``planning.trust_visits``, V_opt = initial / (1 − γ) (θ_int^0)."""
+    p = config.planning
+    trust = visit_trust(tries, p.trust_visits)
+    unknown = (1.0 - trust) * config.intrinsic.initial / (1.0 - p.gamma)
+    return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
+
+
 class ExplorationAgent:
-    def __init__(self, config: TrainConfig, world: World):
+    """One run's agent: member ``index`` of a :class:`Population` (a run on its own is a population
+    of one, which ``ExplorationAgent(config, world)`` builds). Its model, exploration reward, values
+    and counts are its rows of the population's tables (views: what the population learns, the
+    member reads); its replay, generator, options and explorer are its own. It decides here, one
+    run at a time; it learns through :meth:`Population.observe`, all members in one step."""
+
+    def __init__(self, config: TrainConfig, world: World, population: Population | None = None, index: int = 0):
+        if population is None:  # a run on its own: a population of one
+            population = Population([config], world, members=[self])
+            return
+        self.population, self.index = population, index
         self.config = config
         self.world = world
         n = world.n_cells
-        self.features = make_features(config.model.features, world)
-        self.model = TransitionModel(self.features, n, N_ACTIONS, config.model.lr, config.model.prob_floor)
+        self.features = population.features
+        self.model = population.model.member(index)
         self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1)
         self.explorer = EXPLORERS[config.agent]()
         self.uses_options = self.explorer.uses_options
-        self.intrinsic = self._exploration_reward(self.explorer.reward)
-        p = config.planning
-        optimistic = config.intrinsic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
-        self.values = LinearValues(self.features, initial_value=optimistic)
+        self.intrinsic = population.member_reward(self, index)
+        self.values = population.values.member(index, self.features)
         self.rng = np.random.default_rng(config.seed + 2)
-        # How often each next state followed each pair: its keys are the "seen" states of Eq. 10's
-        # m(s, a); its frequencies are the empirical Q̂ that the area KL of Alg. 2 line 4 uses.
-        self.seen_next: dict[tuple[int, int], dict[int, int]] = {}
-        self.visits = np.zeros(n, dtype=np.int64)
-        self.tries = np.zeros((n, N_ACTIONS), dtype=np.int64)  # how often each pair was taken
+        self.visits = population.visits[index]
+        self.tries = population.tries[index]  # how often each pair was taken
         self.surprise_sum = np.zeros(n)
         self.surprise_count = np.zeros(n, dtype=np.int64)
         self.steps = 0
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
-        oc = config.options
-        self.options = OptionSet.from_config(world, oc, p.gamma)
+        self.options = OptionSet.from_config(world, config.options, config.planning.gamma)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
         self.area_surprise_sum = np.zeros(n)
         self.area_surprise_count = np.zeros(n)
         self.unknown_surprise = math.log(n)  # an area with no replayed transition: the untrained model's
 
-    def _exploration_reward(self, kind: str | None) -> IntrinsicReward | CountBonus | Ex2Bonus | None:
-        """What r_int(s, a) is for this explorer: the surprise reward of Eqs. 9–11 or a baseline's."""
-        n = self.world.n_cells
-        if kind == "surprise":
-            ic = self.config.intrinsic
-            decay = ic.decay if ic.rule == "visits" else 0.0
-            return IntrinsicReward(
-                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay
-            )
-        if kind == "count":
-            return CountBonus(n, N_ACTIONS, self.config.count.beta)
-        if kind == "ex2":
-            e = self.config.ex2
-            return Ex2Bonus(
-                self.features, n, N_ACTIONS, self.replay, self.config.seed + 3,
-                e.hidden, e.lr, e.batch_size, e.updates, e.every, e.exemplars, e.window, self.config.intrinsic.floor,
-            )  # fmt: skip
-        return None
+    @property
+    def seen_next(self) -> dict[tuple[int, int], dict[int, int]]:
+        """How often each next state followed each pair (a copy): its keys are the "seen" states of
+        Eq. 10's m(s, a); its frequencies are the empirical Q̂ that the area KL of Alg. 2 line 4 uses."""
+        return self.population.seen_by_pair(self.index)
 
     # -- acting --------------------------------------------------------------------------------
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
@@ -306,11 +306,7 @@ class ExplorationAgent:
         what an unvisited state is worth): E[V(s')] = n/(n+κ) E_P[V(s')] + κ/(n+κ) V_opt. A pair
         tried once has all its learned mass on what happened once (a slip against a doorway, say),
         and without the doubt the plan forgets that the doorway was ever there."""
-        p = self.config.planning
-        rewards, next_values = self.intrinsic(cells), self.model.next_values(cells)
-        trust = visit_trust(self.tries[cells.numpy()], p.trust_visits)
-        unknown = (1.0 - trust) * self.config.intrinsic.initial / (1.0 - p.gamma)  # V_opt, as θ_int^0
-        return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
+        return explore_q(self.intrinsic(cells), self.model.next_values(cells), self.tries[cells.numpy()], self.config)
 
     def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
@@ -368,62 +364,27 @@ class ExplorationAgent:
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
 
-    # -- learning ------------------------------------------------------------------------------
-    def observe(self, cell: int, action: int, next_cell: int) -> float:
-        """Learn from one real transition; returns its surprise −log P(s'|s, a) under the model
-        before it learned from it (SPEC item 2)."""
-        self.replay.add(cell, action, next_cell)
-        # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
-        log_likelihood = self.model.learn(*self.replay.sample_with_newest(self.config.model.batch_size))
-        surprise = -float(log_likelihood[0])  # the new transition's, before the model learned from it
-        seen = self.seen_next.setdefault((cell, action), {})
-        seen[next_cell] = seen.get(next_cell, 0) + 1
-        if isinstance(self.intrinsic, IntrinsicReward):
-            self.intrinsic.update(cell, action, self.model.log_mass(cell, action, list(seen)))
-        elif self.intrinsic is not None:
-            self.intrinsic.observe(cell, action, next_cell)
-        self.visits[next_cell] += 1
-        self.tries[cell, action] += 1
-        self.surprise_sum[cell] += surprise
-        self.surprise_count[cell] += 1
-        self.steps += 1
-        if self.tries[cell, action] == 1:
-            self.last_first_try = self.steps
-        if self.uses_options:
-            self.options.discover(next_cell)
-            if self.steps % self.config.options.every == 0:
-                self.options.update(self.model, self.tries, self.replay.transitions())
-        self.explorer.after_step(self, next_cell)
-        return surprise
-
     def start(self, cell: int) -> None:
         """The robot is at ``cell`` before the first step."""
         self.visits[cell] += 1
 
-    @torch.no_grad()
+    # -- learning (through the population) -----------------------------------------------------
+    def observe(self, cell: int, action: int, next_cell: int) -> float:
+        """Learn from one real transition (a population of one); returns its surprise −log P(s'|s, a)
+        under the model before it learned from it (SPEC item 2)."""
+        self._alone("observe")
+        return float(self.population.observe(np.array([cell]), np.array([action]), np.array([next_cell]))[0])
+
     def plan(self) -> None:
-        """Update the exploration policy by gradient value iteration over replayed states, over
-        primitives and (for explorers with options) the learned options available at each state."""
-        p = self.config.planning
-        states = self.replay.states()
-        primitive = self._primitive_q(states)
-        with_options = []
-        state_reward = self.state_rewards()
-        for option in self.options if self.uses_options else []:
-            at = torch.from_numpy(option.available_at(states.numpy()))
-            if at.any():
-                with_options.append((at, self.option_q(option, states[at], state_reward)))
+        """Re-plan the exploration values (a population of one: :meth:`Population.plan`)."""
+        self._alone("plan")
+        self.population.plan()
 
-        def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
-            q = primitive(v_all)
-            if not with_options:
-                return q
-            extra = torch.full((len(states), len(with_options)), -torch.inf)
-            for j, (at, option_q) in enumerate(with_options):
-                extra[at, j] = option_q(v_all)
-            return torch.cat([q, extra], 1)
-
-        self.planning_residual = self.values.sweep(states, q_of_values, p.lr, p.iterations)
+    def _alone(self, what: str) -> None:
+        if len(self.population.members) != 1:
+            raise RuntimeError(
+                f"ExplorationAgent.{what}: one of {len(self.population.members)} members; use Population.{what}"
+            )
 
     @torch.no_grad()
     def refresh_area_surprise(self) -> None:
@@ -439,11 +400,9 @@ class ExplorationAgent:
         cells, actions, next_cells = self.replay.sample(self.config.options.area_samples)
         surprise = -self.model.log_prob(cells, actions, next_cells).double().numpy()
         if self.config.options.area_measure == "kl":
-            empirical = []
-            for c, a, s2 in zip(cells.tolist(), actions.tolist(), next_cells.tolist()):
-                counts = self.seen_next[(c, a)]
-                empirical.append(counts[s2] / sum(counts.values()))
-            surprise += np.log(empirical)
+            surprise += np.log(
+                self.population.seen_frequency(self.index, cells.numpy(), actions.numpy(), next_cells.numpy())
+            )
         n = self.world.n_cells
         self.area_surprise_sum = np.bincount(cells.numpy(), weights=surprise, minlength=n)
         self.area_surprise_count = np.bincount(cells.numpy(), minlength=n).astype(np.float64)
@@ -495,7 +454,8 @@ class ExplorationAgent:
         self.values.load_state_dict(state["values"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
-        self.seen_next = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
+        seen = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
+        self.population.load_seen(self.index, seen)
         self.visits[:] = state["visits"]
         self.tries[:] = state["tries"]
         self.surprise_sum[:] = state["surprise_sum"]
@@ -507,3 +467,255 @@ class ExplorationAgent:
         self.options.load_state_dict(state["options"])
         self.explorer.load_state_dict(state["explorer"], self.options)
         self.area_surprise_sum, self.area_surprise_count = (a.copy() for a in state["area_surprise"])
+
+
+class Population:
+    """B runs of one explorer on one world (their configs differ in ``seed`` and ``run`` only),
+    stepped together: the engine of every run (issue 14; a single ``hel-train`` run is B = 1).
+
+    What every member learns from a step is one batched computation over the members: the model
+    update on B minibatches, the counts of seen next states, Eq. 10's masses and the r_int update
+    (or the count bonus), the counts of visits and tries, and every K steps the value iteration of
+    all members over all their replayed states. Tables are indexed by global cells b · n_cells + s
+    (:mod:`hel_torch.learning.transition_model`), so each member's rows see only its own samples
+    and its numbers are those of a run on its own. What is left per member: drawing its replay
+    minibatch (its own generator), its decisions and option executions, and its options' discovery
+    and updates (every T steps). The members take the same step count, so they re-plan together.
+    """
+
+    def __init__(self, configs: list[TrainConfig], world: World, members: list[ExplorationAgent] | None = None):
+        if not configs:
+            raise ValueError("a population needs at least one run config")
+        _check_same_method(configs)
+        config = configs[0]
+        self.config, self.world = config, world
+        b, n = len(configs), world.n_cells
+        self.features = make_features(config.model.features, world)
+        self.model = TransitionModel(self.features, n, N_ACTIONS, config.model.lr, config.model.prob_floor, members=b)
+        p = config.planning
+        optimistic = config.intrinsic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
+        self.values = LinearValues(self.features, initial_value=optimistic, members=b)
+        self.visits = np.zeros((b, n), dtype=np.int64)
+        self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
+        # The distinct next states seen from each global pair (g·A + a), −1 padded, and how often each.
+        self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
+        self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
+        self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
+        if members is None:
+            members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
+        self.members = members
+        for index, (member, member_config) in enumerate(zip(members, configs)):
+            ExplorationAgent.__init__(member, member_config, world, self, index)
+        self.explorer_plans = members[0].explorer.plans
+
+    def _exploration_reward(self, kind: str | None, b: int) -> IntrinsicReward | CountBonus | None:
+        """The population's table of r_int(s, a) (Eqs. 9–11) or of the count bonus; EX2's bonus is
+        each member's own (its discriminator learns from the member's replay): None here."""
+        n = self.world.n_cells
+        if kind == "surprise":
+            ic = self.config.intrinsic
+            decay = ic.decay if ic.rule == "visits" else 0.0
+            return IntrinsicReward(
+                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay, members=b
+            )
+        if kind == "count":
+            return CountBonus(b * n, N_ACTIONS, self.config.count.beta)
+        return None
+
+    def member_reward(self, member: ExplorationAgent, index: int) -> IntrinsicReward | CountBonus | Ex2Bonus | None:
+        """What r_int(s, a) is for member ``index``: its rows of the population's table, or its own EX2 bonus."""
+        n = self.world.n_cells
+        if isinstance(self.reward, IntrinsicReward):
+            return self.reward.member(index, self.features)
+        if isinstance(self.reward, CountBonus):
+            return self.reward.member(index, n)
+        if member.explorer.reward == "ex2":
+            e, config = self.config.ex2, member.config
+            return Ex2Bonus(
+                self.features, n, N_ACTIONS, member.replay, config.seed + 3,
+                e.hidden, e.lr, e.batch_size, e.updates, e.every, e.exemplars, e.window, config.intrinsic.floor,
+            )  # fmt: skip
+        return None
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    # -- acting --------------------------------------------------------------------------------
+    def start(self, cells: np.ndarray) -> None:
+        for member, cell in zip(self.members, cells.tolist()):
+            member.start(cell)
+
+    def act(self, cells: np.ndarray) -> np.ndarray:
+        """Each member's action at its cell: ``[B]``."""
+        return np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
+
+    # -- learning ------------------------------------------------------------------------------
+    def observe(self, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> np.ndarray:
+        """Every member learns from its real transition (s_b, a_b, s'_b); returns each one's surprise
+        −log P(s'|s, a) under its model before it learned from it (SPEC item 2): ``[B]``."""
+        n, batch = self.world.n_cells, self.config.model.batch_size
+        offset = np.arange(len(self.members)) * n
+        drawn = []
+        for member, cell, action, next_cell in zip(self.members, cells.tolist(), actions.tolist(), next_cells.tolist()):
+            member.replay.add(cell, action, next_cell)
+            # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
+            drawn.append(member.replay.sample_with_newest(batch))
+        sample_cells = torch.cat([c + int(o) for (c, _, _), o in zip(drawn, offset)])
+        log_likelihood = self.model.learn(
+            sample_cells, torch.cat([a for _, a, _ in drawn]), torch.cat([s for *_, s in drawn])
+        )
+        surprise = -log_likelihood.view(len(self.members), batch)[:, 0].double().numpy()  # the new transitions'
+        cells_g = cells + offset  # global cells
+        pairs = cells_g * N_ACTIONS + actions
+        self._see(pairs, next_cells)
+        if isinstance(self.reward, IntrinsicReward):
+            seen = torch.from_numpy(self.seen_cells[pairs])
+            log_m = self.model.log_masses(torch.from_numpy(cells_g), torch.from_numpy(actions), seen)
+            self.reward.update_many(cells_g, actions, log_m.double().numpy())
+        elif isinstance(self.reward, CountBonus):
+            self.reward.observe_many(cells_g, actions, next_cells)
+        rows = np.arange(len(self.members))
+        self.visits[rows, next_cells] += 1
+        self.tries[rows, cells, actions] += 1
+        first_try = self.tries[rows, cells, actions] == 1
+        for member, cell, action, next_cell, s, first in zip(
+            self.members, cells.tolist(), actions.tolist(), next_cells.tolist(), surprise.tolist(), first_try.tolist()
+        ):
+            if isinstance(member.intrinsic, Ex2Bonus):
+                member.intrinsic.observe(cell, action, next_cell)
+            member.surprise_sum[cell] += s
+            member.surprise_count[cell] += 1
+            member.steps += 1
+            if first:
+                member.last_first_try = member.steps
+            if member.uses_options:
+                member.options.discover(next_cell)
+                if member.steps % member.config.options.every == 0:
+                    member.options.update(member.model, member.tries, member.replay.transitions())
+            member.explorer.after_step(member, next_cell)
+        if self.explorer_plans and self.members[0].steps % self.config.planning.every == 0:
+            self.plan()
+        return surprise
+
+    def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
+        """Count s' as seen from each (distinct) global pair."""
+        rows = self.seen_cells[pairs]
+        match = rows == next_cells[:, None]
+        known = match.any(1)
+        if not (known | (rows < 0).any(1)).all():  # a pair with more distinct next states than slots
+            width = self.seen_cells.shape[1]
+            self.seen_cells = np.pad(self.seen_cells, ((0, 0), (0, width)), constant_values=-1)
+            self.seen_counts = np.pad(self.seen_counts, ((0, 0), (0, width)))
+            return self._see(pairs, next_cells)
+        slot = np.where(known, match.argmax(1), (rows < 0).argmax(1))
+        self.seen_cells[pairs, slot] = next_cells
+        self.seen_counts[pairs, slot] += 1
+
+    def count_seen(self, index: int, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> None:
+        """Count each s' as seen from (s, a) by member ``index`` (what :meth:`observe` does for every member)."""
+        for pair, next_cell in zip(
+            ((index * self.world.n_cells + cells) * N_ACTIONS + actions).tolist(), next_cells.tolist()
+        ):
+            self._see(np.array([pair]), np.array([next_cell]))
+
+    def seen_frequency(self, index: int, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> np.ndarray:
+        """Q̂(s'|s, a) of member ``index``'s experience for a batch of transitions it has seen."""
+        pairs = (index * self.world.n_cells + cells) * N_ACTIONS + actions
+        counts = self.seen_counts[pairs]
+        return (counts * (self.seen_cells[pairs] == next_cells[:, None])).sum(1) / counts.sum(1)
+
+    def _member_pairs(self, index: int) -> slice:
+        size = self.world.n_cells * N_ACTIONS
+        return slice(index * size, (index + 1) * size)
+
+    def seen_by_pair(self, index: int) -> dict[tuple[int, int], dict[int, int]]:
+        """Member ``index``'s seen next states: {(s, a): {s': count}}, in the order first seen."""
+        cells, counts = self.seen_cells[self._member_pairs(index)], self.seen_counts[self._member_pairs(index)]
+        out = {}
+        for pair in np.flatnonzero(cells[:, 0] >= 0).tolist():
+            known = cells[pair] >= 0
+            out[divmod(pair, N_ACTIONS)] = dict(zip(cells[pair][known].tolist(), counts[pair][known].tolist()))
+        return out
+
+    def load_seen(self, index: int, seen: dict[tuple[int, int], dict[int, int]]) -> None:
+        """Member ``index``'s seen next states from :meth:`seen_by_pair`'s form (a checkpoint)."""
+        rows = self._member_pairs(index)
+        self.seen_cells[rows], self.seen_counts[rows] = -1, 0
+        offset = rows.start
+        for (s, a), nexts in seen.items():
+            for next_cell, count in nexts.items():
+                pair = np.array([offset + s * N_ACTIONS + a])
+                self._see(pair, np.array([next_cell]))
+                self.seen_counts[pair, self.seen_cells[pair[0]].tolist().index(next_cell)] += count - 1
+
+    @torch.no_grad()
+    def plan(self) -> None:
+        """Update every member's exploration policy by gradient value iteration over its replayed
+        states, over primitives and (for explorers with options) the learned options available at
+        each state: one Jacobi sweep over all members' states at once (Alg. 2 lines 11–18)."""
+        p, n = self.config.planning, self.world.n_cells
+        per_member = [member.replay.states() for member in self.members]
+        states = torch.cat([s + b * n for b, s in enumerate(per_member)])  # global cells
+        member_of = torch.repeat_interleave(torch.arange(len(self.members)), torch.tensor([len(s) for s in per_member]))
+        if self.reward is not None:
+            rewards = self.reward(states)
+        else:  # each member's own (EX2)
+            rewards = torch.cat([member.intrinsic(s) for member, s in zip(self.members, per_member)])
+        primitive = explore_q(
+            rewards, self.model.next_values(states), self.tries.reshape(-1, N_ACTIONS)[states.numpy()], self.config
+        )
+        # Each member's options, as columns of its states' rows: (rows of ``states``, column, Q(s, o) of V_member).
+        with_options = []
+        start = 0
+        for b, (member, cells) in enumerate(zip(self.members, per_member)):
+            column = 0
+            state_reward = member.state_rewards() if member.uses_options and len(member.options) else None
+            for option in member.options if member.uses_options else []:
+                at = torch.from_numpy(option.available_at(cells.numpy()))
+                if at.any():
+                    rows = start + torch.nonzero(at)[:, 0]
+                    with_options.append((rows, column, b, member.option_q(option, cells[at], state_reward)))
+                    column += 1
+            start += len(cells)
+        width = 1 + max((column for _, column, _, _ in with_options), default=-1)
+
+        def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
+            q = primitive(v_all)
+            if not with_options:
+                return q
+            extra = torch.full((len(states), width), -torch.inf)
+            v_members = v_all.view(-1, n)
+            for rows, column, b, option_q in with_options:
+                extra[rows, column] = option_q(v_members[b])
+            return torch.cat([q, extra], 1)
+
+        errors = self.values.sweep_errors(states, q_of_values, p.lr, p.iterations)
+        largest = torch.zeros(len(self.members)).scatter_reduce(0, member_of, errors, "amax", include_self=False)
+        for member, residual in zip(self.members, largest.tolist()):
+            member.planning_residual = residual
+
+
+def _check_same_method(configs: list[TrainConfig]) -> None:
+    """Members of one population may differ in ``seed`` and ``run.*`` (where and how long) only."""
+
+    def method(config: TrainConfig) -> dict[str, object]:
+        flat: dict[str, object] = {}
+
+        def walk(prefix: str, tree: dict) -> None:
+            for key, value in tree.items():
+                if isinstance(value, dict):
+                    walk(f"{prefix}{key}.", value)
+                elif key != "seed" and not prefix.startswith("run."):
+                    flat[prefix + key] = value
+
+        walk("", to_dict(config))
+        return flat
+
+    first = method(configs[0])
+    for config in configs[1:]:
+        other = method(config)
+        for key, value in first.items():
+            if other[key] != value:
+                raise ValueError(
+                    f"a population's runs differ in {key} ({value!r} and {other[key]!r}); only seed and run.* may"
+                )

@@ -27,10 +27,20 @@ from hel_torch.learning.replay import ReplayBuffer
 
 
 class CountBonus(nn.Module):
-    def __init__(self, n_cells: int, n_actions: int, beta: float = 1.0):
+    """β / √n(s, a). Its cells may be global (b · n_cells + s): ``n_cells`` is then the population's
+    total, and :meth:`member` gives member b's own bonus, sharing the counts."""
+
+    def __init__(self, n_cells: int, n_actions: int, beta: float = 1.0, counts: torch.Tensor | None = None):
         super().__init__()
         self.beta = beta
-        self.register_buffer("counts", torch.zeros(n_cells, n_actions, dtype=torch.int64))
+        if counts is None:
+            counts = torch.zeros(n_cells, n_actions, dtype=torch.int64)
+        self.register_buffer("counts", counts)
+
+    def member(self, b: int, n_cells: int) -> CountBonus:
+        if len(self.counts) == n_cells:
+            return self
+        return CountBonus(n_cells, self.counts.shape[1], self.beta, counts=self.counts[b * n_cells : (b + 1) * n_cells])
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         """β / √n(s, a) for every action; n = 0 reads as one visit (the bonus starts at β)."""
@@ -38,6 +48,14 @@ class CountBonus(nn.Module):
 
     def observe(self, cell: int, action: int, next_cell: int) -> None:
         self.counts[cell, action] += 1
+
+    def observe_many(self, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> None:
+        """:meth:`observe` of many transitions at once."""
+        self.counts.index_put_(
+            (torch.from_numpy(cells), torch.from_numpy(actions)),
+            torch.ones(len(cells), dtype=torch.int64),
+            accumulate=True,
+        )
 
 
 class ExemplarDiscriminator(nn.Module):
@@ -109,7 +127,9 @@ class Ex2Bonus(nn.Module):
             raise ValueError(f"exemplars must be 'replayed' or 'recent', got {exemplars!r}")
         self.batch_size, self.updates, self.every, self.floor = batch_size, updates, every, floor
         self.exemplars = exemplars
-        self.discriminator = ExemplarDiscriminator(features, hidden)
+        with torch.random.fork_rng():  # its initial weights from its own seed, whatever else was built before it
+            torch.manual_seed(seed)
+            self.discriminator = ExemplarDiscriminator(features, hidden)
         self.optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=lr, foreach=True)
         self.recent: deque[int] = deque(maxlen=window)
         self.rng = np.random.default_rng(seed)

@@ -89,11 +89,23 @@ class FeatureLinear(nn.Module):
     each visited state's entry exactly by its (mean) error: the tabular update.
     """
 
-    def __init__(self, features: Features, out_features: int, bias: bool = False, init: float = 0.0):
+    def __init__(
+        self,
+        features: Features,
+        out_features: int,
+        bias: bool = False,
+        init: float = 0.0,
+        rows: torch.Tensor | None = None,
+    ):
+        """``rows``, if given, is the ``[dim, out_features]`` storage to use (shared, not copied: a
+        member of a population's table, :mod:`hel_torch.learning.transition_model`); zeros otherwise."""
         super().__init__()
         self.features = features
-        self.linear = nn.Linear(features.dim, out_features, bias=bias)
-        weight = torch.zeros(features.dim, out_features)  # input-major storage, see module doc
+        # Built on the meta device: no storage is allocated or initialised, the weights are set below.
+        self.linear = nn.Linear(features.dim, out_features, bias=bias, device="meta")
+        weight = torch.zeros(features.dim, out_features) if rows is None else rows  # input-major, see module doc
+        if weight.shape != (features.dim, out_features):
+            raise ValueError(f"rows must be [{features.dim}, {out_features}], got {list(weight.shape)}")
         self.linear.weight = nn.Parameter(weight.t(), requires_grad=False)
         self.rows = weight  # the weight as [in_features, out_features] (contiguous): row s is W φ(e_s)
         if bias:

@@ -39,23 +39,30 @@ states sharing features move too (only downwards); readings are clipped to [``fl
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
-from hel_torch.learning.features import FeatureLinear, Features
+from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
     """The step size α of Eq. 11 (our reading, see the module docstring). ``log_m`` ≤ 0."""
+    return float(alpha_rules(np.array([r_int]), np.array([log_m]), alpha, threshold, shrink)[0])
+
+
+def alpha_rules(r_int: np.ndarray, log_m: np.ndarray, alpha: float, threshold: float, shrink: float) -> np.ndarray:
+    """:func:`alpha_rule` for many pairs at once (float64 arrays)."""
     drop = -log_m
-    if drop <= 0.0:
-        return alpha
-    if r_int > threshold:
-        return min(alpha, (r_int - shrink * threshold) / drop)
-    return min(alpha, shrink * r_int / drop)
+    safe = np.where(drop > 0.0, drop, 1.0)
+    bound = np.where(r_int > threshold, (r_int - shrink * threshold) / safe, shrink * r_int / safe)
+    return np.where(drop > 0.0, np.minimum(alpha, bound), alpha)
 
 
 class IntrinsicReward(nn.Module):
+    """r_int for one run, or (``members`` = B, one-hot features) for B runs as one table indexed
+    by global cells b · n_cells + s (see :mod:`hel_torch.learning.transition_model`)."""
+
     def __init__(
         self,
         features: Features,
@@ -66,12 +73,29 @@ class IntrinsicReward(nn.Module):
         shrink: float = 0.5,
         floor: float = 1e-6,
         decay: float = 0.0,
+        members: int = 1,
     ):
         super().__init__()
-        self.features = features
+        if members > 1 and not features.one_hot:
+            raise ValueError("an intrinsic reward of several members needs one-hot features (model.features=onehot)")
+        self.features = features if members == 1 else OneHotFeatures(members * features.dim)
+        self.n_actions = n_actions
         self.initial, self.alpha, self.threshold, self.shrink, self.floor = initial, alpha, threshold, shrink, floor
         self.decay = decay  # δ of the ``visits`` rule; 0 is the paper's rule (module docstring)
-        self.table = FeatureLinear(features, n_actions, bias=True, init=initial)
+        self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
+
+    def member(self, b: int, features: Features) -> IntrinsicReward:
+        """Member b (``features``: its own φ) as an r_int of its own, sharing this table's storage."""
+        if self.features is features:
+            return self
+        one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
+                              self.floor, self.decay)  # fmt: skip
+        n = features.dim
+        one.table = FeatureLinear(
+            features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
+        )
+        one.table.linear.bias = self.table.linear.bias
+        return one
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         """r_int(s, ·) for a batch of cells: ``[B, n_actions]``."""
@@ -79,15 +103,23 @@ class IntrinsicReward(nn.Module):
 
     def update(self, cell: int, action: int, log_m: float) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit; returns (new r_int(s, a), α used)."""
-        log_m = min(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
-        cells = torch.tensor([cell])
-        r = float(self(cells)[0, action])
-        a = alpha_rule(r, log_m, self.alpha, self.threshold, self.shrink)
+        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]))
+        return float(new[0]), float(alpha[0])
+
+    def update_many(self, cells: np.ndarray, actions: np.ndarray, log_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
+        the α used, float64 arrays."""
+        log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
+        cells_t, actions_t = torch.from_numpy(cells), torch.from_numpy(actions)
+        r = self(cells_t)[torch.arange(len(cells)), actions_t].double().numpy()
+        a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
         step = a * log_m  # Eq. 10
         step -= self.decay * (r + step)  # the visits rule: (1 − δ)(r + α log m) − r in all
-        if step and self.features.one_hot:
-            self.table.rows[cell, action] += step  # φ(s) = e_s: the tabular rule
-        elif step:
-            phi = self.features.encode(cells)[0]
-            self.table.rows[:, action] += step * phi / phi.dot(phi)
-        return min(r, max(r + step, self.floor)), a
+        if self.features.one_hot:  # φ(s) = e_s: the tabular rule
+            self.table.rows.index_put_((cells_t, actions_t), torch.from_numpy(step).float(), accumulate=True)
+        else:
+            for cell, action, change in zip(cells.tolist(), actions.tolist(), step.tolist()):
+                if change:
+                    phi = self.features.encode(torch.tensor([cell]))[0]
+                    self.table.rows[:, action] += change * phi / phi.dot(phi)
+        return np.minimum(r, np.maximum(r + step, self.floor)), a

@@ -12,6 +12,13 @@ softmax share, starting from the same zero logit, so all of them keep one shared
 is its values on the support plus a uniform remainder. :meth:`next_values` uses that to compute
 E_P[V(s')] exactly in O(|support|) per pair instead of O(n_cells), which is what makes planning
 over every replayed state cheap.
+
+**Members** (the population engine, :class:`~hel_torch.explorers.agent.Population`): with one-hot
+features, ``members`` = B models of B runs are one table whose rows are indexed by *global*
+cells, g = b · n_cells + s for cell s of member b; next cells stay each member's own. Every method
+takes global cells (for one member they are the cells themselves), so one call learns or reads
+for all members at once, and each member's rows see only its own samples: the numbers are those
+of B separate models. :meth:`member` gives member b as a model of its own, sharing the storage.
 """
 
 from __future__ import annotations
@@ -30,17 +37,56 @@ _DENSE_BELOW = 16
 
 
 class TransitionModel(nn.Module):
-    def __init__(self, features: Features, n_cells: int, n_actions: int, lr: float, prob_floor: float = 1e-12):
+    def __init__(
+        self,
+        features: Features,
+        n_cells: int,
+        n_actions: int,
+        lr: float,
+        prob_floor: float = 1e-12,
+        members: int = 1,
+    ):
         super().__init__()
-        self.features = features
+        if members > 1 and not features.one_hot:
+            raise ValueError("a model of several members needs one-hot features (model.features=onehot)")
+        self.features = features  # each member's φ
         self.n_cells = n_cells
         self.n_actions = n_actions
         self.lr = lr
+        self.prob_floor = prob_floor
         self.log_floor = math.log(prob_floor)
-        self.logits = FeatureLinear(features, n_actions * n_cells)
-        # One-hot only: row s·A + a lists the next states (s, a) was trained towards, −1 padded.
-        self.support = np.full((n_cells * n_actions, 4), -1, dtype=np.int64)
-        self.support_size = np.zeros(n_cells * n_actions, dtype=np.int64)
+        self.members = members
+        table_features = features if members == 1 else OneHotFeatures(members * n_cells)
+        self.logits = FeatureLinear(table_features, n_actions * n_cells)
+        # One-hot only: row g·A + a lists the next states (g, a) was trained towards, −1 padded.
+        self._support = np.full((table_features.dim * n_actions, 4), -1, dtype=np.int64)
+        self._support_size = np.zeros(table_features.dim * n_actions, dtype=np.int64)
+        self._owner: tuple[TransitionModel, int] | None = None  # (population model, b) of a member
+
+    def member(self, b: int) -> TransitionModel:
+        """Member b as a model of its own (cells 0..n_cells-1), sharing this model's storage."""
+        if self.members == 1:
+            return self
+        one = TransitionModel(self.features, self.n_cells, self.n_actions, self.lr, self.prob_floor)
+        rows = slice(b * self.n_cells, (b + 1) * self.n_cells)
+        one.logits = FeatureLinear(self.features, self.n_actions * self.n_cells, rows=self.logits.rows[rows])
+        one._owner = (self, b)
+        return one
+
+    def _pair_rows(self) -> slice:
+        """This model's rows of the support arrays of the model that owns them."""
+        if self._owner is None:
+            return slice(None)
+        pairs = self.n_cells * self.n_actions
+        return slice(self._owner[1] * pairs, (self._owner[1] + 1) * pairs)
+
+    @property
+    def support(self) -> np.ndarray:
+        return self._support if self._owner is None else self._owner[0]._support[self._pair_rows()]
+
+    @property
+    def support_size(self) -> np.ndarray:
+        return self._support_size if self._owner is None else self._owner[0]._support_size[self._pair_rows()]
 
     @classmethod
     def exact(cls, world: World, lr: float = 1.0) -> TransitionModel:
@@ -57,15 +103,17 @@ class TransitionModel(nn.Module):
 
     def _add_support(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Put each (pair, next cell) in the support unless it is there already."""
-        known = (self.support[pairs] == next_cells[:, None]).any(1)
+        if self._owner is not None:
+            raise RuntimeError("a member's model learns through its population's model")
+        known = (self._support[pairs] == next_cells[:, None]).any(1)
         for pair, nxt in zip(pairs[~known].tolist(), next_cells[~known].tolist()):
-            size = self.support_size[pair]
-            if nxt in self.support[pair, :size]:
+            size = self._support_size[pair]
+            if nxt in self._support[pair, :size]:
                 continue  # a duplicate within this batch
-            if size == self.support.shape[1]:
-                self.support = np.pad(self.support, ((0, 0), (0, size)), constant_values=-1)
-            self.support[pair, size] = nxt
-            self.support_size[pair] = size + 1
+            if size == self._support.shape[1]:
+                self._support = np.pad(self._support, ((0, 0), (0, size)), constant_values=-1)
+            self._support[pair, size] = nxt
+            self._support_size[pair] = size + 1
 
     def next_values(self, cells: torch.Tensor):
         """E_P[V(s')|s, a] for every action at a batch of cells, as a function of V over all
@@ -75,9 +123,12 @@ class TransitionModel(nn.Module):
         With one-hot features and a large batch it reads P as its support plus the uniform
         remainder (module doc); otherwise it is the dense product P @ V. Both are exact.
         """
-        if not self.features.one_hot or len(cells) <= _DENSE_BELOW:
+        if self.members == 1 and (not self.features.one_hot or len(cells) <= _DENSE_BELOW):
             probs = self.probs_all_actions(cells)
             return lambda v_all: probs @ v_all
+        # Global cells (module doc): V_all holds every member's values, member b's at b·n_cells + s'.
+        member = torch.div(cells, self.n_cells, rounding_mode="floor")
+        offset = (member * self.n_cells)[:, None, None]
         pairs = cells.numpy()[:, None] * self.n_actions + np.arange(self.n_actions)  # [B, A]
         size = self.support_size[pairs]
         width = max(int(size.max()), 1)
@@ -98,8 +149,9 @@ class TransitionModel(nn.Module):
         per_other = torch.exp(z_other - log_normaliser)
 
         def expected(v_all: torch.Tensor) -> torch.Tensor:
-            v_support = v_all[index] * on_support
-            return (p * v_support).sum(-1) + per_other * (v_all.sum() - v_support.sum(-1))
+            v_support = v_all[index + offset] * on_support
+            total = v_all.view(-1, self.n_cells).sum(1)[member][:, None]  # Σ_s' V(s') of each cell's member
+            return (p * v_support).sum(-1) + per_other * (total - v_support.sum(-1))
 
         return expected
 
@@ -116,8 +168,15 @@ class TransitionModel(nn.Module):
 
     def log_mass(self, cell: int, action: int, next_cells: list[int]) -> float:
         """log Σ_{s' in next_cells} P(s'|s, a) of one pair (Eq. 10's log m(s, a))."""
-        logits = self._block_logits(torch.tensor([cell]), torch.tensor([action]))[0]
-        return float(torch.logsumexp(logits[next_cells], 0) - torch.logsumexp(logits, 0))
+        seen = torch.tensor([next_cells])
+        return float(self.log_masses(torch.tensor([cell]), torch.tensor([action]), seen)[0])
+
+    def log_masses(self, cells: torch.Tensor, actions: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """log Σ_{s' in seen[i]} P(s'|s_i, a_i) for a batch of pairs: ``[B]``; ``seen`` is ``[B, k]``
+        next cells, −1 padded (Eq. 10's log m(s, a))."""
+        logits = self._block_logits(cells, actions)
+        on_seen = logits.gather(1, seen.clamp(min=0)).masked_fill(seen < 0, -torch.inf)
+        return torch.logsumexp(on_seen, 1) - torch.logsumexp(logits, 1)
 
     def log_prob(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
         """log P(s'|s, a): ``[B]``, floored."""
@@ -150,7 +209,7 @@ class TransitionModel(nn.Module):
         target = next_cells[:, None]
         log_likelihood = grad.gather(1, target)[:, 0].log().clamp(min=self.log_floor)
         grad.scatter_add_(1, target, torch.full(target.shape, -1.0))
-        if self.features.one_hot:  # only the batch's blocks are written
+        if self.logits.features.one_hot:  # only the batch's blocks are written
             pair = cells * self.n_actions + actions
             self._add_support(pair.numpy(), next_cells.numpy())
             per_sample = torch.bincount(pair).to(grad.dtype).index_select(0, pair)  # a pair's samples share its step
@@ -170,4 +229,15 @@ class TransitionModel(nn.Module):
         return {"support": self.support.copy(), "support_size": self.support_size.copy()}
 
     def set_extra_state(self, state: dict) -> None:
-        self.support, self.support_size = state["support"].copy(), state["support_size"].copy()
+        support, size = state["support"], state["support_size"]
+        if self._owner is None:
+            self._support, self._support_size = support.copy(), size.copy()
+            return
+        owner, rows = self._owner[0], self._pair_rows()
+        if support.shape[1] > owner._support.shape[1]:  # a member's checkpoint with a wider support
+            owner._support = np.pad(
+                owner._support, ((0, 0), (0, support.shape[1] - owner._support.shape[1])), constant_values=-1
+            )
+        owner._support[rows] = -1
+        owner._support[rows, : support.shape[1]] = support
+        owner._support_size[rows] = size

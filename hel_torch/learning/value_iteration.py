@@ -24,18 +24,32 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from hel_torch.learning.features import FeatureLinear, Features
+from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 
 class LinearValues(nn.Module):
-    """θ: one value function over φ, planned by :meth:`sweep`."""
+    """θ: one value function over φ, planned by :meth:`sweep`; or (``members`` = B, one-hot) B of
+    them as one table over global cells b · n_cells + s (:mod:`hel_torch.learning.transition_model`),
+    planned together: a sweep over global cells moves each member's θ by its own TD errors."""
 
-    def __init__(self, features: Features, initial_value: float = 0.0):
+    def __init__(self, features: Features, initial_value: float = 0.0, members: int = 1):
         super().__init__()
-        self.features = features
-        self.theta = FeatureLinear(features, 1)
+        if members > 1 and not features.one_hot:
+            raise ValueError("values of several members need one-hot features (model.features=onehot)")
+        self.features = features if members == 1 else OneHotFeatures(members * features.dim)
+        self.initial_value = initial_value
+        self.theta = FeatureLinear(self.features, 1)
         with torch.no_grad():
             self.theta.rows.fill_(initial_value / features.active)  # V(s) = initial_value everywhere
+
+    def member(self, b: int, features: Features) -> LinearValues:
+        """Member b (``features``: its own φ) as values of its own, sharing this table's storage."""
+        if self.features is features:
+            return self
+        one = LinearValues(features)
+        n = features.dim
+        one.theta = FeatureLinear(features, 1, rows=self.theta.rows[b * n : (b + 1) * n])
+        return one
 
     @property
     def vector(self) -> torch.Tensor:
@@ -47,7 +61,7 @@ class LinearValues(nn.Module):
         return self.theta(cells)[:, 0]
 
     def all_values(self) -> torch.Tensor:
-        """V of every cell, ``[n_cells]`` (θ itself for one-hot features)."""
+        """V of every cell, ``[n_cells]`` (θ itself for one-hot features; every member's, by global cell)."""
         if self.features.one_hot:
             return self.vector
         return self.features.table @ self.vector
@@ -63,9 +77,21 @@ class LinearValues(nn.Module):
         """``iterations`` sweeps over ``cells``; ``q_of_values(V_all) -> [B, C]`` gives Q(s, c)
         for the batch (−inf for a choice not available at s). Returns the last sweep's largest
         |TD error| (0 when converged)."""
-        delta = torch.zeros(0)
+        errors = self.sweep_errors(cells, q_of_values, lr, iterations)
+        return float(errors.max()) if errors.numel() else 0.0
+
+    @torch.no_grad()
+    def sweep_errors(
+        self,
+        cells: torch.Tensor,
+        q_of_values: Callable[[torch.Tensor], torch.Tensor],
+        lr: float,
+        iterations: int,
+    ) -> torch.Tensor:
+        """:meth:`sweep`, returning the last sweep's |TD error| at each of ``cells``: ``[B]``."""
+        delta = torch.zeros(len(cells))
         for _ in range(iterations):
             target = q_of_values(self.all_values()).max(1).values
             delta = target - self(cells)
             self.theta.sgd_step(cells, -delta[:, None], lr)
-        return float(delta.abs().max()) if delta.numel() else 0.0
+        return delta.abs()
