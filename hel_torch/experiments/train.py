@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 import yaml
 from torch.utils.tensorboard import SummaryWriter
@@ -54,7 +55,7 @@ from hel_torch.experiments.runfiles import (
     read_map_digest,
     write_checked,
 )
-from hel_torch.explorers.agent import ExplorationAgent
+from hel_torch.explorers.agent import ExplorationAgent, Population
 from hel_torch.learning.evaluation import ModelEvaluator
 
 EVENTS_GLOB = "events.out.tfevents.*"
@@ -198,15 +199,26 @@ class RunDiverged(RuntimeError):
 class Trainer:
     """Runs the loop of Alg. 1 for the configured explorer, from scratch or from a checkpoint."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path | None = None):
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path | None = None,
+        *,
+        env: gym.Env | None = None,
+        agent: ExplorationAgent | None = None,
+    ):
+        """One run; ``env`` and ``agent`` (a member of a population, :func:`batch_of_trainers`) are built
+        here unless given."""
         self.config = config
         self.run_dir = run_dir
         torch.set_num_threads(config.run.threads)
         torch.manual_seed(config.seed)
-        self.env = make_env(config)
+        self.env = make_env(config) if env is None else env
         self.world = self.env.unwrapped.world
-        check_fits(config, self.world)  # before the model, the evaluation set and the replay are allocated
-        self.agent = ExplorationAgent(config, self.world)
+        if agent is None:
+            check_fits(config, self.world)  # before the model, the evaluation set and the replay are allocated
+            agent = ExplorationAgent(config, self.world)
+        self.agent = agent
         self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
         self.cell, _ = self.env.reset(seed=config.seed)
         self.agent.start(self.cell)
@@ -310,62 +322,118 @@ class Trainer:
     def take_steps(self, steps: int) -> None:
         """``steps`` environment steps of Alg. 1, without logging or checkpoints: act, step, learn
         (the loop of :meth:`train`; tests and benchmarks walk an agent with it)."""
-        for _ in range(steps):
-            action = self.agent.act(self.cell)
-            if self.agent.explorer.generative:  # the oracle: the pair it drew, wherever the robot was
-                self.cell = self.env.unwrapped.cell = self.agent.explorer.cell
-            next_cell, *_ = self.env.step(action)
-            self.window_surprise += self.agent.observe(self.cell, action, next_cell)
-            self.window_steps += 1
-            self.cell = next_cell
+        take_steps_together([self], steps)
 
     def train(self, on_eval: Callable[[int], None] | None = None) -> dict[str, float]:
         """Run to ``run.total_steps``; ``on_eval(step)`` is called after each evaluation (a sweep's
         progress display listens there)."""
-        if self.run_dir is None:
+        report = None if on_eval is None else (lambda _, step: on_eval(step))
+        return train_together([self], report)[0]
+
+
+def batch_of_trainers(configs: list[TrainConfig], run_dirs: list[Path | None]) -> list[Trainer]:
+    """The runs of ``configs`` (which differ in ``seed`` and ``run.*`` only) as members of one
+    :class:`~hel_torch.explorers.agent.Population`: each with its own env, run directory and files,
+    all learning in one batched computation per step (:func:`train_together`)."""
+    envs = [make_env(config) for config in configs]
+    world = envs[0].unwrapped.world
+    check_fits(configs[0], world, copies=len(configs), who=f"a batch of {len(configs)} runs")
+    torch.set_num_threads(configs[0].run.threads)
+    population = Population(configs, world)
+    return [
+        Trainer(config, run_dir, env=env, agent=member)
+        for config, run_dir, env, member in zip(configs, run_dirs, envs, population.members)
+    ]
+
+
+def take_steps_together(trainers: list[Trainer], steps: int) -> None:
+    """``steps`` steps of every run of one population (``trainers``: all its members, in order)."""
+    population = trainers[0].agent.population
+    if [t.agent for t in trainers] != population.members:
+        raise ValueError("take_steps_together needs the trainers of every member of the population, in order")
+    generative = population.members[0].explorer.generative
+    for _ in range(steps):
+        actions = population.act(np.array([t.cell for t in trainers]))
+        if generative:  # the oracle: the pair it drew, wherever the robot was
+            for t in trainers:
+                t.cell = t.env.unwrapped.cell = t.agent.explorer.cell
+        cells = np.array([t.cell for t in trainers])
+        next_cells = np.array([t.env.step(int(a))[0] for t, a in zip(trainers, actions.tolist())])
+        surprise = population.observe(cells, actions, next_cells)
+        for t, s, next_cell in zip(trainers, surprise.tolist(), next_cells.tolist()):
+            t.window_surprise += s
+            t.window_steps += 1
+            t.cell = next_cell
+
+
+def train_together(
+    trainers: list[Trainer], on_eval: Callable[[Trainer, int], None] | None = None
+) -> list[dict[str, float]]:
+    """Run every member of one population to ``run.total_steps``, each writing its own run directory
+    (TensorBoard events, checkpoints, final metrics) as a run on its own does; ``on_eval(trainer,
+    step)`` after each of its evaluations. Returns each run's final metrics."""
+    for t in trainers:
+        if t.run_dir is None:
             raise ValueError("Trainer.train writes a run: give Trainer a run_dir, or use start_run(config)")
-        cfg = self.config.run
-        resumed = self.step > 0
+    steps = {t.step for t in trainers}
+    if len(steps) > 1:
+        raise ValueError(f"the runs of one population must be at the same step, not {sorted(steps)}")
+    cfg = trainers[0].config.run
+    if any(t.config.run.total_steps != cfg.total_steps or t.config.run.checkpoint_every != cfg.checkpoint_every
+           for t in trainers):  # fmt: skip
+        raise ValueError("the runs of one population must share run.total_steps and run.checkpoint_every")
+    writers = []
+    for t in trainers:
+        resumed = t.step > 0
         if not resumed:  # killed before its first checkpoint: it starts over, so its old events would repeat steps
-            for events in self.run_dir.glob(EVENTS_GLOB):
+            for events in t.run_dir.glob(EVENTS_GLOB):
                 events.unlink()
         # Events after the checkpoint's step were written by the killed process after it saved;
         # TensorBoard drops them (purge_step) so that the resumed run writes each step once.
-        writer = SummaryWriter(str(self.run_dir), purge_step=self.step + 1 if resumed else None)
+        writer = SummaryWriter(str(t.run_dir), purge_step=t.step + 1 if resumed else None)
         if not resumed:
-            write_run_header(writer, self.config)
-            self.last_metrics = self.log(writer, sps=0.0)
-        bar = tqdm(
-            total=cfg.total_steps,
-            initial=self.step,
-            disable=not cfg.progress,
-            unit="step",
-            dynamic_ncols=True,
-            mininterval=1.0,
-        )
-        clock, clock_step = time.perf_counter(), self.step
-        while self.step < cfg.total_steps:
-            self.take_steps(1)
-            bar.update(1)
-            if self.step % self.config.eval.every == 0 or self.step == cfg.total_steps:
-                sps = (self.step - clock_step) / max(time.perf_counter() - clock, 1e-9)
-                metrics = self.last_metrics = self.log(writer, sps)
-                bar.set_postfix(
-                    SPS=f"{sps:,.0f}",
-                    visited=int(metrics["explore/visited_states"]),
-                    acc=f"{metrics['model/accuracy']:.3f}",
-                )
-                clock, clock_step = time.perf_counter(), self.step
-                if on_eval is not None:
-                    on_eval(self.step)
-            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.total_steps:
+            write_run_header(writer, t.config)
+            t.last_metrics = t.log(writer, sps=0.0)
+        writers.append(writer)
+    first = trainers[0]
+    bar = tqdm(
+        total=cfg.total_steps,
+        initial=first.step,
+        disable=not cfg.progress,
+        unit="step",
+        dynamic_ncols=True,
+        mininterval=1.0,
+    )
+    clock, clock_step = time.perf_counter(), first.step
+    while first.step < cfg.total_steps:
+        take_steps_together(trainers, 1)
+        bar.update(1)
+        step = first.step
+        if step % first.config.eval.every == 0 or step == cfg.total_steps:
+            sps = (step - clock_step) / max(time.perf_counter() - clock, 1e-9)  # each run's steps per second
+            for t, writer in zip(trainers, writers):
+                t.last_metrics = t.log(writer, sps)
+            metrics = first.last_metrics
+            bar.set_postfix(
+                SPS=f"{sps:,.0f}",
+                visited=int(metrics["explore/visited_states"]),
+                acc=f"{metrics['model/accuracy']:.3f}",
+            )
+            clock, clock_step = time.perf_counter(), step
+            for t in trainers if on_eval is not None else []:
+                on_eval(t, step)
+        if step % cfg.checkpoint_every == 0 or step == cfg.total_steps:
+            for t, writer in zip(trainers, writers):
                 writer.flush()  # what the checkpoint has seen logged is on disk before it is
-                self.checkpoint()
-        bar.close()
+                t.checkpoint()
+    bar.close()
+    finals = []
+    for t, writer in zip(trainers, writers):
         writer.close()
-        metrics = {**(self.last_metrics or self.metrics()), "step": self.step}
-        atomic_write_text(self.run_dir / FINAL_METRICS, json.dumps(metrics, indent=2) + "\n")
-        return metrics
+        metrics = {**(t.last_metrics or t.metrics()), "step": t.step}
+        atomic_write_text(t.run_dir / FINAL_METRICS, json.dumps(metrics, indent=2) + "\n")
+        finals.append(metrics)
+    return finals
 
 
 def start_run(config: TrainConfig) -> Trainer:
