@@ -29,7 +29,6 @@ ENV_IDS = {
 }
 
 
-
 def world_name(env_id: str, map_file: str | None = None) -> str:
     """The name of the world an env runs on, for run directories, sweep domains and report titles: the map file's
     stem when one is given (the id's own map is then not used: a 5x5 room run as ``HouseholdExplore-10x10-v0``

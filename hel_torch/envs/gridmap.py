@@ -267,9 +267,7 @@ def _in_a_wall_gap(walls: np.ndarray, row: int, col: int) -> bool:
         if not (walls[row + ar, col + ac] and walls[row - ar, col - ac]):
             continue
         sides = [(row + dr, col + dc), (row - dr, col - dc)]
-        if all(
-            not walls[r, c] and (not walls[r + ar, c + ac] or not walls[r - ar, c - ac]) for r, c in sides
-        ):
+        if all(not walls[r, c] and (not walls[r + ar, c + ac] or not walls[r - ar, c - ac]) for r, c in sides):
             return True
     return False
 

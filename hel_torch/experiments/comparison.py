@@ -209,7 +209,8 @@ def limits_markdown(rows: Sequence[StepsToLimit], runs: Sequence[Run]) -> str:
         lines += [
             "",
             f"## {domain_label(domain)} (ceiling accuracy {group[0].ceiling:.3f}"
-            + ("" if level is None else f"; KL level {level:.3f} nats") + ")",
+            + ("" if level is None else f"; KL level {level:.3f} nats")
+            + ")",
             "",
             f"| explorer | runs | steps to {CEILING_SHARE:.0%} of the ceiling accuracy | steps to the KL level |",
             "|---|---|---|---|",

@@ -13,9 +13,15 @@ content, not by paths: a sweep reached by another path, or moved, resumes. A swe
 its directory (``sweep.lock``): a second ``hel-sweep`` on it is refused instead of running the same
 runs at once.
 
+Batches (``sweep.batch`` = B > 1, the batched engine): up to B runs of one explorer on one domain
+step together as one :class:`~hel_torch.explorers.agent.Population`, one task in one process, each
+still writing its own run directory; their numbers are those of the runs on their own (bitwise:
+tests/test_population.py). A killed batch resumes from its members' checkpoints; members whose last
+checkpoints are of different steps go on as separate batches.
+
 Engines: ``local`` runs ``workers`` processes on this machine, one torch thread each, with one
 progress bar over the steps of the whole sweep (each worker ends when the sweep's process dies,
-``kill -9`` included); ``ray`` submits each run as a one-CPU task to a
+``kill -9`` included); ``ray`` submits each batch as a one-CPU task to a
 Ray cluster (``ray_address``; none starts a local instance with ``workers`` CPUs). Ray is an
 optional extra: ``pip install 'hel_torch[ray]'``.
 """
@@ -72,6 +78,12 @@ class SweepSpec:
     first_seed: int = field_range(0, ge=0)
     workers: int = field_range(2, ge=1, help="runs at once (local), or CPUs of a local Ray instance")
     engine: Literal["local", "ray"] = field_range("local", help="local processes, or tasks on a Ray cluster")
+    batch: int = field_range(
+        1,
+        ge=1,
+        help="the batched engine: up to this many runs of one explorer on one domain step together as one "
+        "population (one task, one process), each with its own run directory; 1: every run on its own",
+    )
     ray_address: str | None = field_range(None, help="Ray cluster to submit to; null starts a local instance")
     out_dir: str = field_range("runs/sweep", help="root of the sweep's run directories")
 
@@ -168,28 +180,41 @@ def _differences(a: object, b: object, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".")]
 
 
-def execute(run: RunSpec, report: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run (or finish) one run in this process; returns its final metrics.
+def batches(runs: list[RunSpec], size: int) -> list[list[RunSpec]]:
+    """``runs`` in batches of at most ``size`` runs of one explorer on one domain, in the sweep's order."""
+    groups: dict[tuple[str, str], list[RunSpec]] = {}
+    for run in runs:
+        groups.setdefault((run.domain, run.explorer), []).append(run)
+    return [group[i : i + size] for group in groups.values() for i in range(0, len(group), size)]
 
-    ``report(name, start_step, step)`` is called after each evaluation.
+
+def execute(runs: list[RunSpec], report: Callable[[str, int, int], None] | None = None) -> list[dict]:
+    """Run (or finish) a batch of runs of one explorer on one domain in this process, as one
+    population (:func:`~hel_torch.experiments.train.open_runs`); returns their final metrics.
+
+    ``report(name, start_step, step)`` is called after each evaluation of each run.
     """
-    from hel_torch.experiments.train import Trainer, resume_run, write_run_files
+    from hel_torch.experiments.train import open_runs, train_together
 
-    run_dir = Path(run.run_dir)
-    final = read_final_metrics(run_dir)
-    if final is not None:
-        return final
-    # The sweep's settings as they are now: the same as the run's own (status checked), with paths that hold here.
-    config = from_dict(TrainConfig, run.config, source=str(run_dir / CONFIG))
-    if (run_dir / CONFIG).is_file():
-        trainer = resume_run(run_dir, config)
-    else:
-        trainer = Trainer(config, run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_run_files(run_dir, config)
-    start = trainer.step
-    on_eval = None if report is None else (lambda step: report(run.name, start, step))
-    return trainer.train(on_eval=on_eval)
+    finals: dict[str, dict] = {}
+    todo = []
+    for run in runs:
+        final = read_final_metrics(Path(run.run_dir))
+        if final is None:
+            todo.append(run)
+        else:
+            finals[run.run_dir] = final
+    # The sweep's settings as they are now: the same as each run's own (status checked), with paths that hold here.
+    configs = [from_dict(TrainConfig, run.config, source=str(Path(run.run_dir) / CONFIG)) for run in todo]
+    by_dir = {run.run_dir: run for run in todo}
+    for trainers in open_runs(configs, [Path(run.run_dir) for run in todo]) if todo else []:
+        start = trainers[0].step
+        on_eval = (
+            None if report is None else (lambda t, step, start=start: report(by_dir[str(t.run_dir)].name, start, step))
+        )
+        for trainer, final in zip(trainers, train_together(trainers, on_eval)):
+            finals[str(trainer.run_dir)] = final
+    return [finals[run.run_dir] for run in runs]
 
 
 _messages: multiprocessing.Queue | None = None  # in a local worker: where its progress goes
@@ -209,9 +234,9 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(1)  # the run's files are written atomically: it resumes from its last checkpoint
 
 
-def _execute_reporting(run: RunSpec) -> dict:
+def _execute_reporting(runs: list[RunSpec]) -> list[dict]:
     """The local worker: :func:`execute`, with its progress sent to the parent's queue."""
-    return execute(run, lambda *event: _messages.put(event))
+    return execute(runs, lambda *event: _messages.put(event))
 
 
 class Progress:
@@ -253,8 +278,8 @@ class Progress:
         self.bar.close()
 
 
-def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str, str]:
-    """Runs ``runs`` on ``workers`` processes (spawned: a clean torch in each); returns failures."""
+def run_local(work: list[list[RunSpec]], workers: int, progress: Progress) -> dict[str, str]:
+    """Runs the batches of ``work`` on ``workers`` processes (spawned: a clean torch in each); returns failures."""
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the workers before they import torch
     context = multiprocessing.get_context("spawn")
     failures: dict[str, str] = {}
@@ -272,16 +297,17 @@ def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str
 
         listener = threading.Thread(target=listen, daemon=True)
         listener.start()
-        pending = {pool.submit(_execute_reporting, run): run for run in runs}
+        pending = {pool.submit(_execute_reporting, batch): batch for batch in work}
         try:
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
-                    run = pending.pop(future)
+                    batch = pending.pop(future)
                     error = future.exception()
-                    if error is not None:
-                        failures[run.run_dir] = f"{type(error).__name__}: {error}"
-                    progress.run_ended(run.name, error is None)
+                    for run in batch:
+                        if error is not None:
+                            failures[run.run_dir] = f"{type(error).__name__}: {error}"
+                        progress.run_ended(run.name, error is None)
         except KeyboardInterrupt:
             for future in pending:
                 future.cancel()
@@ -292,8 +318,8 @@ def run_local(runs: list[RunSpec], workers: int, progress: Progress) -> dict[str
     return failures
 
 
-def run_ray(runs: list[RunSpec], address: str | None, workers: int, progress: Progress) -> dict[str, str]:
-    """Submits each run as a one-CPU Ray task; progress advances as runs finish."""
+def run_ray(work: list[list[RunSpec]], address: str | None, workers: int, progress: Progress) -> dict[str, str]:
+    """Submits each batch of ``work`` as a one-CPU Ray task; progress advances as batches finish."""
     try:
         import ray
     except ImportError as err:
@@ -309,18 +335,21 @@ def run_ray(runs: list[RunSpec], address: str | None, workers: int, progress: Pr
             raise SweepError(f"cannot start on {where}: {problem}") from err
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(execute)
-        pending = {task.remote(run): run for run in runs}
+        pending = {task.remote(batch): batch for batch in work}
         failures: dict[str, str] = {}
         while pending:
             finished, _ = ray.wait(list(pending), num_returns=1)
             for ref in finished:
-                run = pending.pop(ref)
+                batch = pending.pop(ref)
                 try:
                     ray.get(ref)
-                    progress.run_ended(run.name, True)
-                except Exception as error:  # a failed run is reported, the others go on
-                    failures[run.run_dir] = f"{type(error).__name__}: {error}".splitlines()[0]
-                    progress.run_ended(run.name, False)
+                    error = None
+                except Exception as err:  # a failed batch is reported, the others go on
+                    error = f"{type(err).__name__}: {err}".splitlines()[0]
+                for run in batch:
+                    if error is not None:
+                        failures[run.run_dir] = error
+                    progress.run_ended(run.name, error is None)
         return failures
     finally:
         if started_here:
@@ -379,15 +408,17 @@ def _run_locked(config: SweepConfig, out: Path, progress: bool) -> dict[str, str
         raise SweepError(str(err)) from None
     print(
         f"hel-sweep: {len(runs)} runs in {out}: {states.count('done')} done, {states.count('partial')} to resume, "
-        f"{states.count('new')} new; engine {config.sweep.engine}, {config.sweep.workers} workers",
+        f"{states.count('new')} new; engine {config.sweep.engine}, {config.sweep.workers} workers"
+        + (f", batches of up to {config.sweep.batch} runs" if config.sweep.batch > 1 else ""),
         file=sys.stderr,
     )
     bar = Progress(runs, len(runs) - len(todo), progress)
+    work = batches(todo, config.sweep.batch)
     try:
         if config.sweep.engine == "ray":
-            failures = run_ray(todo, config.sweep.ray_address, config.sweep.workers, bar)
+            failures = run_ray(work, config.sweep.ray_address, config.sweep.workers, bar)
         else:
-            failures = run_local(todo, config.sweep.workers, bar)
+            failures = run_local(work, config.sweep.workers, bar)
     finally:
         bar.close()
     return failures
@@ -411,7 +442,8 @@ def check_sweep(config: SweepConfig) -> None:
         world = World.from_map(base.env.map_file or ENV_IDS[domain][1], slip=base.env.slip)
         if spec.engine == "local" or spec.ray_address is None:
             for explorer in spec.explorers:
-                check_fits(dataclasses.replace(base, agent=explorer), world, at_once, who=f"{explorer} on {name}")
+                runs = at_once * min(spec.batch, spec.seeds)  # a batch holds its runs' memory at once
+                check_fits(dataclasses.replace(base, agent=explorer), world, runs, who=f"{explorer} on {name}")
 
 
 def main(argv: list[str] | None = None) -> int:

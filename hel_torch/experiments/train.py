@@ -462,17 +462,50 @@ def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
         if (run_dir / CONFIG).stat().st_size == 0:  # load_config reads an empty file as all defaults
             raise ConfigError(f"{run_dir / CONFIG}: empty (damaged: a run's config never is); start a new run")
         config = load_config(TrainConfig, run_dir / CONFIG)
+    check_same_map(run_dir, config)
+    trainer = Trainer(config, run_dir)
+    checkpoint = run_dir / CHECKPOINT
+    if checkpoint.exists():
+        trainer.load_state_dict(load_checkpoint(checkpoint))
+    return trainer
+
+
+def check_same_map(run_dir: Path, config: TrainConfig) -> None:
+    """ConfigError if the map the run in ``run_dir`` started on has changed since (a run that explored two maps)."""
     recorded = read_map_digest(run_dir)
     if recorded is not None and recorded != map_digest(config.env.id, config.env.map_file):
         where = config.env.map_file or config.env.id
         raise ConfigError(
             f"{run_dir}: the map of {where} changed since the run started ({MAP_DIGEST}); start a new run"
         )
-    trainer = Trainer(config, run_dir)
-    checkpoint = run_dir / CHECKPOINT
-    if checkpoint.exists():
-        trainer.load_state_dict(load_checkpoint(checkpoint))
-    return trainer
+
+
+def open_runs(configs: list[TrainConfig], run_dirs: list[Path]) -> list[list[Trainer]]:
+    """The runs of ``run_dirs`` (new ones, or killed ones resumed from their checkpoints; ``configs`` as
+    the sweep has them now) as batches of one population each, the runs at the same step together
+    (a batch killed while it wrote its members' checkpoints has some at the newer step)."""
+    states = []
+    for config, run_dir in zip(configs, run_dirs):
+        if (run_dir / CONFIG).is_file():
+            check_same_map(run_dir, config)
+            checkpoint = run_dir / CHECKPOINT
+            states.append(load_checkpoint(checkpoint) if checkpoint.exists() else None)
+        else:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_run_files(run_dir, config)
+            states.append(None)
+    by_step: dict[int, list[int]] = {}
+    for i, state in enumerate(states):
+        by_step.setdefault(0 if state is None else int(state["agent"]["steps"]), []).append(i)
+    batches = []
+    for members in by_step.values():
+        trainers = batch_of_trainers([configs[i] for i in members], [run_dirs[i] for i in members])
+        for trainer, i in zip(trainers, members):
+            if states[i] is not None:
+                trainer.load_state_dict(states[i])
+                states[i] = None  # loaded: its memory may go
+        batches.append(trainers)
+    return batches
 
 
 def _quiet_write_errors(args: threading.ExceptHookArgs) -> None:

@@ -662,7 +662,10 @@ class Population:
         else:  # each member's own (EX2)
             rewards = torch.cat([member.intrinsic(s) for member, s in zip(self.members, per_member)])
         primitive = explore_q(
-            rewards, self.model.next_values(states), self.tries.reshape(-1, N_ACTIONS)[states.numpy()], self.config
+            rewards,
+            self.model.next_values(states, dense_below=0),
+            self.tries.reshape(-1, N_ACTIONS)[states.numpy()],
+            self.config,
         )
         # Each member's options, as columns of its states' rows: (rows of ``states``, column, Q(s, o) of V_member).
         with_options = []

@@ -115,15 +115,17 @@ class TransitionModel(nn.Module):
             self._support[pair, size] = nxt
             self._support_size[pair] = size + 1
 
-    def next_values(self, cells: torch.Tensor):
+    def next_values(self, cells: torch.Tensor, dense_below: int = _DENSE_BELOW):
         """E_P[V(s')|s, a] for every action at a batch of cells, as a function of V over all
         cells: ``v_all [n_cells] -> [B, n_actions]``. The rows of P are computed once, so the
         function can be called for many V (the sweeps of value iteration).
 
-        With one-hot features and a large batch it reads P as its support plus the uniform
-        remainder (module doc); otherwise it is the dense product P @ V. Both are exact.
+        With one-hot features and more than ``dense_below`` cells it reads P as its support plus the
+        uniform remainder (module doc); otherwise it is the dense product P @ V. Both are exact, up
+        to rounding: a population's planning reads the support for any batch, so that a run's
+        numbers do not depend on how many states the runs beside it hold.
         """
-        if self.members == 1 and (not self.features.one_hot or len(cells) <= _DENSE_BELOW):
+        if self.members == 1 and (not self.features.one_hot or len(cells) <= dense_below):
             probs = self.probs_all_actions(cells)
             return lambda v_all: probs @ v_all
         # Global cells (module doc): V_all holds every member's values, member b's at b·n_cells + s'.

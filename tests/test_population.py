@@ -1,0 +1,135 @@
+"""The population engine: B runs stepped as one batched computation give each run's own numbers.
+
+Every table of a population is indexed by global cells b·n + s and each member keeps its own
+generators, so a run's numbers do not depend on the runs beside it: the tests compare them bit for
+bit (model logits, values, counts, final metrics), against the same seeds run on their own.
+"""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import load_config
+from hel_torch.experiments.sweep import SweepConfig, batches, execute, plan_runs
+from hel_torch.experiments.train import Trainer, batch_of_trainers, take_steps_together
+from hel_torch.explorers.agent import Population
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+SMOKE_SWEEP = ROOT / "configs" / "smoke_sweep.yaml"
+# Option updates and re-plans within a few hundred steps, so that every part of the engine runs.
+FAST = ["options.every=150", "planning.every=25", "eval.images=false", "run.progress=false"]
+
+
+def config(agent: str, seed: int, *extra: str) -> TrainConfig:
+    return load_config(TrainConfig, SMOKE, [f"agent={agent}", f"seed={seed}", *FAST, *extra])
+
+
+def fingerprint(trainer: Trainer) -> str:
+    """Everything a run has learned and done, as one digest."""
+    agent = trainer.agent
+    parts = [
+        agent.model.logits.rows.numpy(),
+        agent.values.all_values().numpy(),
+        agent.visits,
+        agent.tries,
+        np.array([trainer.cell, agent.steps, agent.capped_steps, agent.planning_residual]),
+    ]
+    if agent.intrinsic is not None:
+        parts.append(agent.intrinsic_table())
+    for option in agent.options:
+        parts += [option.u.rows.numpy(), option.p.rows.numpy(), option.policy, np.array([option.stats.executions])]
+    return hashlib.sha256(b"".join(np.ascontiguousarray(p).tobytes() for p in parts)).hexdigest()
+
+
+@pytest.mark.parametrize("agent", ["surprise_hel", "count", "ex2", "oracle", "random", "surprise"])
+def test_a_population_gives_each_run_its_own_numbers(agent):
+    seeds = [0, 1, 2]
+    alone = []
+    for seed in seeds:
+        trainer = Trainer(config(agent, seed))
+        trainer.take_steps(400)
+        alone.append(fingerprint(trainer))
+    together = batch_of_trainers([config(agent, seed) for seed in seeds], [None] * len(seeds))
+    take_steps_together(together, 400)
+    assert [fingerprint(t) for t in together] == alone
+    assert len(set(alone)) == len(seeds)  # the seeds really differ
+    if agent in ("surprise_hel", "count"):
+        assert all(
+            len(t.agent.options) > 0 and t.agent.planning_residual == t.agent.planning_residual for t in together
+        )
+
+
+def test_members_share_the_population_tables_as_views():
+    trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1)], [None, None])
+    population = trainers[0].agent.population
+    take_steps_together(trainers, 50)
+    second = trainers[1].agent
+    n = population.world.n_cells
+    assert np.shares_memory(second.model.logits.rows.numpy(), population.model.logits.rows.numpy())
+    assert np.array_equal(second.values.all_values().numpy(), population.values.all_values()[n : 2 * n].numpy())
+    assert np.array_equal(second.tries, population.tries[1]) and second.tries.sum() == 50
+
+
+def test_a_population_refuses_runs_of_different_methods_in_one_line():
+    with pytest.raises(ValueError, match=r"differ in model\.lr .*only seed and run\.\* may"):
+        batch_of_trainers([config("surprise", 0), config("surprise", 1, "model.lr=0.5")], [None, None])
+    world = Trainer(config("surprise", 0)).world
+    with pytest.raises(ValueError, match="needs one-hot features"):
+        Population([config("surprise", s, "model.features=compact") for s in (0, 1)], world)
+
+
+def test_a_member_of_a_larger_population_does_not_learn_alone():
+    trainers = batch_of_trainers([config("surprise", seed) for seed in (0, 1)], [None, None])
+    with pytest.raises(RuntimeError, match="use Population.observe"):
+        trainers[0].agent.observe(trainers[0].cell, 0, trainers[0].cell)
+    with pytest.raises(ValueError, match="every member of the population, in order"):
+        take_steps_together(trainers[::-1], 1)
+
+
+def sweep_runs(out: Path, explorer: str, seeds: int):
+    overrides = [
+        f"sweep.out_dir={out}", f"sweep.seeds={seeds}", f"sweep.explorers=[{explorer}]",
+        "train.run.total_steps=400", "train.run.checkpoint_every=200", "train.eval.every=100",
+        "train.options.every=150", "train.eval.images=false",
+    ]  # fmt: skip
+    return plan_runs(load_config(SweepConfig, SMOKE_SWEEP, overrides))
+
+
+def final_metrics(runs) -> list[dict]:
+    return [json.loads((Path(run.run_dir) / "final_metrics.json").read_text()) for run in runs]
+
+
+def test_a_killed_batch_resumes_exactly_even_with_its_members_at_different_steps(tmp_path):
+    """A batch of three killed after its checkpoints at step 200 goes on from them; one member whose
+    checkpoint is lost starts again alone, as a batch of its own: every run ends as the same runs
+    on their own end."""
+    alone = sweep_runs(tmp_path / "alone", "surprise_hel", 3)
+    for run in alone:
+        execute([run])
+    expected = final_metrics(alone)
+
+    runs = sweep_runs(tmp_path / "batched", "surprise_hel", 3)
+    assert batches(runs, 2) == [runs[:2], runs[2:]]
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_300(name, start, step):
+        if step == 300:
+            raise Killed
+
+    with pytest.raises(Killed):
+        execute(runs, kill_at_300)
+    assert all((Path(run.run_dir) / "checkpoint.pt").exists() for run in runs)
+    assert not any((Path(run.run_dir) / "final_metrics.json").exists() for run in runs)
+    (Path(runs[1].run_dir) / "checkpoint.pt").unlink()  # this one starts over
+    seen = []
+    assert execute(runs, lambda name, start, step: seen.append((name, start, step))) == expected
+    assert final_metrics(runs) == expected
+    starts = {name: start for name, start, _ in seen}
+    assert starts == {runs[0].name: 200, runs[1].name: 0, runs[2].name: 200}
