@@ -114,8 +114,7 @@ class GreedyExplorer(RandomExplorer):
         q = agent.q_values(cells)[0].tolist()
         if options:
             v_all = agent.values.all_values()
-            state_reward = agent.state_rewards()
-            q += [float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options]
+            q += [float(agent.option_q(o, cells)(v_all)[0]) for o in options]
         best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 
@@ -280,6 +279,7 @@ class ExplorationAgent:
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
+        self._q_now: tuple[int, torch.Tensor] | None = None  # Q_int at its cell, for this step's decision
         self.options = OptionSet.from_config(world, config.options, config.planning.gamma)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
@@ -295,25 +295,21 @@ class ExplorationAgent:
 
     # -- acting --------------------------------------------------------------------------------
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
-        """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]``."""
-        return self._primitive_q(cells)(self.values.all_values())
+        """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]`` (:func:`explore_q`;
+        computed by the population, which does it for all deciding members at once in :meth:`Population.act`)."""
+        if self._q_now is not None and len(cells) == 1 and self._q_now[0] == int(cells[0]):
+            return self._q_now[1][None]
+        population = self.population
+        return population.primitive_q(cells + self.index * self.world.n_cells)(population.values.all_values())
 
-    def _primitive_q(self, cells: torch.Tensor):
-        """Q_int(s, a) at a batch of cells as a function of V_all (the model's rows read once).
-
-        With κ = ``planning.trust_visits`` > 0 the model of a pair tried n times is trusted by
-        n / (n + κ), and the rest of its mass leads to the optimistic value initial / (1 − γ) (θ_int^0,
-        what an unvisited state is worth): E[V(s')] = n/(n+κ) E_P[V(s')] + κ/(n+κ) V_opt. A pair
-        tried once has all its learned mass on what happened once (a slip against a doorway, say),
-        and without the doubt the plan forgets that the doorway was ever there."""
-        return explore_q(self.intrinsic(cells), self.model.next_values(cells), self.tries[cells.numpy()], self.config)
-
-    def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor):
+    def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor | None = None):
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
-        ``state_reward`` is r_o for every cell: the intrinsic reward averaged over actions."""
+        ``state_reward`` is r_o for every cell, the intrinsic reward averaged over actions (read
+        at the option's cells if not given)."""
         local = torch.from_numpy(option.local[cells.numpy()])
         around = torch.from_numpy(option.cells)
-        reward = option.u.rows[local] @ state_reward[around]
+        r_o = self.intrinsic(around).mean(1) if state_reward is None else state_reward[around]
+        reward = option.u.rows[local] @ r_o
         p_rows = option.p.rows[local]
         return lambda v_all: reward + p_rows @ v_all[around]
 
@@ -546,8 +542,35 @@ class Population:
             member.start(cell)
 
     def act(self, cells: np.ndarray) -> np.ndarray:
-        """Each member's action at its cell: ``[B]``."""
-        return np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
+        """Each member's action at its cell: ``[B]``. Q_int at the cells of the members that decide
+        now (greedy ones with no option running) is computed for all of them at once."""
+        deciding = [b for b, m in enumerate(self.members) if m.explorer.plans and not m.explorer.stack]
+        if deciding:
+            at = torch.from_numpy(cells[deciding] + np.array(deciding) * self.world.n_cells)
+            q = self.primitive_q(at)(self.values.all_values())
+            for row, b in enumerate(deciding):
+                self.members[b]._q_now = (int(cells[b]), q[row])
+        actions = np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
+        for b in deciding:
+            self.members[b]._q_now = None
+        return actions
+
+    def primitive_q(self, cells: torch.Tensor, dense: bool = True):
+        """:func:`explore_q` at global cells (every member's own r_int, model and counts), as a
+        function of every member's values V_all (:meth:`LinearValues.all_values`). ``dense``: P's rows
+        times V (decisions, a cell per member) or P's support (planning, every replayed state); either
+        way the same for any number of members (:meth:`TransitionModel.next_values`)."""
+        n = self.world.n_cells
+        if self.reward is not None:
+            rewards = self.reward(cells)
+        else:  # each member's own (EX2)
+            member = torch.div(cells, n, rounding_mode="floor")
+            rewards = torch.empty(len(cells), N_ACTIONS)
+            for b in torch.unique(member).tolist():
+                mine = member == b
+                rewards[mine] = self.members[b].intrinsic(cells[mine] - b * n)
+        tries = self.tries.reshape(-1, N_ACTIONS)[cells.numpy()]
+        return explore_q(rewards, self.model.next_values(cells, dense=dense), tries, self.config)
 
     # -- learning ------------------------------------------------------------------------------
     def observe(self, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> np.ndarray:
@@ -657,16 +680,7 @@ class Population:
         per_member = [member.replay.states() for member in self.members]
         states = torch.cat([s + b * n for b, s in enumerate(per_member)])  # global cells
         member_of = torch.repeat_interleave(torch.arange(len(self.members)), torch.tensor([len(s) for s in per_member]))
-        if self.reward is not None:
-            rewards = self.reward(states)
-        else:  # each member's own (EX2)
-            rewards = torch.cat([member.intrinsic(s) for member, s in zip(self.members, per_member)])
-        primitive = explore_q(
-            rewards,
-            self.model.next_values(states, dense_below=0),
-            self.tries.reshape(-1, N_ACTIONS)[states.numpy()],
-            self.config,
-        )
+        primitive = self.primitive_q(states, dense=False)
         # Each member's options, as columns of its states' rows: (rows of ``states``, column, Q(s, o) of V_member).
         with_options = []
         start = 0

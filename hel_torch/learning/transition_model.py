@@ -115,21 +115,24 @@ class TransitionModel(nn.Module):
             self._support[pair, size] = nxt
             self._support_size[pair] = size + 1
 
-    def next_values(self, cells: torch.Tensor, dense_below: int = _DENSE_BELOW):
+    def next_values(self, cells: torch.Tensor, dense: bool | None = None):
         """E_P[V(s')|s, a] for every action at a batch of cells, as a function of V over all
         cells: ``v_all [n_cells] -> [B, n_actions]``. The rows of P are computed once, so the
         function can be called for many V (the sweeps of value iteration).
 
-        With one-hot features and more than ``dense_below`` cells it reads P as its support plus the
-        uniform remainder (module doc); otherwise it is the dense product P @ V. Both are exact, up
-        to rounding: a population's planning reads the support for any batch, so that a run's
-        numbers do not depend on how many states the runs beside it hold.
+        With one-hot features it reads P as its support plus the uniform remainder (module doc),
+        unless ``dense`` (or, if None, the batch has at most 16 cells) asks for the dense product
+        of P's rows with V; other features always take the dense product. Both are exact, up to
+        rounding, and both compute each cell's row alone, so a member's numbers do not depend on
+        the cells of the members beside it; a population takes one path for any batch size.
         """
-        if self.members == 1 and (not self.features.one_hot or len(cells) <= dense_below):
-            probs = self.probs_all_actions(cells)
-            return lambda v_all: probs @ v_all
         # Global cells (module doc): V_all holds every member's values, member b's at b·n_cells + s'.
         member = torch.div(cells, self.n_cells, rounding_mode="floor")
+        if dense is None:
+            dense = len(cells) <= _DENSE_BELOW
+        if dense or not self.features.one_hot:
+            probs = self.probs_all_actions(cells)  # [B, A, n]
+            return lambda v_all: (probs * v_all.view(-1, self.n_cells)[member][:, None, :]).sum(-1)
         offset = (member * self.n_cells)[:, None, None]
         pairs = cells.numpy()[:, None] * self.n_actions + np.arange(self.n_actions)  # [B, A]
         size = self.support_size[pairs]

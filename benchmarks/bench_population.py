@@ -1,0 +1,95 @@
+"""Throughput and memory of the population engine: B runs stepped as one batched computation.
+
+Run: ``python benchmarks/bench_population.py`` (household 10x10, every explorer, B = 1, 10, 100),
+or e.g. ``--agents surprise_hel --sizes 10x10 20x20 --batches 1 16 --steps 500``.
+
+Each (world, explorer, B) runs in a fresh subprocess pinned to one core with one torch thread,
+so its peak RSS is its own: B runs of seeds 0..B-1 take ``--warmup`` steps (not timed: the start
+of a run, when few options exist, is cheaper than its middle), then ``--steps`` timed steps. The
+figure is the aggregate agent steps per second, B x steps / time; its ratio to B = 1 on the same
+world and explorer is what the batching buys (issue 14's target: >= 20x for surprise_hel on
+household 10x10 with B = 100, and B = 100 within 8 GiB).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ENV_IDS = {"10x10": "hel_torch/HouseholdExplore-10x10-v0", "20x20": "hel_torch/HouseholdExplore-20x20-v0"}
+AGENTS = ("surprise_hel", "surprise", "count_hel", "count", "ex2", "random", "oracle")
+# The paper's settings of configs/paper_10x10.yaml (slip 0.2, K = 100, T = 1000).
+SHARED = ["env.slip=0.2", "planning.every=100", "options.every=1000", "eval.images=false", "run.progress=false"]
+
+
+def measure(size: str, agent: str, batch: int, warmup: int, steps: int) -> dict:
+    """One configuration, in this process: aggregate steps/s and peak RSS."""
+    import torch
+
+    from hel_torch.config import TrainConfig
+    from hel_torch.configtools import load_config
+    from hel_torch.experiments.train import batch_of_trainers, take_steps_together
+
+    torch.set_num_threads(1)
+    configs = [
+        load_config(TrainConfig, None, [f"env.id={ENV_IDS[size]}", f"agent={agent}", f"seed={seed}", *SHARED])
+        for seed in range(batch)
+    ]
+    trainers = batch_of_trainers(configs, [None] * batch)
+    take_steps_together(trainers, warmup)
+    clock = time.perf_counter()
+    take_steps_together(trainers, steps)
+    seconds = time.perf_counter() - clock
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
+    return {"sps": batch * steps / seconds, "peak_mib": peak}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", nargs="+", default=["10x10"], choices=sorted(ENV_IDS))
+    parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 10, 100])
+    parser.add_argument("--warmup", type=int, default=1000)
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--cpu", type=int, default=0, help="the core every measurement is pinned to")
+    parser.add_argument("--one", nargs=3, metavar=("SIZE", "AGENT", "B"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one is not None:  # a child: one measurement, printed as JSON
+        size, agent, batch = args.one
+        print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps)))
+        return 0
+    clock = time.perf_counter()
+    print(f"warm-up {args.warmup} steps, then {args.steps} timed steps; one core, one torch thread")
+    print(f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9}")
+    for size in args.sizes:
+        for agent in args.agents:
+            base = None
+            for batch in args.batches:
+                child = [sys.executable, __file__, "--one", size, agent, str(batch)]
+                child += ["--warmup", str(args.warmup), "--steps", str(args.steps)]
+                out = subprocess.run(
+                    ["taskset", "-c", str(args.cpu), *child], capture_output=True, text=True, check=False
+                )
+                if out.returncode != 0:
+                    print(f"{size:>6} {agent:>13} {batch:>4} failed: {out.stderr.strip().splitlines()[-1:]}")
+                    continue
+                row = json.loads(out.stdout.strip().splitlines()[-1])
+                base = row["sps"] if batch == 1 else base
+                ratio = f"{row['sps'] / base:.1f}" if base else "-"
+                print(
+                    f"{size:>6} {agent:>13} {batch:>4} {row['sps']:>9,.0f} {ratio:>6} {row['peak_mib']:>9,.0f}",
+                    flush=True,
+                )
+    print(f"total wall time: {(time.perf_counter() - clock) / 60:.1f} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
