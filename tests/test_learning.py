@@ -90,7 +90,14 @@ def test_gather_path_equals_dense_path(fourrooms):
             lin.sgd_step(cells, grad, lr=0.5)
     probe = torch.arange(n)
     torch.testing.assert_close(models[0].log_probs_all_actions(probe), models[1].log_probs_all_actions(probe))
-    torch.testing.assert_close(models[0].logits.rows, models[1].logits.rows)
+    # The one-hot step is taken on the support (TransitionModel.learn): its logits differ from the dense
+    # step's by one constant per pair, which softmax does not see, and are untouched off the support.
+    shift = (models[0].logits.rows - models[1].logits.rows).view(-1, n)
+    torch.testing.assert_close(shift, shift[:, :1].expand_as(shift), atol=1e-5, rtol=0)
+    untouched = torch.ones(n * 4, n, dtype=torch.bool)
+    for pair in range(n * 4):
+        untouched[pair, models[0].support[pair, : models[0].support_size[pair]]] = False
+    assert (models[0].logits.rows.view(-1, n)[untouched] == 0).all()
     torch.testing.assert_close(lins[0](probe), lins[1](probe))
     torch.testing.assert_close(lins[0](probe), lins[0].dense(probe))
     cells, actions, next_cells = random_batch(fourrooms, 64, seed=99)

@@ -46,6 +46,7 @@ class Part:
     what: str
     bytes: float
     fits: Callable[[float], str]  # bytes this part may take -> the setting that would keep it within them
+    per_process: bool = False  # one for all the runs of a batch (the evaluation, shared), not one per run
 
 
 def run_parts(config: TrainConfig, world: World) -> list[Part]:
@@ -81,11 +82,12 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
     parts = [
         Part(f"transition model ({features})", model_bytes(n), map_fits),
         Part(f"planning ({features}, run.total_steps={config.run.total_steps:,})", planning_bytes(n), map_fits),
-        Part(f"evaluation pass ({n:,} cells)", eval_pass_bytes(n), map_fits),
+        Part(f"evaluation pass ({n:,} cells)", eval_pass_bytes(n), map_fits, per_process=True),
         Part(
             f"evaluation set (eval.samples_per_pair={config.eval.samples_per_pair:,})",
             config.eval.samples_per_pair * eval_per_unit,
             lambda budget: f"eval.samples_per_pair at most {int(budget // eval_per_unit):,}",
+            per_process=True,
         ),
         Part(
             f"replay (replay.capacity={config.replay.capacity:,})",
@@ -114,22 +116,29 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
     return parts
 
 
-def check_fits(config: TrainConfig, world: World, copies: int = 1, who: str = "the run") -> None:
-    """Refuse (ConfigError, one line) a run whose estimated peak memory, times ``copies`` running at once, exceeds
-    the memory available now. Does nothing where the available memory cannot be read."""
+def check_fits(config: TrainConfig, world: World, copies: int = 1, who: str = "the run", members: int = 1) -> None:
+    """Refuse (ConfigError, one line) a run whose estimated peak memory, times ``copies`` processes running at once,
+    each a batch of ``members`` runs (which share one evaluation), exceeds the memory available now. Does nothing
+    where the available memory cannot be read."""
     available = available_memory()
     if available is None:
         return
     parts = run_parts(config, world)
-    need = copies * (BASELINE_BYTES + sum(part.bytes for part in parts))
+
+    def size(part: Part) -> float:
+        return part.bytes if part.per_process else members * part.bytes
+
+    per_process = BASELINE_BYTES + sum(size(part) for part in parts)
+    need = copies * per_process
     if need <= available:
         return
-    biggest = max(parts, key=lambda part: part.bytes)
-    budget = available / copies - BASELINE_BYTES - (sum(part.bytes for part in parts) - biggest.bytes)
+    biggest = max(parts, key=size)
+    budget = (available / copies - (per_process - size(biggest))) / (1 if biggest.per_process else members)
     times = f" ({copies} at once)" if copies > 1 else ""
+    batch = f" in batches of {members}" if members > 1 else ""
     raise ConfigError(
-        f"{who} would need about {_size(need)} of memory{times}, more than the {_size(available)} available; "
-        f"most of it is the {biggest.what}: {_size(biggest.bytes)}; what fits: {biggest.fits(max(budget, 0.0))}"
+        f"{who} would need about {_size(need)} of memory{times}{batch}, more than the {_size(available)} available; "
+        f"most of it is the {biggest.what}: {_size(size(biggest))}; what fits: {biggest.fits(max(budget, 0.0))}"
     )
 
 

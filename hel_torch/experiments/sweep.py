@@ -442,8 +442,8 @@ def check_sweep(config: SweepConfig) -> None:
         world = World.from_map(base.env.map_file or ENV_IDS[domain][1], slip=base.env.slip)
         if spec.engine == "local" or spec.ray_address is None:
             for explorer in spec.explorers:
-                runs = at_once * min(spec.batch, spec.seeds)  # a batch holds its runs' memory at once
-                check_fits(dataclasses.replace(base, agent=explorer), world, runs, who=f"{explorer} on {name}")
+                members = min(spec.batch, spec.seeds)  # a batch holds its runs' memory at once
+                check_fits(dataclasses.replace(base, agent=explorer), world, at_once, f"{explorer} on {name}", members)
 
 
 def main(argv: list[str] | None = None) -> int:

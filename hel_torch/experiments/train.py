@@ -206,9 +206,10 @@ class Trainer:
         *,
         env: gym.Env | None = None,
         agent: ExplorationAgent | None = None,
+        evaluator: ModelEvaluator | None = None,
     ):
-        """One run; ``env`` and ``agent`` (a member of a population, :func:`batch_of_trainers`) are built
-        here unless given."""
+        """One run; ``env``, ``agent`` (a member of a population, :func:`batch_of_trainers`) and the
+        ``evaluator`` (the same for every run of the world) are built here unless given."""
         self.config = config
         self.run_dir = run_dir
         torch.set_num_threads(config.run.threads)
@@ -219,7 +220,9 @@ class Trainer:
             check_fits(config, self.world)  # before the model, the evaluation set and the replay are allocated
             agent = ExplorationAgent(config, self.world)
         self.agent = agent
-        self.evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
+        if evaluator is None:
+            evaluator = ModelEvaluator(self.world, config.eval.samples_per_pair, config.eval.seed)
+        self.evaluator = evaluator
         self.cell, _ = self.env.reset(seed=config.seed)
         self.agent.start(self.cell)
         self.window_surprise = 0.0
@@ -337,11 +340,12 @@ def batch_of_trainers(configs: list[TrainConfig], run_dirs: list[Path | None]) -
     all learning in one batched computation per step (:func:`train_together`)."""
     envs = [make_env(config) for config in configs]
     world = envs[0].unwrapped.world
-    check_fits(configs[0], world, copies=len(configs), who=f"a batch of {len(configs)} runs")
+    check_fits(configs[0], world, members=len(configs), who=f"a batch of {len(configs)} runs")
     torch.set_num_threads(configs[0].run.threads)
     population = Population(configs, world)
+    evaluator = ModelEvaluator(world, configs[0].eval.samples_per_pair, configs[0].eval.seed)  # one set for all
     return [
-        Trainer(config, run_dir, env=env, agent=member)
+        Trainer(config, run_dir, env=env, agent=member, evaluator=evaluator)
         for config, run_dir, env, member in zip(configs, run_dirs, envs, population.members)
     ]
 

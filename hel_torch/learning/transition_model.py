@@ -135,23 +135,7 @@ class TransitionModel(nn.Module):
             return lambda v_all: (probs * v_all.view(-1, self.n_cells)[member][:, None, :]).sum(-1)
         offset = (member * self.n_cells)[:, None, None]
         pairs = cells.numpy()[:, None] * self.n_actions + np.arange(self.n_actions)  # [B, A]
-        size = self.support_size[pairs]
-        width = max(int(size.max()), 1)
-        support = self.support[pairs, :width]  # [B, A, k], −1 padded
-        # One off-support cell of each pair: the smallest cell not on it (one of 0..k is not).
-        candidates = np.arange(min(width + 1, self.n_cells))
-        other = (support[..., None] == candidates).any(-2).argmin(-1)  # [B, A]
-        rows = self.logits.rows.view(-1, self.n_cells)
-        pairs_t = torch.from_numpy(pairs)
-        on_support = torch.from_numpy(support >= 0)
-        index = torch.from_numpy(support).clamp(min=0)
-        z = rows[pairs_t[..., None], index].masked_fill(~on_support, -torch.inf)  # [B, A, k]
-        z_other = rows[pairs_t, torch.from_numpy(other)]  # the logit every off-support cell shares
-        off_support = torch.from_numpy(self.n_cells - size).to(z.dtype)
-        top = torch.maximum(z.max(-1).values, z_other)
-        log_normaliser = top + (torch.exp(z - top[..., None]).sum(-1) + off_support * torch.exp(z_other - top)).log()
-        p = torch.exp(z - log_normaliser[..., None])  # 0 off the support (z = −inf)
-        per_other = torch.exp(z_other - log_normaliser)
+        index, on_support, p, per_other, _ = (torch.from_numpy(a) for a in self._on_support(pairs))
 
         def expected(v_all: torch.Tensor) -> torch.Tensor:
             v_support = v_all[index + offset] * on_support
@@ -159,6 +143,29 @@ class TransitionModel(nn.Module):
             return (p * v_support).sum(-1) + per_other * (total - v_support.sum(-1))
 
         return expected
+
+    def _on_support(self, pairs: np.ndarray):
+        """P of one-hot pairs (any shape ``[...]``) read from their supports, as numpy arrays (small
+        batches cost less there than as tensors): the support cells ``index [..., k]`` (0 where
+        padded), the mask ``on_support``, P on them ``p`` (0 where padded), the probability
+        ``per_other`` of each off-support cell, and ``off_support`` (how many there are)."""
+        size = self.support_size[pairs]
+        width = max(int(size.max()), 1)
+        support = self.support[pairs, :width]  # [..., k], −1 padded
+        # One off-support cell of each pair: the smallest cell not on it (one of 0..k is not).
+        candidates = np.arange(min(width + 1, self.n_cells))
+        other = (support[..., None] == candidates).any(-2).argmin(-1)  # [...]
+        rows = self.logits.rows.view(-1, self.n_cells).numpy()
+        on_support = support >= 0
+        index = np.maximum(support, 0)
+        z = np.where(on_support, rows[pairs[..., None], index], -np.inf)  # [..., k]
+        z_other = rows[pairs, other]  # the logit every off-support cell shares
+        off_support = (self.n_cells - size).astype(np.float32)
+        top = np.maximum(z.max(-1), z_other)
+        log_normaliser = top + np.log(np.exp(z - top[..., None]).sum(-1) + off_support * np.exp(z_other - top))
+        p = np.exp(z - log_normaliser[..., None])  # 0 off the support (z = −inf)
+        per_other = np.exp(z_other - log_normaliser)
+        return index, on_support, p, per_other, off_support
 
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""
@@ -209,17 +216,20 @@ class TransitionModel(nn.Module):
 
         The gradient of −log softmax(z)[s'] w.r.t. the block's logits z is softmax(z) − e_{s'}.
         It is averaged per (feature, action), as :meth:`FeatureLinear.sgd_step` does per feature.
+
+        With one-hot features the step is taken on the support alone: off the support the gradient
+        is the same softmax share P_other at every cell, so the step there lowers every off-support
+        logit by η P_other; adding η P_other to the whole block instead (softmax does not change when
+        a constant is added to all its logits) leaves those logits where they are and moves each
+        support logit by −η (P(k) − f(k)) + η P_other, f(k) the share of the pair's samples that went
+        to k. P after the step is the dense step's, and the cost is the support's, not n_cells.
         """
+        if self.logits.features.one_hot:
+            return self._learn_on_support(cells, actions, next_cells)
         grad = torch.softmax(self._block_logits(cells, actions), -1)  # becomes softmax(z) − e_{s'} below
         target = next_cells[:, None]
         log_likelihood = grad.gather(1, target)[:, 0].log().clamp(min=self.log_floor)
         grad.scatter_add_(1, target, torch.full(target.shape, -1.0))
-        if self.logits.features.one_hot:  # only the batch's blocks are written
-            pair = cells * self.n_actions + actions
-            self._add_support(pair.numpy(), next_cells.numpy())
-            per_sample = torch.bincount(pair).to(grad.dtype).index_select(0, pair)  # a pair's samples share its step
-            self.logits.rows.view(-1, self.n_cells).index_add_(0, pair, grad / per_sample[:, None], alpha=-self.lr)
-            return log_likelihood
         blocks = self.logits.rows.view(-1, self.n_actions, self.n_cells)
         phi = self.features.encode(cells)
         for a in torch.unique(actions).tolist():
@@ -228,6 +238,23 @@ class TransitionModel(nn.Module):
             step = phi_a.t() @ grad[mask] / phi_a.sum(0).clamp(min=1.0)[:, None]
             blocks[:, a, :] -= self.lr * step
         return log_likelihood
+
+    def _learn_on_support(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
+        pair = (cells * self.n_actions + actions).numpy()
+        next_np = next_cells.numpy()
+        self._add_support(pair, next_np)  # first: each sample's next cell is then on its pair's support
+        pairs, sample_pair, per_pair = np.unique(pair, return_inverse=True, return_counts=True)
+        index, on_support, p, per_other, off_support = self._on_support(pairs)
+        slot = (self._support[pairs[sample_pair], : index.shape[1]] == next_np[:, None]).argmax(1)
+        log_likelihood = np.maximum(np.log(p[sample_pair, slot]), self.log_floor)
+        share = np.zeros_like(p)  # f(k): the share of the pair's samples that went to k
+        np.add.at(share, (sample_pair, slot), (1.0 / per_pair[sample_pair]).astype(p.dtype))
+        shift = np.where(off_support > 0, per_other, 0.0).astype(p.dtype)  # no off-support cell: the plain step
+        step = self.lr * (share - p + shift[:, None])
+        rows = self.logits.rows.view(-1, self.n_cells).numpy()
+        where = np.broadcast_to(pairs[:, None], index.shape)
+        rows[where[on_support], index[on_support]] += step[on_support]  # distinct (pair, cell) entries
+        return torch.from_numpy(log_likelihood.astype(np.float32))
 
     # What a checkpoint needs beyond the logits (nn.Module puts it in ``state_dict``).
     def get_extra_state(self) -> dict:
