@@ -9,6 +9,7 @@ sweep:
   domains: [hel_torch/HouseholdExplore-10x10-v0]
   seeds: 100
   workers: 2
+  batch: 25          # runs of one explorer stepping together as one population (the batched engine)
   out_dir: runs/paper_10x10_literal
 train:
   env:

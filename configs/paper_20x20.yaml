@@ -7,6 +7,7 @@ sweep:
   domains: [hel_torch/HouseholdExplore-20x20-v0]
   seeds: 100
   workers: 2
+  batch: 10          # runs of one explorer stepping together as one population (the batched engine)
   out_dir: runs/paper_20x20
 train:
   env:

@@ -7,6 +7,7 @@ sweep:
   domains: [hel_torch/DeadEnds-v0]
   seeds: 100
   workers: 2
+  batch: 25          # runs of one explorer stepping together as one population (the batched engine)
   out_dir: runs/paper_deadends
 train:
   env:

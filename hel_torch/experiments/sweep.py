@@ -181,11 +181,14 @@ def _differences(a: object, b: object, prefix: str = "") -> list[str]:
 
 
 def batches(runs: list[RunSpec], size: int) -> list[list[RunSpec]]:
-    """``runs`` in batches of at most ``size`` runs of one explorer on one domain, in the sweep's order."""
+    """``runs`` in batches of at most ``size`` runs of one explorer on one domain: the first batch of every
+    explorer, then the second of every explorer, ..., so that a sweep stopped early has the same seeds of
+    every explorer, as it does run by run."""
     groups: dict[tuple[str, str], list[RunSpec]] = {}
     for run in runs:
         groups.setdefault((run.domain, run.explorer), []).append(run)
-    return [group[i : i + size] for group in groups.values() for i in range(0, len(group), size)]
+    chunks = [[group[i : i + size] for i in range(0, len(group), size)] for group in groups.values()]
+    return [chunk[k] for k in range(max(map(len, chunks), default=0)) for chunk in chunks if k < len(chunk)]
 
 
 def execute(runs: list[RunSpec], report: Callable[[str, int, int], None] | None = None) -> list[dict]:
