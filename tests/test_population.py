@@ -75,6 +75,23 @@ def test_members_share_the_population_tables_as_views():
     assert np.array_equal(second.tries, population.tries[1]) and second.tries.sum() == 50
 
 
+def test_a_members_checkpoint_holds_its_own_rows_only(tmp_path):
+    """A member's tables are views of the population's: its checkpoint must copy its rows, not
+    save the storage of all members (25 members made every checkpoint 25 times too large)."""
+    alone = Trainer(config("surprise", 0), tmp_path / "alone")
+    together = batch_of_trainers(
+        [config("surprise", seed) for seed in range(4)], [tmp_path / f"m{i}" for i in range(4)]
+    )
+    for t in [alone, *together]:
+        t.run_dir.mkdir()
+    alone.take_steps(50)
+    take_steps_together(together, 50)
+    alone.checkpoint()
+    together[2].checkpoint()
+    single, member = ((t.run_dir / "checkpoint.pt").stat().st_size for t in (alone, together[2]))
+    assert member < 1.2 * single
+
+
 def test_a_population_refuses_runs_of_different_methods_in_one_line():
     with pytest.raises(ValueError, match=r"differ in model\.lr .*only seed and run\.\* may"):
         batch_of_trainers([config("surprise", 0), config("surprise", 1, "model.lr=0.5")], [None, None])

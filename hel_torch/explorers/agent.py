@@ -1,6 +1,8 @@
 """The exploring agent: model learning, exploration rewards, options and exploration values.
 
-One :class:`ExplorationAgent` per run. What it learns from a step is the same for every
+One :class:`ExplorationAgent` per run, a member of a :class:`Population` of runs of one explorer
+on one world that learn as one batched computation (the engine; a run on its own is a population
+of one). What it learns from a step is the same for every
 explorer (Alg. 1 line 4: the transition model learns every step; options are discovered and
 learned alike); the explorer (``EXPLORERS``) only says which exploration reward drives it and
 decides what to do next:
@@ -338,23 +340,23 @@ class ExplorationAgent:
           the untrained model, log n_cells; an area with no sampled transition reads that too.
         """
         measure = self.config.options.area_measure
-        if measure == "untried":
-            per_cell, weight = (self.tries == 0).mean(1), None
-        elif measure == "reward":
-            per_cell, weight = self.state_rewards().numpy(), None
-        else:
-            unvisited = self.visits == 0
-            per_cell = self.area_surprise_sum + unvisited * self.unknown_surprise
-            weight = self.area_surprise_count + unvisited
-        rc = self.world.cell_rc
         out = np.empty(len(cells))
-        for i, cell in enumerate(cells):
-            near = np.abs(rc - rc[cell]).sum(1) <= self.config.options.area_radius
-            if weight is None:
+        areas = [self.population.area(cell) for cell in cells]
+        if measure == "untried":
+            for i, near in enumerate(areas):
+                out[i] = (self.tries[near] == 0).mean(1).mean()
+            return out
+        if measure == "reward":
+            per_cell = self.state_rewards().numpy()
+            for i, near in enumerate(areas):
                 out[i] = per_cell[near].mean()
-            else:
-                count = weight[near].sum()
-                out[i] = per_cell[near].sum() / count if count else self.unknown_surprise
+            return out
+        unvisited = self.visits == 0
+        per_cell = self.area_surprise_sum + unvisited * self.unknown_surprise
+        weight = self.area_surprise_count + unvisited
+        for i, near in enumerate(areas):
+            count = weight[near].sum()
+            out[i] = per_cell[near].sum() / count if count else self.unknown_surprise
         return out
 
     def act(self, cell: int) -> int:
@@ -424,9 +426,10 @@ class ExplorationAgent:
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {
-            "model": self.model.state_dict(),
-            "intrinsic": None if self.intrinsic is None else self.intrinsic.state_dict(),
-            "values": self.values.state_dict(),
+            # Its rows of the population's tables are views: torch.save would write the whole tables.
+            "model": _own(self.model.state_dict()),
+            "intrinsic": None if self.intrinsic is None else _own(self.intrinsic.state_dict()),
+            "values": _own(self.values.state_dict()),
             "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state,
             "seen_next": {f"{s},{a}": dict(nxt) for (s, a), nxt in self.seen_next.items()},
@@ -497,6 +500,7 @@ class Population:
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
+        self._areas: dict[tuple[int, int], np.ndarray] = {}  # (cell, radius) -> its area (:meth:`area`)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -535,6 +539,16 @@ class Population:
 
     def __len__(self) -> int:
         return len(self.members)
+
+    def area(self, cell: int) -> np.ndarray:
+        """The cells within ``options.area_radius`` steps (Manhattan) of ``cell``, sorted: the area of
+        Alg. 2 line 4 (computed once per cell, for every member)."""
+        radius = self.config.options.area_radius
+        near = self._areas.get((cell, radius))
+        if near is None:
+            rc = self.world.cell_rc
+            near = self._areas[cell, radius] = np.flatnonzero(np.abs(rc - rc[cell]).sum(1) <= radius)
+        return near
 
     # -- acting --------------------------------------------------------------------------------
     def start(self, cells: np.ndarray) -> None:
@@ -710,6 +724,11 @@ class Population:
         largest = torch.zeros(len(self.members)).scatter_reduce(0, member_of, errors, "amax", include_self=False)
         for member, residual in zip(self.members, largest.tolist()):
             member.planning_residual = residual
+
+
+def _own(state: dict) -> dict:
+    """A module's state dict with every tensor copied out of the storage it may share."""
+    return {key: value.clone() if isinstance(value, torch.Tensor) else value for key, value in state.items()}
 
 
 def _check_same_method(configs: list[TrainConfig]) -> None:
