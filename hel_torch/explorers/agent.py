@@ -116,7 +116,8 @@ class GreedyExplorer(RandomExplorer):
         q = agent.q_values(cells)[0].tolist()
         if options:
             v_all = agent.values.all_values()
-            q += [float(agent.option_q(o, cells)(v_all)[0]) for o in options]
+            state_reward = agent.state_rewards() if len(options) > 1 else None  # r_o read once for all of them
+            q += [float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options]
         best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 

@@ -110,13 +110,16 @@ class IntrinsicReward(nn.Module):
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
         the α used, float64 arrays."""
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
-        cells_t, actions_t = torch.from_numpy(cells), torch.from_numpy(actions)
-        r = self(cells_t)[torch.arange(len(cells)), actions_t].double().numpy()
+        if self.features.one_hot:  # read and written in numpy: a few pairs a step
+            rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
+            r = np.clip(rows[cells, actions] + bias[actions], self.floor, self.initial).astype(np.float64)
+        else:
+            r = self(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].double().numpy()
         a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
         step = a * log_m  # Eq. 10
         step -= self.decay * (r + step)  # the visits rule: (1 − δ)(r + α log m) − r in all
-        if self.features.one_hot:  # φ(s) = e_s: the tabular rule
-            self.table.rows.index_put_((cells_t, actions_t), torch.from_numpy(step).float(), accumulate=True)
+        if self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
+            rows[cells, actions] += step.astype(np.float32)
         else:
             for cell, action, change in zip(cells.tolist(), actions.tolist(), step.tolist()):
                 if change:

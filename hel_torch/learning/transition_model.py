@@ -36,6 +36,12 @@ from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 _DENSE_BELOW = 16
 
 
+def _logsumexp(x: np.ndarray) -> np.ndarray:
+    """log Σ exp over the last axis, ``x`` float32 with at least one finite entry per row."""
+    top = x.max(-1)
+    return top + np.log(np.exp(x - top[..., None]).sum(-1))
+
+
 class TransitionModel(nn.Module):
     def __init__(
         self,
@@ -186,9 +192,15 @@ class TransitionModel(nn.Module):
     def log_masses(self, cells: torch.Tensor, actions: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
         """log Σ_{s' in seen[i]} P(s'|s_i, a_i) for a batch of pairs: ``[B]``; ``seen`` is ``[B, k]``
         next cells, −1 padded (Eq. 10's log m(s, a))."""
-        logits = self._block_logits(cells, actions)
-        on_seen = logits.gather(1, seen.clamp(min=0)).masked_fill(seen < 0, -torch.inf)
-        return torch.logsumexp(on_seen, 1) - torch.logsumexp(logits, 1)
+        if not self.features.one_hot:
+            logits = self._block_logits(cells, actions)
+            on_seen = logits.gather(1, seen.clamp(min=0)).masked_fill(seen < 0, -torch.inf)
+            return torch.logsumexp(on_seen, 1) - torch.logsumexp(logits, 1)
+        # One-hot: the pairs' rows read in numpy (a few pairs a step: cheaper than as tensors).
+        logits = self.logits.rows.view(-1, self.n_cells).numpy()[(cells * self.n_actions + actions).numpy()]
+        seen_np = seen.numpy()
+        on_seen = np.where(seen_np >= 0, np.take_along_axis(logits, np.maximum(seen_np, 0), 1), -np.inf)
+        return torch.from_numpy(_logsumexp(on_seen) - _logsumexp(logits))
 
     def log_prob(self, cells: torch.Tensor, actions: torch.Tensor, next_cells: torch.Tensor) -> torch.Tensor:
         """log P(s'|s, a): ``[B]``, floored."""
