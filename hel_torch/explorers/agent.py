@@ -115,9 +115,7 @@ class GreedyExplorer(RandomExplorer):
         cells = torch.tensor([cell])
         q = agent.q_values(cells)[0].tolist()
         if options:
-            v_all = agent.values.all_values()
-            state_reward = agent.state_rewards() if len(options) > 1 else None  # r_o read once for all of them
-            q += [float(agent.option_q(o, cells, state_reward)(v_all)[0]) for o in options]
+            q += agent.option_values_at(cell, options)
         best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 
@@ -283,6 +281,7 @@ class ExplorationAgent:
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         self._q_now: tuple[int, torch.Tensor] | None = None  # Q_int at its cell, for this step's decision
+        self._options_now: tuple[int, dict[str, float]] | None = None  # and each available option's
         self.options = OptionSet.from_config(world, config.options, config.planning.gamma)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
@@ -315,6 +314,14 @@ class ExplorationAgent:
         reward = option.u.rows[local] @ r_o
         p_rows = option.p.rows[local]
         return lambda v_all: reward + p_rows @ v_all[around]
+
+    def option_values_at(self, cell: int, options: list[Option]) -> list[float]:
+        """Q_int(cell, o) of each of ``options`` (available at ``cell``), as :meth:`Population.act`
+        computes them for all deciding members at once."""
+        if self._options_now is None or self._options_now[0] != cell:
+            self.population.option_values_now([self.index], np.array([cell]), {self.index: options})
+        values = self._options_now[1]
+        return [values[o.name] for o in options]
 
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) for every cell: r_int(s, ·) averaged over actions, ``[n_cells]``."""
@@ -565,10 +572,39 @@ class Population:
             q = self.primitive_q(at)(self.values.all_values())
             for row, b in enumerate(deciding):
                 self.members[b]._q_now = (int(cells[b]), q[row])
+            with_options = [b for b in deciding if self.members[b].uses_options]
+            available = {b: self.members[b].available_options(int(cells[b])) for b in with_options}
+            self.option_values_now(with_options, cells[with_options], available)
         actions = np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
         for b in deciding:
-            self.members[b]._q_now = None
+            self.members[b]._q_now = self.members[b]._options_now = None
         return actions
+
+    def option_values_now(self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]) -> None:
+        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every option ``available[b]`` at member b's
+        cell, kept for its decision (``_options_now``): one computation per option name, whose local
+        cells are the same for every member, each member's row summed alone."""
+        n = self.world.n_cells
+        groups: dict[str, list[tuple[int, int, Option]]] = {}
+        for b, cell in zip(members, cells.tolist()):
+            self.members[b]._options_now = (cell, {})
+            for option in available[b]:
+                groups.setdefault(option.name, []).append((b, cell, option))
+        if not groups:
+            return
+        using = sorted({b for pairs in groups.values() for b, _, _ in pairs})
+        r_o = torch.zeros(len(self.members), n)  # r_int averaged over actions, of the members that need it
+        for b in using:
+            r_o[b] = self.members[b].state_rewards()
+        v_members = self.values.all_values().view(-1, n)
+        for name, pairs in groups.items():
+            around = torch.from_numpy(pairs[0][2].cells)
+            u = torch.stack([o.u.rows[o.local[cell]] for _, cell, o in pairs])
+            p = torch.stack([o.p.rows[o.local[cell]] for _, cell, o in pairs])
+            rows = torch.tensor([b for b, _, _ in pairs])
+            values = (u * r_o[rows][:, around]).sum(-1) + (p * v_members[rows][:, around]).sum(-1)
+            for (b, _, _), value in zip(pairs, values.tolist()):
+                self.members[b]._options_now[1][name] = value
 
     def primitive_q(self, cells: torch.Tensor, dense: bool = True):
         """:func:`explore_q` at global cells (every member's own r_int, model and counts), as a
