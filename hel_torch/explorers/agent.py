@@ -318,9 +318,10 @@ class ExplorationAgent:
     def option_values_at(self, cell: int, options: list[Option]) -> list[float]:
         """Q_int(cell, o) of each of ``options`` (available at ``cell``), as :meth:`Population.act`
         computes them for all deciding members at once."""
-        if self._options_now is None or self._options_now[0] != cell:
-            self.population.option_values_now([self.index], np.array([cell]), {self.index: options})
-        values = self._options_now[1]
+        if self._options_now is not None and self._options_now[0] == cell:  # this step's, from Population.act
+            return [self._options_now[1][o.name] for o in options]
+        self.population.option_values_now([self.index], np.array([cell]), {self.index: options})
+        values, self._options_now = self._options_now[1], None  # computed for this call only
         return [values[o.name] for o in options]
 
     def state_rewards(self) -> torch.Tensor:
