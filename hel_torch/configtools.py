@@ -87,6 +87,21 @@ def to_dict(obj: Any) -> dict[str, Any]:
     return dataclasses.asdict(obj)
 
 
+def to_flat_dict(obj: Any) -> dict[str, Any]:
+    """The config as one level of dotted keys, ``{"model.lr": 1.0, ...}``."""
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, tree: dict) -> None:
+        for key, value in tree.items():
+            if isinstance(value, dict):
+                walk(f"{prefix}{key}.", value)
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk("", to_dict(obj))
+    return flat
+
+
 def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
     """Turn ``["model.lr=0.5", "agent=random"]`` into ``{"model": {"lr": 0.5}, "agent": "random"}``.
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
@@ -73,6 +74,28 @@ def test_members_share_the_population_tables_as_views():
     assert np.shares_memory(second.model.logits.rows.numpy(), population.model.logits.rows.numpy())
     assert np.array_equal(second.values.all_values().numpy(), population.values.all_values()[n : 2 * n].numpy())
     assert np.array_equal(second.tries, population.tries[1]) and second.tries.sum() == 50
+
+
+def test_decisions_value_each_option_as_the_plan_does():
+    """The values Population.act computes for the options available to all deciding members at once
+    (one computation per option name) are Q_int(s, o) as the plan computes it, member by member."""
+    trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1, 2)], [None] * 3)
+    take_steps_together(trainers, 400)
+    population = trainers[0].agent.population
+    checked = 0
+    for cell in range(population.world.n_cells):
+        members = [b for b, m in enumerate(population.members) if m.available_options(cell)]
+        available = {b: population.members[b].available_options(cell) for b in members}
+        population.option_values_now(members, np.full(len(members), cell), available)
+        for b in members:
+            member = population.members[b]
+            got = [member._options_now[1][o.name] for o in available[b]]
+            cells = torch.tensor([cell])
+            want = [float(member.option_q(o, cells)(member.values.all_values())[0]) for o in available[b]]
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+            checked += len(want)
+            member._options_now = None
+    assert checked > 10
 
 
 def test_a_members_checkpoint_holds_its_own_rows_only(tmp_path):

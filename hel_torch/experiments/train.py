@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 import hel_torch  # noqa: F401  (registers the environments)
 from hel_torch.config import TrainConfig
-from hel_torch.configtools import ConfigError, load_config, to_dict
+from hel_torch.configtools import ConfigError, load_config, to_dict, to_flat_dict
 from hel_torch.envs import BUILTIN_MAPS, ENV_IDS, MapError, world_name
 from hel_torch.envs.gridmap import builtin_map_path
 from hel_torch.envs.render import draw_policy, draw_world
@@ -115,17 +115,7 @@ def fresh_directory(base: Path) -> Path:
 
 def flat_config(config: TrainConfig) -> dict[str, object]:
     """The config as ``{"model.lr": 1.0, ...}``."""
-    flat: dict[str, object] = {}
-
-    def walk(prefix: str, tree: dict) -> None:
-        for key, value in tree.items():
-            if isinstance(value, dict):
-                walk(f"{prefix}{key}.", value)
-            else:
-                flat[f"{prefix}{key}"] = value
-
-    walk("", to_dict(config))
-    return flat
+    return to_flat_dict(config)
 
 
 def hparams_markdown(config: TrainConfig) -> str:
@@ -352,9 +342,11 @@ def batch_of_trainers(configs: list[TrainConfig], run_dirs: list[Path | None]) -
 
 def take_steps_together(trainers: list[Trainer], steps: int) -> None:
     """``steps`` steps of every run of one population (``trainers``: all its members, in order)."""
-    population = trainers[0].agent.population
-    if [t.agent for t in trainers] != population.members:
-        raise ValueError("take_steps_together needs the trainers of every member of the population, in order")
+    _step(trainers, _population_of(trainers), steps)
+
+
+def _step(trainers: list[Trainer], population: Population, steps: int) -> None:
+    """:func:`take_steps_together` once the trainers are known to be the population's members."""
     generative = population.members[0].explorer.generative
     for _ in range(steps):
         actions = population.act(np.array([t.cell for t in trainers]))
@@ -370,6 +362,13 @@ def take_steps_together(trainers: list[Trainer], steps: int) -> None:
             t.cell = next_cell
 
 
+def _population_of(trainers: list[Trainer]) -> Population:
+    population = trainers[0].agent.population
+    if [t.agent for t in trainers] != population.members:
+        raise ValueError("stepping a population needs the trainers of every member of the population, in order")
+    return population
+
+
 def train_together(
     trainers: list[Trainer], on_eval: Callable[[Trainer, int], None] | None = None
 ) -> list[dict[str, float]]:
@@ -379,6 +378,7 @@ def train_together(
     for t in trainers:
         if t.run_dir is None:
             raise ValueError("Trainer.train writes a run: give Trainer a run_dir, or use start_run(config)")
+    population = _population_of(trainers)
     steps = {t.step for t in trainers}
     if len(steps) > 1:
         raise ValueError(f"the runs of one population must be at the same step, not {sorted(steps)}")
@@ -410,7 +410,7 @@ def train_together(
     )
     clock, clock_step = time.perf_counter(), first.step
     while first.step < cfg.total_steps:
-        take_steps_together(trainers, 1)
+        _step(trainers, population, 1)
         bar.update(1)
         step = first.step
         if step % first.config.eval.every == 0 or step == cfg.total_steps:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from hel_torch.config import TrainConfig
-from hel_torch.configtools import to_dict
+from hel_torch.configtools import to_flat_dict
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
 from hel_torch.learning.features import make_features
@@ -678,13 +678,16 @@ class Population:
         match = rows == next_cells[:, None]
         known = match.any(1)
         if not (known | (rows < 0).any(1)).all():  # a pair with more distinct next states than slots
-            width = self.seen_cells.shape[1]
-            self.seen_cells = np.pad(self.seen_cells, ((0, 0), (0, width)), constant_values=-1)
-            self.seen_counts = np.pad(self.seen_counts, ((0, 0), (0, width)))
+            self._widen(2 * self.seen_cells.shape[1])
             return self._see(pairs, next_cells)
         slot = np.where(known, match.argmax(1), (rows < 0).argmax(1))
         self.seen_cells[pairs, slot] = next_cells
         self.seen_counts[pairs, slot] += 1
+
+    def _widen(self, width: int) -> None:
+        extra = ((0, 0), (0, max(width - self.seen_cells.shape[1], 0)))
+        self.seen_cells = np.pad(self.seen_cells, extra, constant_values=-1)
+        self.seen_counts = np.pad(self.seen_counts, extra)
 
     def count_seen(self, index: int, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> None:
         """Count each s' as seen from (s, a) by member ``index`` (what :meth:`observe` does for every member)."""
@@ -716,12 +719,11 @@ class Population:
         """Member ``index``'s seen next states from :meth:`seen_by_pair`'s form (a checkpoint)."""
         rows = self._member_pairs(index)
         self.seen_cells[rows], self.seen_counts[rows] = -1, 0
-        offset = rows.start
+        self._widen(max(map(len, seen.values()), default=0))
         for (s, a), nexts in seen.items():
-            for next_cell, count in nexts.items():
-                pair = np.array([offset + s * N_ACTIONS + a])
-                self._see(pair, np.array([next_cell]))
-                self.seen_counts[pair, self.seen_cells[pair[0]].tolist().index(next_cell)] += count - 1
+            pair = rows.start + s * N_ACTIONS + a
+            self.seen_cells[pair, : len(nexts)] = list(nexts)
+            self.seen_counts[pair, : len(nexts)] = list(nexts.values())
 
     @torch.no_grad()
     def plan(self) -> None:
@@ -773,17 +775,7 @@ def _check_same_method(configs: list[TrainConfig]) -> None:
     """Members of one population may differ in ``seed`` and ``run.*`` (where and how long) only."""
 
     def method(config: TrainConfig) -> dict[str, object]:
-        flat: dict[str, object] = {}
-
-        def walk(prefix: str, tree: dict) -> None:
-            for key, value in tree.items():
-                if isinstance(value, dict):
-                    walk(f"{prefix}{key}.", value)
-                elif key != "seed" and not prefix.startswith("run."):
-                    flat[prefix + key] = value
-
-        walk("", to_dict(config))
-        return flat
+        return {k: v for k, v in to_flat_dict(config).items() if k != "seed" and not k.startswith("run.")}
 
     first = method(configs[0])
     for config in configs[1:]:

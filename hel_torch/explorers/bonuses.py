@@ -47,7 +47,7 @@ class CountBonus(nn.Module):
         return self.beta * self.counts[cells].clamp(min=1).to(torch.float32).rsqrt()
 
     def observe(self, cell: int, action: int, next_cell: int) -> None:
-        self.counts[cell, action] += 1
+        self.observe_many(np.array([cell]), np.array([action]), np.array([next_cell]))
 
     def observe_many(self, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> None:
         """:meth:`observe` of many transitions at once."""
