@@ -140,6 +140,17 @@ def sweep_runs(out: Path, explorer: str, seeds: int):
     return plan_runs(load_config(SweepConfig, SMOKE_SWEEP, overrides))
 
 
+def test_batches_go_seed_block_by_seed_block_over_the_explorers(tmp_path):
+    """Batches hold one explorer each, and the first batch of every explorer comes before the second
+    of any, so that a sweep stopped early has the same seeds of every explorer."""
+    overrides = [f"sweep.out_dir={tmp_path}", "sweep.seeds=3", "sweep.explorers=[count,random]"]
+    runs = plan_runs(load_config(SweepConfig, SMOKE_SWEEP, overrides))
+    work = batches(runs, 2)
+    assert [[(r.explorer, r.seed) for r in batch] for batch in work] == [
+        [("count", 0), ("count", 1)], [("random", 0), ("random", 1)], [("count", 2)], [("random", 2)]
+    ]  # fmt: skip
+
+
 def final_metrics(runs) -> list[dict]:
     return [json.loads((Path(run.run_dir) / "final_metrics.json").read_text()) for run in runs]
 

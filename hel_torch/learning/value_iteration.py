@@ -37,7 +37,6 @@ class LinearValues(nn.Module):
         if members > 1 and not features.one_hot:
             raise ValueError("values of several members need one-hot features (model.features=onehot)")
         self.features = features if members == 1 else OneHotFeatures(members * features.dim)
-        self.initial_value = initial_value
         self.theta = FeatureLinear(self.features, 1)
         with torch.no_grad():
             self.theta.rows.fill_(initial_value / features.active)  # V(s) = initial_value everywhere
