@@ -274,8 +274,8 @@ class ExplorationAgent:
         self.rng = np.random.default_rng(config.seed + 2)
         self.visits = population.visits[index]
         self.tries = population.tries[index]  # how often each pair was taken
-        self.surprise_sum = np.zeros(n)
-        self.surprise_count = np.zeros(n, dtype=np.int64)
+        self.surprise_sum = population.surprise_sum[index]
+        self.surprise_count = population.surprise_count[index]
         self.steps = 0
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
@@ -505,6 +505,10 @@ class Population:
         self.values = LinearValues(self.features, initial_value=optimistic, members=b)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
+        self.surprise_sum = np.zeros((b, n))  # each member's surprise summed by cell it left, and how often
+        self.surprise_count = np.zeros((b, n), dtype=np.int64)
+        self.is_subgoal = np.zeros(n, dtype=bool)  # where an option may be discovered
+        self.is_subgoal[list(world.subgoals.values())] = True
         # The distinct next states seen from each global pair (g·A + a), −1 padded, and how often each.
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
@@ -653,18 +657,20 @@ class Population:
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
         first_try = self.tries[rows, cells, actions] == 1
-        for member, cell, action, next_cell, s, first in zip(
-            self.members, cells.tolist(), actions.tolist(), next_cells.tolist(), surprise.tolist(), first_try.tolist()
+        self.surprise_sum[rows, cells] += surprise
+        self.surprise_count[rows, cells] += 1
+        at_subgoal = self.is_subgoal[next_cells]
+        for member, cell, action, next_cell, first, subgoal in zip(
+            self.members, cells.tolist(), actions.tolist(), next_cells.tolist(), first_try.tolist(), at_subgoal.tolist()
         ):
             if isinstance(member.intrinsic, Ex2Bonus):
                 member.intrinsic.observe(cell, action, next_cell)
-            member.surprise_sum[cell] += s
-            member.surprise_count[cell] += 1
             member.steps += 1
             if first:
                 member.last_first_try = member.steps
             if member.uses_options:
-                member.options.discover(next_cell)
+                if subgoal:
+                    member.options.discover(next_cell)
                 if member.steps % member.config.options.every == 0:
                     member.options.update(member.model, member.tries, member.replay.transitions())
             member.explorer.after_step(member, next_cell)
