@@ -124,7 +124,7 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
         assert n.sum() == 3000
     cell = next(c for c in range(agent.world.n_cells) if agent.available_options(c))
     option = agent.available_options(cell)[0]
-    q_option = float(agent.option_q(option, torch.tensor([cell]), agent.state_rewards())(agent.values.all_values())[0])
+    q_option = agent.option_values_at(cell, [option])[0]
     # V(s) = max over choices, up to what the last value-iteration sweep still moved
     assert math.isfinite(q_option) and q_option <= agent.values.all_values()[cell] + agent.planning_residual + 1e-6
 

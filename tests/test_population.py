@@ -77,22 +77,37 @@ def test_members_share_the_population_tables_as_views():
 
 
 def test_decisions_value_each_option_as_the_plan_does():
-    """The values Population.act computes for the options available to all deciding members at once
-    (one computation per option name) are Q_int(s, o) as the plan computes it, member by member."""
+    """The values Population.act computes for the options available to the deciding members (one
+    computation per option name) and those of the plan's linear map of V (every member's options at
+    every state, one sparse product a sweep) are both Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int,
+    member by member (computed here row by row from the option's tables)."""
     trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1, 2)], [None] * 3)
     take_steps_together(trainers, 400)
     population = trainers[0].agent.population
+    n = population.world.n_cells
+    every_cell = [torch.arange(n) for _ in population.members]
+    rows, constant, slot, cell, weight = population._option_map(every_cell)
+    v_all = population.values.all_values()
+    in_plan = constant.index_add(0, slot, weight * v_all[cell])
+    plan_values = {}  # (member, cell) -> the plan's values of the options there, in option order
+    for row, value in zip(rows.tolist(), in_plan.tolist()):
+        plan_values.setdefault(divmod(row, n), []).append(value)
     checked = 0
-    for cell in range(population.world.n_cells):
-        members = [b for b, m in enumerate(population.members) if m.available_options(cell)]
-        available = {b: population.members[b].available_options(cell) for b in members}
-        population.option_values_now(members, np.full(len(members), cell), available)
+    for s in range(n):
+        members = [b for b, m in enumerate(population.members) if m.available_options(s)]
+        available = {b: population.members[b].available_options(s) for b in members}
+        population.option_values_now(members, np.full(len(members), s), available)
         for b in members:
             member = population.members[b]
+            r_o = member.intrinsic(torch.arange(n)).mean(1)
+            v = member.values.all_values()
+            want = []
+            for o in available[b]:
+                local = o.local[s]
+                want.append(float(o.u.rows[local] @ r_o[o.cells] + o.p.rows[local] @ v[o.cells]))
             got = [member._options_now[1][o.name] for o in available[b]]
-            cells = torch.tensor([cell])
-            want = [float(member.option_q(o, cells)(member.values.all_values())[0]) for o in available[b]]
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+            np.testing.assert_allclose(sorted(plan_values[b, s]), sorted(want), rtol=1e-5, atol=1e-4)
             checked += len(want)
             member._options_now = None
     assert checked > 10

@@ -304,17 +304,6 @@ class ExplorationAgent:
         population = self.population
         return population.primitive_q(cells + self.index * self.world.n_cells)(population.values.all_values())
 
-    def option_q(self, option: Option, cells: torch.Tensor, state_reward: torch.Tensor | None = None):
-        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5), as a function of V_all;
-        ``state_reward`` is r_o for every cell, the intrinsic reward averaged over actions (read
-        at the option's cells if not given)."""
-        local = torch.from_numpy(option.local[cells.numpy()])
-        around = torch.from_numpy(option.cells)
-        r_o = self.intrinsic(around).mean(1) if state_reward is None else state_reward[around]
-        reward = option.u.rows[local] @ r_o
-        p_rows = option.p.rows[local]
-        return lambda v_all: reward + p_rows @ v_all[around]
-
     def option_values_at(self, cell: int, options: list[Option]) -> list[float]:
         """Q_int(cell, o) of each of ``options`` (available at ``cell``), as :meth:`Population.act`
         computes them for all deciding members at once."""
@@ -349,24 +338,21 @@ class ExplorationAgent:
           the untrained model, log n_cells; an area with no sampled transition reads that too.
         """
         measure = self.config.options.area_measure
-        out = np.empty(len(cells))
         areas = [self.population.area(cell) for cell in cells]
+        near, starts = np.concatenate(areas), np.cumsum([0] + [len(area) for area in areas[:-1]])
+
+        def area_sums(per_cell: np.ndarray) -> np.ndarray:
+            return np.add.reduceat(per_cell[near], starts)
+
         if measure == "untried":
-            for i, near in enumerate(areas):
-                out[i] = (self.tries[near] == 0).mean(1).mean()
-            return out
+            untried = (self.tries == 0).sum(1)
+            return area_sums(untried) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
-            per_cell = self.state_rewards().numpy()
-            for i, near in enumerate(areas):
-                out[i] = per_cell[near].mean()
-            return out
+            return area_sums(self.state_rewards().double().numpy()) / np.array([len(area) for area in areas])
         unvisited = self.visits == 0
-        per_cell = self.area_surprise_sum + unvisited * self.unknown_surprise
-        weight = self.area_surprise_count + unvisited
-        for i, near in enumerate(areas):
-            count = weight[near].sum()
-            out[i] = per_cell[near].sum() / count if count else self.unknown_surprise
-        return out
+        count = area_sums(self.area_surprise_count + unvisited)
+        total = area_sums(self.area_surprise_sum + unvisited * self.unknown_surprise)
+        return np.where(count > 0, total / np.maximum(count, 1), self.unknown_surprise)
 
     def act(self, cell: int) -> int:
         return self.explorer.act(self, cell)
@@ -585,31 +571,78 @@ class Population:
             self.members[b]._q_now = self.members[b]._options_now = None
         return actions
 
-    def option_values_now(self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]) -> None:
-        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every option ``available[b]`` at member b's
-        cell, kept for its decision (``_options_now``): one computation per option name, whose local
-        cells are the same for every member, each member's row summed alone."""
+    def state_rewards(self) -> torch.Tensor:
+        """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``
+        (one read of the population's table; EX2's bonus is each member's own)."""
         n = self.world.n_cells
-        groups: dict[str, list[tuple[int, int, Option]]] = {}
+        if self.reward is not None:
+            return self.reward(torch.arange(len(self.members) * n)).mean(1).view(-1, n)
+        return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
+
+    @staticmethod
+    def option_blocks(queries: dict[str, list[tuple[int, Option, np.ndarray]]]) -> list[tuple]:
+        """The rows of U^o φ(s) and P^o φ(s) that Q_int(s, o) needs, one block per option name (whose
+        local cells L^o are the same for every member): ``queries[name]`` lists (member b, its option,
+        the global-to-member cells s where it is asked). Each block is (member of each row ``[R]``,
+        U rows ``[R, |L|]``, P rows ``[R, |L|]``, the cells of L^o ``[|L|]``), rows in query order."""
+        blocks = []
+        for pairs in queries.values():
+            u = torch.cat([o.u.rows[torch.from_numpy(o.local[cells])] for _, o, cells in pairs])
+            p = torch.cat([o.p.rows[torch.from_numpy(o.local[cells])] for _, o, cells in pairs])
+            member = torch.from_numpy(np.concatenate([np.full(len(cells), b) for b, _, cells in pairs]))
+            blocks.append((member, u, p, torch.from_numpy(pairs[0][1].cells)))
+        return blocks
+
+    def option_values_now(self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]) -> None:
+        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option ``available[b]`` at
+        member b's cell, kept for its decision (``_options_now``): one computation per option name."""
+        queries: dict[str, list[tuple[int, Option, np.ndarray]]] = {}
         for b, cell in zip(members, cells.tolist()):
             self.members[b]._options_now = (cell, {})
             for option in available[b]:
-                groups.setdefault(option.name, []).append((b, cell, option))
-        if not groups:
+                queries.setdefault(option.name, []).append((b, option, np.array([cell])))
+        if not queries:
             return
-        using = sorted({b for pairs in groups.values() for b, _, _ in pairs})
-        r_o = torch.zeros(len(self.members), n)  # r_int averaged over actions, of the members that need it
-        for b in using:
-            r_o[b] = self.members[b].state_rewards()
-        v_members = self.values.all_values().view(-1, n)
-        for name, pairs in groups.items():
-            around = torch.from_numpy(pairs[0][2].cells)
-            u = torch.stack([o.u.rows[o.local[cell]] for _, cell, o in pairs])
-            p = torch.stack([o.p.rows[o.local[cell]] for _, cell, o in pairs])
-            rows = torch.tensor([b for b, _, _ in pairs])
-            values = (u * r_o[rows][:, around]).sum(-1) + (p * v_members[rows][:, around]).sum(-1)
+        r_o, v = self.state_rewards(), self.values.all_values().view(len(self.members), -1)
+        for (name, pairs), (member, u, p, around) in zip(queries.items(), self.option_blocks(queries)):
+            values = (u * r_o[member][:, around]).sum(-1) + (p * v[member][:, around]).sum(-1)
             for (b, _, _), value in zip(pairs, values.tolist()):
                 self.members[b]._options_now[1][name] = value
+
+    def _option_map(self, per_member: list[torch.Tensor]) -> tuple[torch.Tensor, ...] | None:
+        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every member's options at every state of
+        the plan where they are available (``per_member[b]``: member b's replayed cells; the plan's
+        rows are them in member order), as a linear map of V_all: the rows of its (state, option)
+        slots, the constant part r_oᵀ U^o φ(s) of each, and P^o φ(s)'s entries at the cells where
+        the option can end as (slot, global cell, weight). Built once a plan, applied every sweep
+        (:meth:`plan`); None without options."""
+        n = self.world.n_cells
+        r_o = None
+        rows, constant, entries = [], [], []
+        start = slots = 0
+        for b, (member, states) in enumerate(zip(self.members, per_member)):
+            states = states.numpy()
+            for option in member.options if member.uses_options else []:
+                at = np.flatnonzero(option.available_at(states))
+                if not len(at):
+                    continue
+                if r_o is None:
+                    r_o = self.state_rewards()
+                local = torch.from_numpy(option.local[states[at]])
+                around = torch.from_numpy(option.cells)
+                rows.append(torch.from_numpy(start + at))
+                constant.append((option.u.rows @ r_o[b, around])[local])
+                # P^o φ(s) is 0 wherever the option cannot end (most of L^o): only those columns.
+                ends = torch.from_numpy(np.flatnonzero((option.p.rows.numpy() != 0).any(0)))
+                weight = option.p.rows[:, ends][local]  # [R, E]
+                slot = torch.arange(slots, slots + len(at))[:, None].expand_as(weight)
+                entries.append((slot.flatten(), (b * n + around[ends]).repeat(len(at)), weight.flatten()))
+                slots += len(at)
+            start += len(states)
+        if not rows:
+            return None
+        slot, cell, weight = (torch.cat(parts) for parts in zip(*entries))
+        return torch.cat(rows), torch.cat(constant), slot, cell, weight
 
     def primitive_q(self, cells: torch.Tensor, dense: bool = True):
         """:func:`explore_q` at global cells (every member's own r_int, model and counts), as a
@@ -735,36 +768,23 @@ class Population:
     def plan(self) -> None:
         """Update every member's exploration policy by gradient value iteration over its replayed
         states, over primitives and (for explorers with options) the learned options available at
-        each state: one Jacobi sweep over all members' states at once (Alg. 2 lines 11–18)."""
+        each state: one Jacobi sweep over all members' states at once (Alg. 2 lines 11–18), every
+        member's options as one linear map of the values (:meth:`_option_map`)."""
         p, n = self.config.planning, self.world.n_cells
         per_member = [member.replay.states() for member in self.members]
         states = torch.cat([s + b * n for b, s in enumerate(per_member)])  # global cells
         member_of = torch.repeat_interleave(torch.arange(len(self.members)), torch.tensor([len(s) for s in per_member]))
         primitive = self.primitive_q(states, dense=False)
-        # Each member's options, as columns of its states' rows: (rows of ``states``, column, Q(s, o) of V_member).
-        with_options = []
-        start = 0
-        for b, (member, cells) in enumerate(zip(self.members, per_member)):
-            column = 0
-            state_reward = member.state_rewards() if member.uses_options and len(member.options) else None
-            for option in member.options if member.uses_options else []:
-                at = torch.from_numpy(option.available_at(cells.numpy()))
-                if at.any():
-                    rows = start + torch.nonzero(at)[:, 0]
-                    with_options.append((rows, column, b, member.option_q(option, cells[at], state_reward)))
-                    column += 1
-            start += len(cells)
-        width = 1 + max((column for _, column, _, _ in with_options), default=-1)
+        options = self._option_map(per_member)
 
         def q_of_values(v_all: torch.Tensor) -> torch.Tensor:
             q = primitive(v_all)
-            if not with_options:
+            if options is None:
                 return q
-            extra = torch.full((len(states), width), -torch.inf)
-            v_members = v_all.view(-1, n)
-            for rows, column, b, option_q in with_options:
-                extra[rows, column] = option_q(v_members[b])
-            return torch.cat([q, extra], 1)
+            rows, constant, slot, cell, weight = options
+            q_options = constant.index_add(0, slot, weight * v_all[cell])  # Q_int(s, o) of every slot
+            best = torch.full((len(states),), -torch.inf).scatter_reduce_(0, rows, q_options, "amax")
+            return torch.cat([q, best[:, None]], 1)  # the sweep's target is the max over all choices
 
         errors = self.values.sweep_errors(states, q_of_values, p.lr, p.iterations)
         largest = torch.zeros(len(self.members)).scatter_reduce(0, member_of, errors, "amax", include_self=False)

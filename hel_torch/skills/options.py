@@ -190,7 +190,7 @@ class Option:
     def available_at(self, cells: np.ndarray) -> np.ndarray:
         """:meth:`available` for many cells: a boolean mask."""
         local = self.local[cells]
-        return (local >= 0) & self.startable[local.clip(min=0)]
+        return (local >= 0) & self.startable[local]  # local = −1 (outside L^o) reads the last cell's, masked
 
     def terminates(self, cell: int) -> bool:
         """β^o(cell) = 1: at the goal, outside I^o, or where the option knows no way to its goal."""
@@ -424,9 +424,10 @@ class OptionSet:
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
             usable = self.usable_inside(option)
             inner = [self._inner_successors(option, c) for c in usable]
-            primitives = self._primitive_successors(option, model)
-            if replayed is not None:
-                primitives = self._replayed(option, replayed, primitives)
+            if replayed is None:
+                primitives = self._primitive_successors(option, model)
+            else:
+                primitives = self._replayed(option, replayed, model)
             planned = primitives if tries is None else self._doubted(option, primitives, tries)
             self._plan(option, planned + inner)
             option.inner = [c.name for c in usable]
@@ -437,27 +438,30 @@ class OptionSet:
         trust = visit_trust(tries[option.cells[option.states.numpy()]], self.trust_visits)  # [S, 4]
         return [Successors(s.cells, s.weights * trust[:, a, None], s.available) for a, s in enumerate(primitives)]
 
-    def _primitive_successors(self, option: Option, model: TransitionModel) -> list[Successors]:
-        """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells.
+    def _primitive_successors(
+        self, option: Option, model: TransitionModel, need: np.ndarray | None = None
+    ) -> list[Successors]:
+        """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells, at
+        the acting states where ``need`` (``[S]`` bool; all if None; the others get no successors).
 
         Not renormalised: what the model puts elsewhere, or outside L^o, is mass the option
         cannot count on, so an untrained pair (P near uniform) is worth almost nothing to it.
         """
-        global_states = torch.from_numpy(option.cells[option.states.numpy()])
+        where = torch.arange(len(option.states)) if need is None else torch.from_numpy(np.flatnonzero(need))
+        global_states = torch.from_numpy(option.cells[option.states[where].numpy()])
         local = torch.from_numpy(option.local)
-        per_action = [[] for _ in range(N_ACTIONS)]
+        k = min(self.k, self.world.n_cells)
+        cells = torch.zeros(N_ACTIONS, len(option.states), k, dtype=torch.int64)
+        weights = torch.zeros(N_ACTIONS, len(option.states), k)
         for start in range(0, len(global_states), _CHUNK):
             probs = model.probs_all_actions(global_states[start : start + _CHUNK])  # [c, A, n]
-            top = probs.topk(min(self.k, probs.shape[-1]), dim=-1)
+            top = probs.topk(k, dim=-1)
             idx = local[top.indices]
-            w = top.values.masked_fill(idx < 0, 0.0)
-            for a in range(N_ACTIONS):
-                per_action[a].append((idx[:, a].clamp(min=0), w[:, a]))
-        everywhere = torch.ones(len(global_states), dtype=torch.bool)
-        return [
-            Successors(torch.cat([i for i, _ in parts]), self.gamma * torch.cat([w for _, w in parts]), everywhere)
-            for parts in per_action
-        ]
+            rows = where[start : start + _CHUNK]
+            cells[:, rows] = idx.clamp(min=0).transpose(0, 1)
+            weights[:, rows] = top.values.masked_fill(idx < 0, 0.0).transpose(0, 1)
+        everywhere = torch.ones(len(option.states), dtype=torch.bool)
+        return [Successors(cells[a], self.gamma * weights[a], everywhere) for a in range(N_ACTIONS)]
 
     def _inner_successors(self, outer: Option, inner: Option) -> Successors:
         """P^c φ(s) and U^c φ(s) of an inner option c, in the outer option's local cells."""
@@ -543,7 +547,7 @@ class OptionSet:
         stops = torch.zeros(shape).index_put_(tuple(where), weights * beta, accumulate=True)
         self._td(option, occupancy, continues, stops)
 
-    def _replayed(self, option: Option, replayed: Counts, primitives: list[Successors]) -> list[Successors]:
+    def _replayed(self, option: Option, replayed: Counts, model: TransitionModel) -> list[Successors]:
         """Intra-option, off-policy (Sutton, Precup & Singh 1999): every replayed transition
         (s, a, s') from an acting state s is a step of any option whose policy takes a at s,
         whoever was acting; its TD target is Eqs. 19–20 with the sampled s' (one successor of
@@ -557,7 +561,7 @@ class OptionSet:
         hel-check-options: options planned in the model, with options.trust_visits = 1, took 5–75%
         more steps than the optimal option for their goal; planned in the replay without that
         doubt, the default run's took 0.8–2.4% more).
-        Pairs without a replayed transition keep the model's successors."""
+        Pairs without a replayed transition keep the model's successors (computed for those only)."""
         s, a, s2, n = replayed
         local, local_next = option.local[s], option.local[s2]
         row_of = np.full(option.size, -1)
@@ -565,22 +569,26 @@ class OptionSet:
         row = row_of[local.clip(min=0)]
         keep = (local >= 0) & (row >= 0) & (local_next >= 0)
         row, a, local_next, n = row[keep], a[keep], local_next[keep], n[keep]
-        out = []
-        for action, model_succ in enumerate(primitives):
+        by_action = []
+        for action in range(N_ACTIONS):
             mine = a == action
-            if not mine.any():
+            order = np.argsort(row[mine], kind="stable")
+            by_action.append((row[mine][order], local_next[mine][order], n[mine][order]))
+        has_data = np.stack([np.bincount(r, minlength=len(option.states)) > 0 for r, _, _ in by_action])
+        primitives = self._primitive_successors(option, model, need=~has_data.all(0))
+        out = []
+        for model_succ, (r, nxt, cnt) in zip(primitives, by_action):
+            if not len(r):
                 out.append(model_succ)
                 continue
-            order = np.argsort(row[mine], kind="stable")
-            r, nxt, cnt = row[mine][order], local_next[mine][order], n[mine][order]
             distinct = np.bincount(r, minlength=len(option.states))  # next states per row
             total = np.bincount(r, weights=cnt, minlength=len(option.states))
             slot = np.arange(len(r)) - np.searchsorted(r, r)  # position of each next state within its row
             pad = (0, max(int(distinct.max()), model_succ.cells.shape[1]) - model_succ.cells.shape[1])
             cells = nn.functional.pad(model_succ.cells, pad).clone()
             weights = nn.functional.pad(model_succ.weights, pad).clone()
-            has_data = torch.from_numpy(distinct > 0)
-            cells[has_data], weights[has_data] = 0, 0.0
+            rows_with_data = torch.from_numpy(distinct > 0)
+            cells[rows_with_data], weights[rows_with_data] = 0, 0.0
             cells[r, slot] = torch.from_numpy(nxt)
             weights[r, slot] = torch.from_numpy(self.gamma * cnt / total[r]).float()
             out.append(Successors(cells, weights, model_succ.available))
