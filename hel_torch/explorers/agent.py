@@ -318,7 +318,7 @@ class ExplorationAgent:
         return self.intrinsic(torch.arange(self.world.n_cells)).mean(1)
 
     def available_options(self, cell: int) -> list[Option]:
-        return [o for o in self.options if o.available(cell)] if self.uses_options else []
+        return self.options.available(cell) if self.uses_options else []
 
     def area_surprise(self, cells: list[int]) -> np.ndarray:
         """How little the model knows the area around each of ``cells`` (Alg. 2 l. 4): the cells

@@ -129,7 +129,18 @@ class FeatureLinear(nn.Module):
         """The same numbers by an explicit matmul with φ (the reference for the gather path)."""
         return self.linear(self.features.encode(cells))
 
-    def sgd_step(self, cells: torch.Tensor, grad_out: torch.Tensor, lr: float) -> None:
+    def sgd_step(
+        self, cells: torch.Tensor, grad_out: torch.Tensor, lr: float, columns: torch.Tensor | None = None
+    ) -> None:
+        """The step for the samples at ``cells`` with output gradients ``grad_out``; ``columns``, if
+        given, are the outputs ``grad_out`` holds (one-hot features, no bias: the others' gradient is 0)."""
+        if columns is not None:
+            if not self.features.one_hot or self.linear.bias is not None:
+                raise ValueError("sgd_step: columns needs one-hot features and no bias")
+            per_sample = 1.0 / self.features.counts(cells)[cells]
+            step = (grad_out * per_sample[:, None]) * -lr
+            self.rows.index_put_((cells[:, None], columns[None, :]), step, accumulate=True)
+            return
         if self.features.one_hot:
             per_sample = 1.0 / self.features.counts(cells)[cells]
             self.rows.index_add_(0, cells, grad_out * per_sample[:, None], alpha=-lr)

@@ -41,12 +41,20 @@ def uom_targets(
         continues: ``[B, d]`` C, dense or sparse COO: row b holds w(s')(1 − β(s')) at each
             successor s' (w = γ·P(s'|s_t, a) for a primitive; γ for one sampled s', as in
             Eqs. 19–20).
-        stops: ``[B, d]`` B: w(s') β(s') at each successor s'.
-        u_rows, p_rows: ``[d, d]`` current U φ(s') and P φ(s') for every s' (detached).
+        stops: ``[B, e]`` B: w(s') β(s') at each successor s', in P's columns.
+        u_rows: ``[d, d]`` current U φ(s') for every s' (detached).
+        p_rows: ``[d, e]`` current P φ(s') for every s' (detached): all d columns, or only the e
+            where the option can end (P is 0 in the others, and so is its target).
     """
     d = u_rows.shape[1]
-    if occupancy.shape[1] != d or continues.shape != stops.shape or p_rows.shape != u_rows.shape:
-        raise ValueError("uom_targets: shapes must be [B, d], [B, d], [B, d], [d, d] and [d, d]")
+    if (
+        occupancy.shape[1] != d
+        or continues.shape != (occupancy.shape[0], d)
+        or u_rows.shape != (d, d)
+        or p_rows.shape[0] != d
+        or stops.shape != (occupancy.shape[0], p_rows.shape[1])
+    ):
+        raise ValueError("uom_targets: shapes must be [B, d], [B, d], [B, e], [d, d] and [d, e]")
     u_target = occupancy + continues @ u_rows
     p_target = continues @ p_rows + stops
     return u_target.detach(), p_target.detach()

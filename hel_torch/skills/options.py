@@ -357,6 +357,7 @@ class OptionSet:
         self.model_learning = model_learning
         self.call_within = call_within
         self.options: dict[str, Option] = {}
+        self._available: dict[int, list[Option]] = {}  # cell -> options that may start there, until they change
 
     @classmethod
     def from_config(cls, world: World, config: OptionsConfig, gamma: float) -> OptionSet:
@@ -372,10 +373,19 @@ class OptionSet:
     def __iter__(self):
         return iter(self.options.values())
 
+    def available(self, cell: int) -> list[Option]:
+        """The options that may start at ``cell`` (:meth:`Option.available`), in order of discovery;
+        looked up once per cell between updates (where they may start changes only in :meth:`update`)."""
+        found = self._available.get(cell)
+        if found is None:
+            found = self._available[cell] = [o for o in self.options.values() if o.available(cell)]
+        return found
+
     def discover(self, cell: int) -> Option | None:
         """Create the option of the subgoal at ``cell`` on its first visit (Alg. 1 lines 5–8)."""
         for name, goal in self.world.subgoals.items():
             if goal == cell and name not in self.options:
+                self._available.clear()
                 self.options[name] = Option(self.world, name, self.radius)
                 return self.options[name]
         return None
@@ -421,6 +431,7 @@ class OptionSet:
         if self.model_learning == "replayed" and transitions is None:
             raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
         replayed = None if self.model_learning == "simulated" else _count_transitions(*transitions)
+        self._available.clear()
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
             usable = self.usable_inside(option)
             inner = [self._inner_successors(option, c) for c in usable]
@@ -545,7 +556,10 @@ class OptionSet:
         shape = (len(states), option.size)
         continues = torch.sparse_coo_tensor(where, weights * (1 - beta), shape, check_invariants=True).coalesce()
         stops = torch.zeros(shape).index_put_(tuple(where), weights * beta, accumulate=True)
-        self._td(option, occupancy, continues, stops)
+        # P^o is 0 in every column where the option never ends (most of L^o: the TD target there is
+        # C·0 + 0), so its TD runs on the others only: where a step stops or P^o already has mass.
+        ends = np.flatnonzero((stops.numpy() != 0).any(0) | (option.p.rows.numpy() != 0).any(0))
+        self._td(option, occupancy, continues, stops[:, ends], torch.from_numpy(ends))
 
     def _replayed(self, option: Option, replayed: Counts, model: TransitionModel) -> list[Successors]:
         """Intra-option, off-policy (Sutton, Precup & Singh 1999): every replayed transition
@@ -594,8 +608,11 @@ class OptionSet:
             out.append(Successors(cells, weights, model_succ.available))
         return out
 
-    def _td(self, option: Option, occupancy: torch.Tensor, continues: torch.Tensor, stops: torch.Tensor) -> None:
-        """Semi-gradient TD sweeps (Eqs. 19–20 as :func:`uom_targets`), warm-started from the last
+    def _td(
+        self, option: Option, occupancy: torch.Tensor, continues: torch.Tensor, stops: torch.Tensor, ends: torch.Tensor
+    ) -> None:
+        """Semi-gradient TD sweeps (Eqs. 19–20 as :func:`uom_targets`; P^o in its columns ``ends``,
+        where ``stops`` holds the steps' stopping weights), warm-started from the last
         update, until the residual max_s |target − current| over the acting states, relative to
         the largest |target| entry, is at most ``model_tolerance`` for both U^o and P^o (or
         ``model_iterations`` sweeps). With η = 1 a sweep is one Jacobi step of the linear system
@@ -612,21 +629,21 @@ class OptionSet:
             return largest(error) / scale if scale > 0 else 0.0
 
         for sweep in range(self.model_iterations + 1):
-            u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows)
-            u_error, p_error = option.u.rows[states] - u_target, option.p.rows[states] - p_target
+            u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows[:, ends])
+            u_error, p_error = option.u.rows[states] - u_target, option.p.rows[states[:, None], ends] - p_target
             option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
                 break
             option.u.sgd_step(states, u_error, self.lr)
-            option.p.sgd_step(states, p_error, self.lr)
+            option.p.sgd_step(states, p_error, self.lr, columns=ends)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {name: option.state_dict() for name, option in self.options.items()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.options = {}
+        self.options, self._available = {}, {}
         for name, option_state in state.items():
             option = Option(self.world, name, self.radius)
             option.load_state_dict(option_state)
