@@ -25,3 +25,4 @@ train:
   run:
     total_steps: 40000
     checkpoint_every: 20000
+    keep_checkpoint: false   # about 375 MB a run: a finished run keeps its events and final_metrics.json only

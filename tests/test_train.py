@@ -84,6 +84,15 @@ def test_smoke_run_writes_events_config_checkpoint(smoke_run):
     assert final["step"] == 600 and final["model/accuracy"] == pytest.approx(accuracy[-1], rel=1e-6)
 
 
+def test_a_run_that_keeps_no_checkpoint_deletes_it_once_it_has_ended(tmp_path):
+    hel_train("--config", SMOKE, f"run.out_dir={tmp_path}", "run.progress=false", "run.keep_checkpoint=false",
+              "run.total_steps=400", "run.checkpoint_every=200")  # fmt: skip
+    run = only_run(tmp_path)
+    assert {"config.yaml", "final_metrics.json"} <= {p.name for p in run.iterdir()}
+    assert not (run / "checkpoint.pt").exists()
+    assert json.loads((run / "final_metrics.json").read_text())["step"] == 400
+
+
 def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
     from tensorboard.plugins.custom_scalar import layout_pb2
     from tensorboard.plugins.hparams import plugin_data_pb2
@@ -359,7 +368,7 @@ def test_a_run_killed_before_its_final_metrics_ends_with_the_same_numbers(smoke_
     path = run / "final_metrics.json"
     expected = json.loads(path.read_text())
     assert expected["intrinsic/surprise"] > 0
-    {"missing": path.unlink, "empty": lambda: path.write_bytes(b""), "garbage": lambda: path.write_text("{\"st")}[
+    {"missing": path.unlink, "empty": lambda: path.write_bytes(b""), "garbage": lambda: path.write_text('{"st')}[
         final
     ]()
     hel_train("--resume", run)

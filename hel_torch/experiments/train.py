@@ -436,6 +436,8 @@ def train_together(
         writer.close()
         metrics = {**(t.last_metrics or t.metrics()), "step": t.step}
         atomic_write_text(t.run_dir / FINAL_METRICS, json.dumps(metrics, indent=2) + "\n")
+        if not t.config.run.keep_checkpoint:  # the run is finished: nothing will resume from it
+            (t.run_dir / CHECKPOINT).unlink(missing_ok=True)
         finals.append(metrics)
     return finals
 
