@@ -58,6 +58,7 @@ household 10x10), and the policy changes between updates, so they would never ca
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,12 +104,13 @@ class OptionStats:
 class Successors:
     """What one choice does from each state the option acts in (``S`` of them): the ``K`` most
     likely successor cells (local) with their weights, where the choice is available, and for an
-    inner option its discounted occupancy U^c φ(s) in local cells (φ(s) for a primitive)."""
+    inner option its discounted occupancy U^c φ(s) in local cells at the states asked (φ(s) for a
+    primitive), read only where the policy calls it."""
 
     cells: torch.Tensor  # [S, K]
     weights: torch.Tensor  # [S, K]
     available: torch.Tensor  # [S] bool
-    occupancy: torch.Tensor | None = None  # [S, |L|]
+    occupancy: Callable[[torch.Tensor], torch.Tensor] | None = None  # rows [R] of S -> [R, |L|]
 
 
 def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -476,21 +478,26 @@ class OptionSet:
 
     def _inner_successors(self, outer: Option, inner: Option) -> Successors:
         """P^c φ(s) and U^c φ(s) of an inner option c, in the outer option's local cells."""
-        into_outer = torch.from_numpy(outer.local[inner.cells])
+        into_outer = torch.from_numpy(outer.local[inner.cells])  # c's cells all lie in L^outer (I^c ⊂ I^outer)
         states_global = outer.cells[outer.states.numpy()]
-        usable = torch.from_numpy(inner.available_at(states_global))
-        rows = torch.from_numpy(inner.local[states_global[usable.numpy()]])
-        at = torch.nonzero(usable)[:, 0]
-        p_rows = torch.zeros(len(states_global), outer.size)
-        u_rows = torch.zeros(len(states_global), outer.size)
-        p_rows[at[:, None], into_outer[None, :]] = inner.p.rows[rows]
-        u_rows[at[:, None], into_outer[None, :]] = inner.u.rows[rows]
+        usable = inner.available_at(states_global)
+        at = torch.from_numpy(np.flatnonzero(usable))
+        rows = torch.from_numpy(inner.local[states_global[usable]])
         # Every cell where P^c puts mass, not only the ``successors`` most likely: a cut would drop
         # mass that the outer option's V_o and U^o then never see. Where the replay holds c's pairs
         # its rows end at its goal alone; where the model fills in, they spread thinly.
-        width = max(int((p_rows > 0).sum(1).max()), 1) if len(p_rows) else 1
-        top = p_rows.topk(width, dim=-1)
-        return Successors(top.indices, top.values.clamp(min=0.0), usable, occupancy=u_rows)
+        ends = torch.from_numpy(np.flatnonzero((inner.p.rows.numpy() > 0).any(0)))
+        cells = torch.zeros(len(states_global), max(len(ends), 1), dtype=torch.int64)
+        weights = torch.zeros(len(states_global), max(len(ends), 1))
+        cells[at, : len(ends)] = into_outer[ends]
+        weights[at, : len(ends)] = inner.p.rows[:, ends][rows].clamp(min=0.0)
+
+        def occupancy(called: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros(len(called), outer.size)
+            out[:, into_outer] = inner.u.rows[torch.from_numpy(inner.local[states_global[called.numpy()]])]
+            return out
+
+        return Successors(cells, weights, torch.from_numpy(usable), occupancy=occupancy)
 
     def _plan(self, option: Option, choices: list[Successors]) -> None:
         """Gradient value iteration over I^o (minus the goal) with the termination values fixed,
@@ -548,8 +555,9 @@ class OptionSet:
         cells, weights = all_cells[rows, chosen], all_weights[rows, chosen]  # [S, K]
         occupancy = torch.eye(option.size)[states]
         for j, succ in enumerate(choices[N_ACTIONS:], start=N_ACTIONS):
-            calls = chosen == j
-            occupancy[calls] = succ.occupancy[calls]
+            calls = torch.nonzero(chosen == j)[:, 0]
+            if len(calls):
+                occupancy[calls] = succ.occupancy(calls)
         steps, cells, weights = rows.repeat_interleave(cells.shape[1]), cells.flatten(), weights.flatten()
         beta = option.beta[cells]
         where = torch.stack([steps, cells])
