@@ -162,7 +162,18 @@ class OptionsConfig:
         "its option's value expects from where it started, log V_o(s0) / log γ, and at least options.overrun_min "
         "(0, the default: only options.max_steps; 3 cut 48-64 steps a seed of executions that would have finished)",
     )
-    overrun_min: int = field_range(10, ge=1, help="the fewest steps options.overrun allows an execution")
+    overrun_min: int = field_range(
+        10, ge=1, help="the fewest steps options.overrun and options.replan_overrun allow an execution"
+    )
+    replan_overrun: float = field_range(
+        3.0,
+        ge=0.0,
+        help="an execution still running after this many times the steps its option's value expects from where it "
+        "started (at least options.overrun_min) re-plans the options it runs on the current replay, once, and goes "
+        "on: a policy planned on one sampled slip of a pair can cycle between cells it believes lead on, and the "
+        "steps of the cycle are what refutes it (household 10x10 seed 46: 800 steps cut by options.max_steps); "
+        "0: never",
+    )
 
 
 @dataclass

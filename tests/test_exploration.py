@@ -361,10 +361,9 @@ def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):
     world = World.from_map("household_2x2", slip=0.0)
     agent = learned_agent(world, "random")
     agent.config.options.overrun, agent.config.options.max_steps = overrun, 120
+    agent.config.options.replan_overrun = 0.0  # no re-plan: the hand-set policy stays what it is
     door = agent.options.options["D1"]
-    cell = next(
-        int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any()
-    )
+    cell = next(int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any())
     value = float(door.values.rows[door.local[cell], 0])
     own = max(10, math.ceil(3.0 * math.log(value) / math.log(agent.config.planning.gamma)))
     assert own < 120
@@ -381,6 +380,41 @@ def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):
     assert steps == limit
     assert door.stats.executions == 1 and door.stats.successes == 0
     assert door.stats.capped_steps == limit and agent.capped_steps == limit
+
+
+@pytest.mark.parametrize("replan_overrun", [3.0, 0.0])
+def test_an_execution_that_overruns_replans_its_option_and_goes_on(replan_overrun):
+    """A policy that cycles between two neighbouring cells (what one sampled slip of a pair can plan:
+    each cell's choice is believed to lead on) never reaches its goal nor leaves I^o. With
+    ``options.replan_overrun`` = 3 the execution re-plans its option once it has taken three times the
+    steps its value expects from where it started (at least 10, computed here by hand) on what the
+    agent knows (here the true model), goes on and ends at the goal; with 0 the safety cap ends it and
+    every step counts as capped."""
+    world = World.from_map("household_2x2", slip=0.0)
+    agent = learned_agent(world, "random")
+    agent.config.options.max_steps, agent.config.options.replan_overrun = 120, replan_overrun
+    door = agent.options.options["D1"]
+    x, action, y = next(
+        (int(c), a, int(world.move[c, a]))
+        for c in np.flatnonzero(door.initiation)
+        for a in range(4)
+        if door.available(c) and world.move[c, a] != c and door.available(int(world.move[c, a]))
+    )
+    door.policy[door.local[x]], door.policy[door.local[y]] = action, int(np.flatnonzero(world.move[y] == x)[0])
+    replan_at = max(10, math.ceil(3.0 * math.log(door.values.rows[door.local[x], 0]) / math.log(0.99)))
+    agent.explorer.decide = lambda agent, cell: door
+    cell, steps = x, 0
+    while steps == 0 or agent.explorer.stack:
+        cell = world.step_cell(cell, agent.act(cell), np.random.default_rng(steps))
+        steps += 1
+        agent.steps += 1
+        agent.explorer.after_step(agent, cell)
+    assert door.stats.executions == 1
+    if replan_overrun:
+        assert agent.replans == 1 and replan_at < steps < 120
+        assert cell == door.goal and door.stats.successes == 1 and agent.capped_steps == 0
+    else:
+        assert agent.replans == 0 and steps == 120 and agent.capped_steps == 120 and door.stats.successes == 0
 
 
 def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):

@@ -118,6 +118,7 @@ def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
     charts = {chart.title: list(chart.multiline.tag) for chart in exploration.chart}
     assert charts["untried state-action pairs"] == ["^explore/untried_pairs$"]
     assert charts["steps in options stopped by the cap"] == ["^options/capped_steps$"]
+    assert charts["executions re-planned as they overran"] == ["^options/replans$"]
     assert "explore/untried_pairs" in {m.name.tag for m in experiment.metric_infos}
 
 
@@ -130,7 +131,7 @@ def test_surprise_hel_logs_options(tmp_path):
     scalar_tags, image_tags = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
     counts = [e.value for e in acc.Scalars("options/count")]
     assert counts == sorted(counts) and counts[-1] >= 1
-    totals = {"options/count", "options/capped_steps"}
+    totals = {"options/count", "options/capped_steps", "options/replans"}
     assert totals <= scalar_tags and "explore/untried_pairs" in scalar_tags
     names = {tag.split("/")[1] for tag in scalar_tags if tag.startswith("options/") and tag not in totals}
     assert names <= {"H1", "H2", "H3", "H4"} and len(names) == counts[-1]

@@ -148,6 +148,7 @@ DASHBOARD = {
         "options": ["Multiline", ["^options/count$"]],
         "untried state-action pairs": ["Multiline", ["^explore/untried_pairs$"]],
         "steps in options stopped by the cap": ["Multiline", ["^options/capped_steps$"]],
+        "executions re-planned as they overran": ["Multiline", ["^options/replans$"]],
     },
 }
 
@@ -271,6 +272,7 @@ class Trainer:
         if self.agent.uses_options:
             metrics["options/count"] = float(len(self.agent.options))
             metrics["options/capped_steps"] = float(self.agent.capped_steps)
+            metrics["options/replans"] = float(self.agent.replans)
             for option in self.agent.options:
                 stats = option.stats
                 metrics[f"options/{option.name}/executions"] = float(stats.executions)

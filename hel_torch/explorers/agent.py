@@ -39,6 +39,7 @@ from hel_torch.skills.options import (
     Frame,
     Option,
     OptionSet,
+    end_terminated,
     execution_limit,
     next_primitive,
     pop_terminated,
@@ -77,14 +78,21 @@ class RandomExplorer:
             choice = self.decide(agent, cell)
             if isinstance(choice, int):
                 return choice
-            oc = agent.config.options
-            limit = execution_limit(choice, cell, agent.config.planning.gamma, oc.overrun, oc.overrun_min)
-            self.stack.append(Frame(choice, limit=limit))
+            oc, gamma = agent.config.options, agent.config.planning.gamma
+            limit = execution_limit(choice, cell, gamma, oc.overrun, oc.overrun_min)
+            replan_at = execution_limit(choice, cell, gamma, oc.replan_overrun, oc.overrun_min)
+            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at))
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
+        if self.stack and self.stack[0].steps >= self.stack[0].replan_at:
+            # Far longer than its value expects: re-plan what runs on the replay of the steps it took, once.
+            self.stack[0].replan_at = math.inf
+            agent.replan([frame.option for frame in self.stack])
+            ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
-        for frame in pop_terminated(self.stack, next_cell, agent.config.options.max_steps):
+        for frame in ended:
             stats = frame.option.stats
             stats.executions += 1
             stats.steps += frame.steps
@@ -95,10 +103,11 @@ class RandomExplorer:
         agent.capped_steps += capped
 
     def state_dict(self) -> dict:
-        return {"stack": [(frame.option.name, frame.steps, frame.limit) for frame in self.stack]}
+        return {"stack": [(f.option.name, f.steps, f.limit, f.replan_at) for f in self.stack]}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
-        # (name, steps) entries come from checkpoints written before options.overrun: no limit of their own
+        # (name, steps) entries come from checkpoints written before options.overrun: no limit of their own;
+        # (name, steps, limit) from before options.replan_overrun: no re-plan
         self.stack = [Frame(options.options[name], *rest) for name, *rest in state["stack"]]
 
 
@@ -279,6 +288,7 @@ class ExplorationAgent:
         self.steps = 0
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
+        self.replans = 0  # executions whose options were re-planned as they overran (options.replan_overrun)
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         self._q_now: tuple[int, torch.Tensor] | None = None  # Q_int at its cell, for this step's decision
         self._options_now: tuple[int, dict[str, float]] | None = None  # and each available option's
@@ -316,6 +326,12 @@ class ExplorationAgent:
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) for every cell: r_int(s, ·) averaged over actions, ``[n_cells]``."""
         return self.intrinsic(torch.arange(self.world.n_cells)).mean(1)
+
+    def replan(self, options: list[Option]) -> None:
+        """Re-plan ``options`` (their policies, then their models) on the current replay, between the
+        updates every T steps: what an execution that overran does (``options.replan_overrun``)."""
+        self.replans += 1
+        self.options.update(self.model, self.tries, self.replay.transitions(), only={o.name for o in options})
 
     def available_options(self, cell: int) -> list[Option]:
         return self.options.available(cell) if self.uses_options else []
@@ -435,6 +451,7 @@ class ExplorationAgent:
             "steps": self.steps,
             "last_first_try": self.last_first_try,
             "capped_steps": self.capped_steps,
+            "replans": self.replans,
             "planning_residual": self.planning_residual,
             "options": self.options.state_dict(),
             "explorer": self.explorer.state_dict(),
@@ -457,6 +474,7 @@ class ExplorationAgent:
         self.steps = int(state["steps"])
         self.last_first_try = int(state.get("last_first_try", self.steps))  # older checkpoints: from now on
         self.capped_steps = int(state.get("capped_steps", 0))
+        self.replans = int(state.get("replans", 0))
         self.planning_residual = float(state["planning_residual"])
         self.options.load_state_dict(state["options"])
         self.explorer.load_state_dict(state["explorer"], self.options)

@@ -248,11 +248,13 @@ class Option:
 class Frame:
     """One running option on an execution stack and the primitive steps it has taken; the
     outermost frame also holds the execution's own cap (:func:`execution_limit`; the caller's
-    ``max_steps`` caps it too)."""
+    ``max_steps`` caps it too) and the step at which its options are re-planned (``replan_at``,
+    ``options.replan_overrun``; once)."""
 
     option: Option
     steps: int = 0
     limit: float = math.inf
+    replan_at: float = math.inf
 
 
 def execution_limit(option: Option, cell: int, gamma: float, overrun: float, fewest: int) -> float:
@@ -294,6 +296,12 @@ def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]
         ended = stack[::-1]
         stack.clear()
         return ended
+    return end_terminated(stack, cell)
+
+
+def end_terminated(stack: list[Frame], cell: int) -> list[Frame]:
+    """End the running options at ``cell`` innermost first while they terminate there (β^o(cell) = 1);
+    returns the ended frames, innermost first."""
     ended = []
     while stack and stack[-1].option.terminates(cell):
         ended.append(stack.pop())
@@ -417,8 +425,10 @@ class OptionSet:
         model: TransitionModel,
         tries: np.ndarray | None = None,
         transitions: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        only: set[str] | None = None,
     ) -> None:
-        """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16).
+        """Intra-option policies, then option models, for every option (Alg. 1 lines 14–16), or for
+        the options named in ``only`` (an execution that overran, ``options.replan_overrun``).
 
         ``tries`` (``[n_cells, 4]``, how often each pair was taken) makes the policies doubt what
         the model says of pairs it has seen little: planning weighs a primitive's successors by
@@ -435,6 +445,8 @@ class OptionSet:
         replayed = None if self.model_learning == "simulated" else _count_transitions(*transitions)
         self._available.clear()
         for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
+            if only is not None and option.name not in only:
+                continue
             usable = self.usable_inside(option)
             inner = [self._inner_successors(option, c) for c in usable]
             if replayed is None:
