@@ -597,35 +597,30 @@ class Population:
             return self.reward(torch.arange(len(self.members) * n)).mean(1).view(-1, n)
         return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
 
-    @staticmethod
-    def option_blocks(queries: dict[str, list[tuple[int, Option, np.ndarray]]]) -> list[tuple]:
-        """The rows of U^o φ(s) and P^o φ(s) that Q_int(s, o) needs, one block per option name (whose
-        local cells L^o are the same for every member): ``queries[name]`` lists (member b, its option,
-        the global-to-member cells s where it is asked). Each block is (member of each row ``[R]``,
-        U rows ``[R, |L|]``, P rows ``[R, |L|]``, the cells of L^o ``[|L|]``), rows in query order."""
-        blocks = []
-        for pairs in queries.values():
-            u = torch.cat([o.u.rows[torch.from_numpy(o.local[cells])] for _, o, cells in pairs])
-            p = torch.cat([o.p.rows[torch.from_numpy(o.local[cells])] for _, o, cells in pairs])
-            member = torch.from_numpy(np.concatenate([np.full(len(cells), b) for b, _, cells in pairs]))
-            blocks.append((member, u, p, torch.from_numpy(pairs[0][1].cells)))
-        return blocks
-
     def option_values_now(self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]) -> None:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option ``available[b]`` at
-        member b's cell, kept for its decision (``_options_now``): one computation per option name."""
-        queries: dict[str, list[tuple[int, Option, np.ndarray]]] = {}
+        member b's cell, kept for its decision (``_options_now``): one sum per (member, option) over its
+        local cells, all of them in one product with every member's r_o and V."""
+        n = self.world.n_cells
+        asked, u_rows, p_rows, around = [], [], [], []
         for b, cell in zip(members, cells.tolist()):
             self.members[b]._options_now = (cell, {})
             for option in available[b]:
-                queries.setdefault(option.name, []).append((b, option, np.array([cell])))
-        if not queries:
+                local = option.local[cell]
+                asked.append((b, option.name))
+                u_rows.append(option.u.rows[local])
+                p_rows.append(option.p.rows[local])
+                around.append(b * n + option.cells)  # the global cells of L^o
+        if not asked:
             return
-        r_o, v = self.state_rewards(), self.values.all_values().view(len(self.members), -1)
-        for (name, pairs), (member, u, p, around) in zip(queries.items(), self.option_blocks(queries)):
-            values = (u * r_o[member][:, around]).sum(-1) + (p * v[member][:, around]).sum(-1)
-            for (b, _, _), value in zip(pairs, values.tolist()):
-                self.members[b]._options_now[1][name] = value
+        at = torch.from_numpy(np.concatenate(around))
+        terms = (
+            torch.cat(u_rows) * self.state_rewards().flatten()[at] + torch.cat(p_rows) * self.values.all_values()[at]
+        )
+        slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor([len(cells) for cells in around]))
+        values = torch.zeros(len(asked)).index_add_(0, slot, terms)
+        for (b, name), value in zip(asked, values.tolist()):
+            self.members[b]._options_now[1][name] = value
 
     def _option_map(self, per_member: list[torch.Tensor]) -> tuple[torch.Tensor, ...] | None:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every member's options at every state of
