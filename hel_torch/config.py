@@ -136,6 +136,13 @@ class OptionsConfig:
     successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
+    area_rooms: bool = field_range(
+        True,
+        help="the area keeps to the rooms of its centre (its room, or a doorway's two) and their doorways: a cell "
+        "across a wall is as far as the way round through a door, and counting the next room's unknown cells made the "
+        "override send the robot to the same goal again and again (household 10x10 seed 34: 1,637 trips of g4, 345 "
+        "cells visited in 20k steps); false: every cell within options.area_radius (maps without rooms always)",
+    )
     area_measure: Literal["untried", "reward", "kl", "surprise"] = field_range(
         "untried",
         help="how an area's surprise is measured (Alg. 2 l. 4): the share of its pairs the model was never trained "

@@ -87,6 +87,30 @@ def test_area_surprise_reward_is_the_mean_r_int_around_a_cell(house):
     assert agent.area_surprise([cell, far]) == pytest.approx([expected, 1.0])
 
 
+def test_an_area_keeps_to_the_rooms_of_its_centre(house):
+    """options.area_rooms (household_2x2, radius 3): the area of (2, 4), in room 1 beside the wall
+    with room 2, is its Manhattan neighbourhood less the four cells of room 2 it reaches through the
+    wall; the doorway D1 at (2, 5) is in it, and D1's own area spans both rooms it joins. Without
+    area_rooms the area is the whole neighbourhood."""
+    agent = make_agent(house)
+    assert agent.config.options.area_radius == 3 and agent.config.options.area_rooms
+    population = agent.population
+
+    def cells(area) -> set[tuple[int, int]]:
+        return {tuple(house.cell_rc[c].tolist()) for c in area}
+
+    def manhattan(r: int, c: int) -> set[tuple[int, int]]:
+        return cells(np.flatnonzero(np.abs(house.cell_rc - np.array([r, c])).sum(1) <= 3))
+
+    across_the_wall = {(1, 6), (2, 6), (3, 6), (2, 7)}
+    assert across_the_wall < manhattan(2, 4)
+    assert cells(population.area(house.cell(2, 4))) == manhattan(2, 4) - across_the_wall
+    assert (2, 5) in cells(population.area(house.cell(2, 4)))
+    assert cells(population.area(house.cell(2, 5))) == manhattan(2, 5)  # a doorway: both of its rooms
+    agent.config.options.area_rooms = False
+    assert cells(population.area(house.cell(2, 4))) == manhattan(2, 4)
+
+
 def test_area_surprise_from_the_replay_sample_and_unvisited_cells(house):
     """kl/surprise measures: Σ of the sample's surprises over the area, each unvisited cell one more
     transition at log n; an area the sample missed whose cells are all visited reads log n too."""

@@ -162,10 +162,9 @@ class HierarchicalExplorer(GreedyExplorer):
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
         choice = self.greedy(agent, cell, options)
-        here = agent.world.cell_rc[cell]
-        radius = agent.config.options.area_radius
-        # An option whose goal area is where the robot already is shows nothing new: not a candidate.
-        candidates = [o for o in options if np.abs(agent.world.cell_rc[o.goal] - here).sum() > radius]
+        # An option whose goal lies in the robot's own area shows nothing new: not a candidate.
+        here = set(agent.population.area(cell).tolist())
+        candidates = [o for o in options if o.goal not in here]
         if not candidates:
             return choice
         current = cell if isinstance(choice, int) else choice.goal
@@ -517,7 +516,7 @@ class Population:
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
-        self._areas: dict[tuple[int, int], np.ndarray] = {}  # (cell, radius) -> its area (:meth:`area`)
+        self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -558,13 +557,21 @@ class Population:
         return len(self.members)
 
     def area(self, cell: int) -> np.ndarray:
-        """The cells within ``options.area_radius`` steps (Manhattan) of ``cell``, sorted: the area of
-        Alg. 2 line 4 (computed once per cell, for every member)."""
-        radius = self.config.options.area_radius
-        near = self._areas.get((cell, radius))
+        """The area of Alg. 2 line 4 around ``cell``, sorted: the cells within ``options.area_radius``
+        steps (Manhattan), with ``options.area_rooms`` only those of the rooms of ``cell`` (its room, or
+        the two a doorway joins) and those rooms' doorways. Computed once per cell, for every member."""
+        key = (cell, self.config.options.area_radius, self.config.options.area_rooms)
+        near = self._areas.get(key)
         if near is None:
-            rc = self.world.cell_rc
-            near = self._areas[cell, radius] = np.flatnonzero(np.abs(rc - rc[cell]).sum(1) <= radius)
+            world, rc = self.world, self.world.cell_rc
+            within = np.abs(rc - rc[cell]).sum(1) <= self.config.options.area_radius
+            if self.config.options.area_rooms and world.n_rooms > 1:
+                doors = {world.subgoals[name]: rooms for name, rooms in world.doors.items()}
+                rooms = set(doors.get(cell, ())) | {world.room(cell)} - {0}
+                inside = np.isin(world.cell_room, sorted(rooms))
+                inside[[door for door, joins in doors.items() if rooms & set(joins)]] = True
+                within &= inside
+            near = self._areas[key] = np.flatnonzero(within)
         return near
 
     # -- acting --------------------------------------------------------------------------------
