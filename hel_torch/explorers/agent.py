@@ -150,14 +150,19 @@ class HierarchicalExplorer(GreedyExplorer):
     stuck (``options.stall_steps`` steps without a pair tried for the first time): where the plan's
     optimism is spread over every little-tried pair, untried pairs a few steps away weigh no more
     than the known ones around the robot, and the robot may wander known rooms for thousands of
-    steps; a trip to the least known area is then what the hierarchy is for. Nor, finally, is one
-    whose goal area is known (its surprise at most ``options.known_below``).
+    steps; a trip to the least known area is then what the hierarchy is for. One trip to each area
+    per ``stall_steps`` steps of being stuck, though: with every area a candidate at every decision,
+    two areas with a few untried pairs each sent the robot back and forth between them for 11,600
+    steps (household 10x10 seed 84, a room never visited), each trip over before the greedy plan
+    could try what was left there. Nor, finally, is one whose goal area is known (its surprise at
+    most ``options.known_below``).
     """
 
     def __init__(self, reward: str = "surprise") -> None:
         super().__init__(reward=reward, uses_options=True)
         self.measured: dict[str, float] = {}  # option -> its goal area's surprise when its last override trip ended
         self.sent: str | None = None  # the option the override launched, while it runs
+        self.stalled_trips: tuple[int, set[str]] = (-1, set())  # (stall period, options sent in it)
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
@@ -170,10 +175,14 @@ class HierarchicalExplorer(GreedyExplorer):
         current = cell if isinstance(choice, int) else choice.goal
         surprise = agent.area_surprise([current] + [o.goal for o in candidates])
         # Not again to an area a trip has measured, unless it has become more surprising since, or the
-        # greedy plan is stuck: no pair tried for the first time in options.stall_steps steps.
+        # greedy plan is stuck (no pair tried for the first time in options.stall_steps steps): then once
+        # more to each area every options.stall_steps steps.
         stall = agent.config.options.stall_steps
         if stall and agent.steps - agent.last_first_try >= stall:
-            fresh = list(range(len(candidates)))
+            period = (agent.last_first_try, (agent.steps - agent.last_first_try) // stall)
+            if self.stalled_trips[0] != period:
+                self.stalled_trips = (period, set())
+            fresh = [i for i, o in enumerate(candidates) if o.name not in self.stalled_trips[1]]
         else:
             fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
         if not fresh:
@@ -184,6 +193,7 @@ class HierarchicalExplorer(GreedyExplorer):
         if surprise[1 + best] <= max(surprise[0], agent.config.options.known_below):
             return choice
         self.sent = candidates[best].name
+        self.stalled_trips[1].add(self.sent)  # counts only in the stall period it belongs to
         return candidates[best]
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
@@ -195,11 +205,15 @@ class HierarchicalExplorer(GreedyExplorer):
             self.sent = None
 
     def state_dict(self) -> dict:
-        return {**super().state_dict(), "measured": dict(self.measured), "sent": self.sent}
+        period, sent = self.stalled_trips
+        return {**super().state_dict(), "measured": dict(self.measured), "sent": self.sent,
+                "stalled_trips": (period, sorted(sent))}  # fmt: skip
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
         super().load_state_dict(state, options)
         self.measured, self.sent = dict(state.get("measured", {})), state.get("sent")
+        period, sent = state.get("stalled_trips", (-1, []))  # older checkpoints: none yet
+        self.stalled_trips = (tuple(period) if isinstance(period, (list, tuple)) else period, set(sent))
 
 
 class OracleExplorer(RandomExplorer):
