@@ -444,8 +444,8 @@ def test_an_execution_that_overruns_replans_its_option_and_goes_on(replan_overru
 def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
     """g2's area was measured by a trip and still has untried pairs. While pairs are being tried
     for the first time the override leaves it to the greedy plan; after ``options.stall_steps``
-    steps without a first try it may send the robot there again (never, with 0). A first try
-    moves the clock; a repeated try does not."""
+    steps without a first try it may send the robot there again, once in each further stall_steps
+    steps (never, with 0). A first try moves the clock; a repeated try does not."""
     agent = learned_agent(house, "surprise_hel")
     cell, g2 = house.cell(1, 2), house.subgoals["g2"]
     around_g2 = np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= agent.config.options.area_radius
@@ -458,6 +458,17 @@ def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
     assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
     agent.steps += 1  # stall_steps without a first try: the plan is stuck
     assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.explorer.sent = None  # (the trip, not run here)
+    # Once per stall period: not again before another stall_steps steps without a first try, then again.
+    agent.steps += stall - 1
+    assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
+    agent.steps += 1
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.explorer.sent = None
+    restored = HierarchicalExplorer()
+    restored.load_state_dict(agent.explorer.state_dict(), agent.options)
+    assert restored.stalled_trips == agent.explorer.stalled_trips
+    agent.steps += stall
     agent.config.options.stall_steps = 0
     assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"
     agent.config.options.stall_steps = stall
