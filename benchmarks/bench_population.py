@@ -1,7 +1,10 @@
 """Throughput and memory of the population engine: B runs stepped as one batched computation.
 
 Run: ``python benchmarks/bench_population.py`` (household 10x10, every explorer, B = 1, 10, 100),
-or e.g. ``--agents surprise_hel --sizes 10x10 20x20 --batches 1 16 --steps 500``.
+or e.g. ``--agents surprise_hel --sizes 10x10 20x20 --batches 1 16 --steps 500``, or late in a run:
+``--from-runs runs/paper_10x10_s7 --agents surprise_hel --batches 1 25 --steps 1000`` continues the finished
+runs of a sweep (seeds 0..B-1, copies of their directories from their last checkpoint) by ``--steps`` timed
+steps, with every option discovered, the replay full and option updates every T steps among them.
 
 Each (world, explorer, B) runs in a fresh subprocess pinned to one core with one torch thread,
 so its peak RSS is its own: B runs of seeds 0..B-1 take ``--warmup`` steps (not timed: the start
@@ -51,6 +54,39 @@ def measure(size: str, agent: str, batch: int, warmup: int, steps: int) -> dict:
     return {"sps": batch * steps / seconds, "peak_mib": peak}
 
 
+def measure_late(runs: str, size: str, agent: str, batch: int, steps: int) -> dict:
+    """``steps`` more steps of the finished runs of seeds 0..B-1 of a sweep (copies), in this process."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from hel_torch.config import TrainConfig
+    from hel_torch.configtools import load_config
+    from hel_torch.experiments.train import open_runs, take_steps_together
+
+    torch.set_num_threads(1)
+    source = Path(runs) / ENV_IDS[size].split("/")[1] / agent
+    with tempfile.TemporaryDirectory() as tmp:
+        dirs = []
+        for seed in range(batch):
+            run_dir = Path(tmp) / f"seed_{seed}"
+            shutil.copytree(source / f"seed_{seed}", run_dir)
+            (run_dir / "final_metrics.json").unlink()
+            dirs.append(run_dir)
+        configs = [load_config(TrainConfig, d / "config.yaml", ["run.progress=false"]) for d in dirs]
+        for config in configs:
+            config.run.total_steps += steps
+        (trainers,) = open_runs(configs, dirs)
+        start = trainers[0].step
+        clock = time.perf_counter()
+        take_steps_together(trainers, steps)
+        seconds = time.perf_counter() - clock
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"sps": batch * steps / seconds, "peak_mib": peak, "from_step": start}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=["10x10"], choices=sorted(ENV_IDS))
@@ -59,14 +95,21 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=1000)
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--cpu", type=int, default=0, help="the core every measurement is pinned to")
+    parser.add_argument("--from-runs", metavar="SWEEP_DIR", help="continue a finished sweep's runs (late in a run)")
     parser.add_argument("--one", nargs=3, metavar=("SIZE", "AGENT", "B"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one is not None:  # a child: one measurement, printed as JSON
         size, agent, batch = args.one
-        print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps)))
+        if args.from_runs:
+            print(json.dumps(measure_late(args.from_runs, size, agent, int(batch), args.steps)))
+        else:
+            print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps)))
         return 0
     clock = time.perf_counter()
-    print(f"warm-up {args.warmup} steps, then {args.steps} timed steps; one core, one torch thread")
+    if args.from_runs:
+        print(f"{args.steps} timed steps continuing the runs of {args.from_runs}; one core, one torch thread")
+    else:
+        print(f"warm-up {args.warmup} steps, then {args.steps} timed steps; one core, one torch thread")
     print(f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9}")
     for size in args.sizes:
         for agent in args.agents:
@@ -74,6 +117,7 @@ def main() -> int:
             for batch in args.batches:
                 child = [sys.executable, __file__, "--one", size, agent, str(batch)]
                 child += ["--warmup", str(args.warmup), "--steps", str(args.steps)]
+                child += ["--from-runs", args.from_runs] if args.from_runs else []
                 out = subprocess.run(
                     ["taskset", "-c", str(args.cpu), *child], capture_output=True, text=True, check=False
                 )
