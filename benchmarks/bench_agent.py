@@ -52,9 +52,11 @@ OPTION_RULES = {
     "simulated": ["options.model_learning=simulated"],
     "replayed": ["options.model_learning=replayed"],
 }  # fmt: skip
-CONFIGS = [(size, "surprise", f, "default") for size in ENV_IDS for f in ("onehot", "compact")] + [
-    ("10x10", "surprise_hel", "onehot", rule) for rule in ("old", "simulated", "replayed")
-] + [("20x20", "surprise_hel", "onehot", "default")]
+CONFIGS = (
+    [(size, "surprise", f, "default") for size in ENV_IDS for f in ("onehot", "compact")]
+    + [("10x10", "surprise_hel", "onehot", rule) for rule in ("old", "simulated", "replayed")]
+    + [("20x20", "surprise_hel", "onehot", "default")]
+)
 
 
 def pin(cpu: int) -> None:
@@ -187,7 +189,9 @@ def main() -> None:
     parser.add_argument("--explore-steps", type=int, default=20_000, help="steps per run of table 2")
     parser.add_argument("--throughput-only", action="store_true", help="table 1 only (about 3 minutes)")
     parser.add_argument(
-        "--one", nargs=7, metavar=("SIZE", "AGENT", "FEATURES", "RULE", "STEPS", "WARMUP", "CPU"),
+        "--one",
+        nargs=7,
+        metavar=("SIZE", "AGENT", "FEATURES", "RULE", "STEPS", "WARMUP", "CPU"),
         help=argparse.SUPPRESS,
     )  # internal: one configuration of table 1, as a JSON line
     args = parser.parse_args()

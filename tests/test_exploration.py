@@ -211,6 +211,23 @@ def test_the_dp_check_leaves_out_the_rows_where_an_option_is_lost(house):
     assert check_option(option, options.options, house, 0.99)["u_rel_l1"] > before["u_rel_l1"] + 1e-3
 
 
+def test_the_options_that_may_start_at_a_cell_follow_their_updates(house):
+    """OptionSet.available looks a cell up once between updates: discovered but not learned, no option
+    may start anywhere; after an update, those whose learned value reaches the goal from the cell may,
+    the same as asking every option (Option.available); a newly discovered option is seen at once."""
+    agent = make_agent(house)
+    options = agent.options
+    cell = house.cell(2, 4)
+    options.discover(house.subgoals["D1"])
+    assert options.available(cell) == []
+    options.update(TransitionModel.exact(house), transitions=agent.replay.transitions())
+    assert [o.name for o in options.available(cell)] == ["D1"]
+    options.discover_all()
+    options.update(TransitionModel.exact(house), transitions=agent.replay.transitions())
+    assert len(options.available(cell)) > 1
+    assert options.available(cell) == [o for o in options if o.available(cell)]
+
+
 # -- the override of Alg. 2 -----------------------------------------------------------------------------
 def learned_agent(world: World, explorer: str) -> ExplorationAgent:
     """An agent with the true model and every option discovered and learned on it."""
@@ -467,7 +484,7 @@ def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
     agent.explorer.sent = None
     restored = HierarchicalExplorer()
     restored.load_state_dict(agent.explorer.state_dict(), agent.options)
-    assert restored.stalled_trips == agent.explorer.stalled_trips
+    assert (restored.stall_period, restored.stall_sent) == (agent.explorer.stall_period, agent.explorer.stall_sent)
     agent.steps += stall
     agent.config.options.stall_steps = 0
     assert getattr(agent.explorer.decide(agent, cell), "name", None) != "g2"

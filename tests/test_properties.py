@@ -15,17 +15,16 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hel_torch.config import TrainConfig
-from hel_torch.configtools import ConfigError, load_config
+from hel_torch.configtools import ConfigError, load_config, to_flat_dict
 from hel_torch.envs import MapError, World, load_map, parse_map
 from hel_torch.envs.render import ansi_map
 from hel_torch.experiments.sweep import SweepConfig
-from hel_torch.experiments.train import flat_config
 from hel_torch.experiments.train import main as hel_train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
 MANY = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-TRAIN_DEFAULTS = flat_config(TrainConfig())
+TRAIN_DEFAULTS = to_flat_dict(TrainConfig())
 DEFAULTS = {
     **TRAIN_DEFAULTS,
     **{f"train.{key}": value for key, value in TRAIN_DEFAULTS.items()},
@@ -42,10 +41,50 @@ VALUE_TEXTS = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
     st.sampled_from(
         [
-            "true", "false", "null", "~", ".inf", "-.inf", ".nan", "1e-3", "1e999", "1.0e+400", "0", "-1", "0.5",
-            "onehot", "compact", "surprise_hel", "random", "kl", "recent", "[]", "[1, 2]", "[surprise, random]",
-            "{}", "{a: 1}", "[1", "{a: [", "'", '"', "!!python/object:os.system", "&a [*a]", "2020-01-01", "0x1F",
-            "1_000", "yes", "no", "hel_torch/FourRooms-v0", "CartPole-v1", "", " ", "\t", "a: b", "- 1", "%", "@",
+            "true",
+            "false",
+            "null",
+            "~",
+            ".inf",
+            "-.inf",
+            ".nan",
+            "1e-3",
+            "1e999",
+            "1.0e+400",
+            "0",
+            "-1",
+            "0.5",
+            "onehot",
+            "compact",
+            "surprise_hel",
+            "random",
+            "kl",
+            "recent",
+            "[]",
+            "[1, 2]",
+            "[surprise, random]",
+            "{}",
+            "{a: 1}",
+            "[1",
+            "{a: [",
+            "'",
+            '"',
+            "!!python/object:os.system",
+            "&a [*a]",
+            "2020-01-01",
+            "0x1F",
+            "1_000",
+            "yes",
+            "no",
+            "hel_torch/FourRooms-v0",
+            "CartPole-v1",
+            "",
+            " ",
+            "\t",
+            "a: b",
+            "- 1",
+            "%",
+            "@",
         ]
     ),  # fmt: skip
     st.text(max_size=12),

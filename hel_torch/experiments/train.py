@@ -113,13 +113,8 @@ def fresh_directory(base: Path) -> Path:
     raise RuntimeError(f"could not create a fresh directory next to {base}")
 
 
-def flat_config(config: TrainConfig) -> dict[str, object]:
-    """The config as ``{"model.lr": 1.0, ...}``."""
-    return to_flat_dict(config)
-
-
 def hparams_markdown(config: TrainConfig) -> str:
-    rows = [f"|{key}|{value}|" for key, value in flat_config(config).items()]
+    rows = [f"|{key}|{value}|" for key, value in to_flat_dict(config).items()]
     return "|param|value|\n|-|-|\n" + "\n".join(rows)
 
 
@@ -156,7 +151,7 @@ DASHBOARD = {
 def write_run_header(writer: SummaryWriter, config: TrainConfig) -> None:
     """Hyperparameters as a Markdown table (Text tab) and as HParams, and the dashboard layout."""
     writer.add_text("hyperparameters", hparams_markdown(config))
-    values = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in flat_config(config).items()}
+    values = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in to_flat_dict(config).items()}
     for summary in hparams(values, {metric: 0.0 for metric in HPARAM_METRICS}):
         writer.file_writer.add_summary(summary)
     writer.add_custom_scalars(DASHBOARD)

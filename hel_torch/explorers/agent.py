@@ -162,7 +162,10 @@ class HierarchicalExplorer(GreedyExplorer):
         super().__init__(reward=reward, uses_options=True)
         self.measured: dict[str, float] = {}  # option -> its goal area's surprise when its last override trip ended
         self.sent: str | None = None  # the option the override launched, while it runs
-        self.stalled_trips: tuple[int, set[str]] = (-1, set())  # (stall period, options sent in it)
+        # The options the override sent while the plan was stuck, in the current stall period (its first step
+        # without a pair tried for the first time, and which stall_steps-long stretch of it).
+        self.stall_period: tuple[int, int] = (-1, -1)
+        self.stall_sent: set[str] = set()
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
@@ -178,11 +181,12 @@ class HierarchicalExplorer(GreedyExplorer):
         # greedy plan is stuck (no pair tried for the first time in options.stall_steps steps): then once
         # more to each area every options.stall_steps steps.
         stall = agent.config.options.stall_steps
-        if stall and agent.steps - agent.last_first_try >= stall:
+        stalled = stall and agent.steps - agent.last_first_try >= stall
+        if stalled:
             period = (agent.last_first_try, (agent.steps - agent.last_first_try) // stall)
-            if self.stalled_trips[0] != period:
-                self.stalled_trips = (period, set())
-            fresh = [i for i, o in enumerate(candidates) if o.name not in self.stalled_trips[1]]
+            if self.stall_period != period:
+                self.stall_period, self.stall_sent = period, set()
+            fresh = [i for i, o in enumerate(candidates) if o.name not in self.stall_sent]
         else:
             fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
         if not fresh:
@@ -193,7 +197,8 @@ class HierarchicalExplorer(GreedyExplorer):
         if surprise[1 + best] <= max(surprise[0], agent.config.options.known_below):
             return choice
         self.sent = candidates[best].name
-        self.stalled_trips[1].add(self.sent)  # counts only in the stall period it belongs to
+        if stalled:
+            self.stall_sent.add(self.sent)
         return candidates[best]
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
@@ -205,15 +210,15 @@ class HierarchicalExplorer(GreedyExplorer):
             self.sent = None
 
     def state_dict(self) -> dict:
-        period, sent = self.stalled_trips
-        return {**super().state_dict(), "measured": dict(self.measured), "sent": self.sent,
-                "stalled_trips": (period, sorted(sent))}  # fmt: skip
+        stall = {"stall_period": self.stall_period, "stall_sent": sorted(self.stall_sent)}
+        return {**super().state_dict(), "measured": dict(self.measured), "sent": self.sent, **stall}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
         super().load_state_dict(state, options)
         self.measured, self.sent = dict(state.get("measured", {})), state.get("sent")
-        period, sent = state.get("stalled_trips", (-1, []))  # older checkpoints: none yet
-        self.stalled_trips = (tuple(period) if isinstance(period, (list, tuple)) else period, set(sent))
+        # Checkpoints from before the once-per-period rule have no stall period yet.
+        self.stall_period = tuple(state.get("stall_period", (-1, -1)))
+        self.stall_sent = set(state.get("stall_sent", []))
 
 
 class OracleExplorer(RandomExplorer):
@@ -650,18 +655,17 @@ class Population:
         slots, the constant part r_oᵀ U^o φ(s) of each, and P^o φ(s)'s entries at the cells where
         the option can end as (slot, global cell, weight). Built once a plan, applied every sweep
         (:meth:`plan`); None without options."""
-        n = self.world.n_cells
-        r_o = None
+        if not self.members[0].uses_options:  # the members are runs of one explorer
+            return None
+        n, r_o = self.world.n_cells, self.state_rewards()
         rows, constant, entries = [], [], []
         start = slots = 0
         for b, (member, states) in enumerate(zip(self.members, per_member)):
             states = states.numpy()
-            for option in member.options if member.uses_options else []:
+            for option in member.options:
                 at = np.flatnonzero(option.available_at(states))
                 if not len(at):
                     continue
-                if r_o is None:
-                    r_o = self.state_rewards()
                 local = torch.from_numpy(option.local[states[at]])
                 around = torch.from_numpy(option.cells)
                 rows.append(torch.from_numpy(start + at))

@@ -134,16 +134,14 @@ class FeatureLinear(nn.Module):
     ) -> None:
         """The step for the samples at ``cells`` with output gradients ``grad_out``; ``columns``, if
         given, are the outputs ``grad_out`` holds (one-hot features, no bias: the others' gradient is 0)."""
-        if columns is not None:
-            if not self.features.one_hot or self.linear.bias is not None:
-                raise ValueError("sgd_step: columns needs one-hot features and no bias")
-            per_sample = 1.0 / self.features.counts(cells)[cells]
-            step = (grad_out * per_sample[:, None]) * -lr
-            self.rows.index_put_((cells[:, None], columns[None, :]), step, accumulate=True)
-            return
+        if columns is not None and (not self.features.one_hot or self.linear.bias is not None):
+            raise ValueError("sgd_step: columns needs one-hot features and no bias")
         if self.features.one_hot:
-            per_sample = 1.0 / self.features.counts(cells)[cells]
-            self.rows.index_add_(0, cells, grad_out * per_sample[:, None], alpha=-lr)
+            step = grad_out * (1.0 / self.features.counts(cells)[cells])[:, None]
+            if columns is None:
+                self.rows.index_add_(0, cells, step, alpha=-lr)
+            else:
+                self.rows.index_put_((cells[:, None], columns[None, :]), step * -lr, accumulate=True)
         else:
             phi = self.features.encode(cells)
             grad = phi.t() @ grad_out / phi.sum(0).clamp(min=1.0)[:, None]

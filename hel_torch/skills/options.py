@@ -607,15 +607,16 @@ class OptionSet:
         for action in range(N_ACTIONS):
             mine = a == action
             order = np.argsort(row[mine], kind="stable")
-            by_action.append((row[mine][order], local_next[mine][order], n[mine][order]))
-        has_data = np.stack([np.bincount(r, minlength=len(option.states)) > 0 for r, _, _ in by_action])
+            r = row[mine][order]
+            distinct = np.bincount(r, minlength=len(option.states))  # next states per row
+            by_action.append((r, local_next[mine][order], n[mine][order], distinct))
+        has_data = np.stack([distinct > 0 for *_, distinct in by_action])
         primitives = self._primitive_successors(option, model, need=~has_data.all(0))
         out = []
-        for model_succ, (r, nxt, cnt) in zip(primitives, by_action):
+        for model_succ, (r, nxt, cnt, distinct) in zip(primitives, by_action):
             if not len(r):
                 out.append(model_succ)
                 continue
-            distinct = np.bincount(r, minlength=len(option.states))  # next states per row
             total = np.bincount(r, weights=cnt, minlength=len(option.states))
             slot = np.arange(len(r)) - np.searchsorted(r, r)  # position of each next state within its row
             pad = (0, max(int(distinct.max()), model_succ.cells.shape[1]) - model_succ.cells.shape[1])
