@@ -48,7 +48,9 @@ class IntrinsicConfig:
         help="paper: Eq. 10 with Eq. 11's alpha (r_int stops falling once m -> 1); visits: also "
         "r_int <- (1 - decay) r_int at every visit, so it keeps falling where the model is right",
     )
-    decay: float = field_range(0.03, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes")
+    decay: float = field_range(
+        0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"
+    )
 
 
 @dataclass
