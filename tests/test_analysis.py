@@ -422,6 +422,35 @@ def test_runs_with_other_settings_are_other_groups(sweep, tmp_path, capsys):
     }
 
 
+def test_a_setting_the_explorer_never_reads_makes_no_other_group(sweep, tmp_path):
+    """r_int's settings (``intrinsic.*``) split the surprise-driven explorers' runs, not those of an explorer
+    with another reward: a random run with an old decay is still one experiment with the others, as long as
+    the surprise-driven runs agree on it; where they do not, every run is labelled by its own value."""
+    runs_dir = tmp_path / "runs"
+    for explorer in EXPLORERS:
+        for seed in SEEDS:
+            copy_run(sweep, "FourRooms-v0", explorer, seed, runs_dir / explorer)
+
+    def set_decay(explorer: str, seed: int, decay: float) -> None:
+        path = runs_dir / explorer / f"seed_{seed}" / "config.yaml"
+        config = yaml.safe_load(path.read_text())
+        config["intrinsic"]["decay"] = decay
+        path.write_text(yaml.safe_dump(config, sort_keys=False))
+
+    set_decay("random", 1, 0.03)
+    assert analysis.group_sizes(analysis.load_runs(runs_dir)) == {
+        ("FourRooms-v0", "surprise_hel"): 2,
+        ("FourRooms-v0", "random"): 2,
+    }
+    set_decay("surprise_hel", 1, 0.03)
+    assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
+        ("FourRooms-v0 [intrinsic.decay=0.5]", "surprise_hel"),
+        ("FourRooms-v0 [intrinsic.decay=0.03]", "surprise_hel"),
+        ("FourRooms-v0 [intrinsic.decay=0.5]", "random"),
+        ("FourRooms-v0 [intrinsic.decay=0.03]", "random"),
+    }
+
+
 def test_a_damaged_final_metrics_is_an_unfinished_run(sweep, tmp_path):
     copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path)
     damaged = copy_run(sweep, "FourRooms-v0", "random", 1, tmp_path)

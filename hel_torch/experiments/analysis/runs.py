@@ -21,6 +21,7 @@ from hel_torch.envs import world_name
 from hel_torch.experiments.runfiles import CONFIG as CONFIG_FILE
 from hel_torch.experiments.runfiles import FINAL_METRICS as FINAL_METRICS_FILE
 from hel_torch.experiments.runfiles import read_final_metrics, read_map_digest
+from hel_torch.explorers.agent import EXPLORERS
 
 EVENTS_GLOB = "events.out.tfevents.*"
 
@@ -290,6 +291,16 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
     return flat
 
 
+def _reads_r_int(explorer: str) -> bool:
+    """Whether the explorer is driven by r_int (Eqs. 9–11): the others never read ``intrinsic.*``."""
+    return explorer not in EXPLORERS or EXPLORERS[explorer]().reward == "surprise"
+
+
+def _unread(run: Run, key: str) -> bool:
+    """A setting the run's explorer never reads: r_int's (``intrinsic.*``) for an explorer with another reward."""
+    return key.startswith("intrinsic.") and not _reads_r_int(run.explorer)
+
+
 def _settings(run: Run) -> dict[str, object]:
     """What makes a run the experiment it is: its config but the bookkeeping, and its map's content."""
     settings = {k: v for k, v in _flatten(run.config).items() if k not in _BOOKKEEPING_KEYS}
@@ -303,6 +314,8 @@ def _split_by_settings(runs: Sequence[Run]) -> list[Run]:
     """Runs of one domain that differ in a setting (say slip, model.lr, total steps, features or the map file's
     content) are different experiments: each gets the settings its domain's runs differ in appended to its domain
     (``FourRooms-v0 [model.lr=0.5]``), so that they make separate curves and Table 1 rows, never one average.
+    A setting differs only if it differs among the runs whose explorer reads it (count's runs may carry any
+    r_int decay: they are one experiment with Surprise-HEL's as long as Surprise-HEL's runs agree on it).
     """
     by_domain: dict[str, list[Run]] = defaultdict(list)
     for run in runs:
@@ -313,7 +326,11 @@ def _split_by_settings(runs: Sequence[Run]) -> list[Run]:
         # Only keys every run has: a key missing from older runs' configs came with a later version of the config,
         # not with a different experiment.
         keys = sorted(set.intersection(*(set(flat) for flat in settings)))
-        differing = [key for key in keys if len({repr(flat[key]) for flat in settings}) > 1]
+        differing = [
+            key
+            for key in keys
+            if len({repr(flat[key]) for run, flat in zip(group, settings) if not _unread(run, key)}) > 1
+        ]
         for run, flat in zip(group, settings):
             if differing:
                 run = dataclasses.replace(run, domain=f"{domain} [{', '.join(f'{k}={flat[k]}' for k in differing)}]")
