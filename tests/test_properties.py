@@ -35,58 +35,18 @@ SWEEP_KEYS = sorted(key for key in DEFAULTS if key.startswith(("sweep.", "train.
 
 # -- config overrides ----------------------------------------------------------------------------------------------
 
+# YAML's special spellings and junk, as one might type them.
+ODD_TEXTS = [
+    "true", "false", "null", "~", ".inf", "-.inf", ".nan", "1e-3", "1e999", "1.0e+400", "0", "-1", "0.5",
+    "onehot", "compact", "surprise_hel", "random", "kl", "recent", "[]", "[1, 2]", "[surprise, random]",
+    "{}", "{a: 1}", "[1", "{a: [", "'", '"', "!!python/object:os.system", "&a [*a]", "2020-01-01", "0x1F",
+    "1_000", "yes", "no", "hel_torch/FourRooms-v0", "CartPole-v1", "", " ", "\t", "a: b", "- 1", "%", "@",
+]  # fmt: skip
 # Values as typed on a command line: what each field wants, its neighbours, YAML's special spellings, and junk.
 VALUE_TEXTS = st.one_of(
     st.integers(-(10**20), 10**20).map(str),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
-    st.sampled_from(
-        [
-            "true",
-            "false",
-            "null",
-            "~",
-            ".inf",
-            "-.inf",
-            ".nan",
-            "1e-3",
-            "1e999",
-            "1.0e+400",
-            "0",
-            "-1",
-            "0.5",
-            "onehot",
-            "compact",
-            "surprise_hel",
-            "random",
-            "kl",
-            "recent",
-            "[]",
-            "[1, 2]",
-            "[surprise, random]",
-            "{}",
-            "{a: 1}",
-            "[1",
-            "{a: [",
-            "'",
-            '"',
-            "!!python/object:os.system",
-            "&a [*a]",
-            "2020-01-01",
-            "0x1F",
-            "1_000",
-            "yes",
-            "no",
-            "hel_torch/FourRooms-v0",
-            "CartPole-v1",
-            "",
-            " ",
-            "\t",
-            "a: b",
-            "- 1",
-            "%",
-            "@",
-        ]
-    ),  # fmt: skip
+    st.sampled_from(ODD_TEXTS),
     st.text(max_size=12),
 )
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import os
 import re
 import warnings
@@ -291,6 +292,7 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
     return flat
 
 
+@functools.cache  # one explorer built per name, not one per run and setting
 def _reads_r_int(explorer: str) -> bool:
     """Whether the explorer is driven by r_int (Eqs. 9–11): the others never read ``intrinsic.*``."""
     return explorer not in EXPLORERS or EXPLORERS[explorer]().reward == "surprise"
