@@ -73,6 +73,13 @@ class PlanningConfig:
         "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
+    stall_frontier: bool = field_range(
+        True,
+        help="while the explorer is stuck (options.stall_steps steps without a pair tried for the first time) its "
+        "greedy choice walks the known pairs to the nearest untried one (a plan of its own: V_f = discounted chance "
+        "of reaching an untried pair), not among the little-tried pairs its doubt keeps near-optimistic; false: "
+        "the greedy plan throughout",
+    )
 
 
 @dataclass

@@ -392,6 +392,44 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa):
         assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
 
 
+def walking_distance(world: World, target: int) -> np.ndarray:
+    """Fewest moves from every cell to ``target`` in a world without slip (breadth first)."""
+    distance = np.full(world.n_cells, -1)
+    distance[target], d = 0, 0
+    while (distance < 0).any():
+        ring = [c for c in np.flatnonzero(distance < 0) if (distance[world.move[c]] == d).any()]
+        d += 1
+        distance[ring] = d
+    return distance
+
+
+@pytest.mark.parametrize("explorer", ["surprise_hel", "count"])
+def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
+    """``planning.stall_frontier``: every pair of a slip-free 2x2 house tried once but one; the frontier
+    plan's V_f is γ^d, d the fewest moves to that pair's cell, at every cell (its fixed point, by
+    hand); once stuck, the robot walks the shortest way there from the farthest cell, d decisions.
+    Without the setting it does not (checked: the test fails)."""
+    world = World.from_map("household_2x2", slip=0.0)
+    agent = make_agent(world, explorer)
+    target, population, gamma = world.cell(1, 1), agent.population, agent.config.planning.gamma
+    cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))
+    tried = (cells != target) | (actions != 0)
+    cells, actions = cells[tried], actions[tried]
+    population.count_seen(0, cells, actions, world.move[cells, actions])
+    agent.tries[cells, actions] = 1
+    agent.visits[:] = 1
+    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    distance = walking_distance(world, target)
+    np.testing.assert_allclose(population.frontier.all_values().numpy(), gamma**distance, rtol=1e-4)
+    cell = int(np.argmax(distance))
+    agent.last_first_try, agent.steps = 0, agent.config.options.stall_steps
+    for _ in range(distance[cell]):
+        assert agent.stalled and not agent.explorer.stack
+        cell = int(world.move[cell, agent.act(cell)])
+        agent.steps += 1
+    assert cell == target
+
+
 # -- options that finish: an execution hands back after a few times its expected length ---------------
 @pytest.mark.parametrize("overrun", [3.0, 0.0])
 def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):

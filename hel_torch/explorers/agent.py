@@ -121,6 +121,12 @@ class GreedyExplorer(RandomExplorer):
         self.reward, self.uses_options = reward, uses_options
 
     def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
+        if agent.config.planning.stall_frontier and agent.stalled:
+            # Stuck (planning.stall_frontier): the way to the nearest untried pair, where one is known.
+            q_frontier = agent.frontier_q(cell)
+            if q_frontier.max() > 0:
+                noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
+                return int(np.argmax(q_frontier.numpy() + noise))
         cells = torch.tensor([cell])
         q = agent.q_values(cells)[0].tolist()
         if options:
@@ -181,7 +187,7 @@ class HierarchicalExplorer(GreedyExplorer):
         # greedy plan is stuck (no pair tried for the first time in options.stall_steps steps): then once
         # more to each area every options.stall_steps steps.
         stall = agent.config.options.stall_steps
-        stalled = stall and agent.steps - agent.last_first_try >= stall
+        stalled = agent.stalled
         if stalled:
             period = (agent.last_first_try, (agent.steps - agent.last_first_try) // stall)
             if self.stall_period != period:
@@ -316,6 +322,16 @@ class ExplorationAgent:
         self.area_surprise_sum = np.zeros(n)
         self.area_surprise_count = np.zeros(n)
         self.unknown_surprise = math.log(n)  # an area with no replayed transition: the untrained model's
+
+    @property
+    def stalled(self) -> bool:
+        """Stuck: ``options.stall_steps`` steps without a pair tried for the first time (0: never)."""
+        stall = self.config.options.stall_steps
+        return bool(stall) and self.steps - self.last_first_try >= stall
+
+    def frontier_q(self, cell: int) -> torch.Tensor:
+        """Q_f(s, a) of the frontier plan at one cell, ``[4]`` (:meth:`Population.frontier_q`)."""
+        return self.population.frontier_q(torch.tensor([self.index * self.world.n_cells + cell]))[0]
 
     @property
     def seen_next(self) -> dict[tuple[int, int], dict[int, int]]:
@@ -525,6 +541,8 @@ class Population:
         p = config.planning
         optimistic = config.intrinsic.initial / (1.0 - p.gamma) if p.optimistic else 0.0
         self.values = LinearValues(self.features, initial_value=optimistic, members=b)
+        # V_f of the frontier plan (planning.stall_frontier): γ^(steps) to the nearest untried pair.
+        self.frontier = LinearValues(self.features, initial_value=0.0, members=b)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
         self.surprise_sum = np.zeros((b, n))  # each member's surprise summed by cell it left, and how often
@@ -828,6 +846,48 @@ class Population:
         largest = torch.zeros(len(self.members)).scatter_reduce(0, member_of, errors, "amax", include_self=False)
         for member, residual in zip(self.members, largest.tolist()):
             member.planning_residual = residual
+        if p.stall_frontier:
+            self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member)
+
+    def frontier_q(self, cells: torch.Tensor, dense: bool = True):
+        """Q_f(s, a) = 1 for an untried pair, else γ Σ_s' Q̂(s'|s, a) V_f(s') in the frequencies of
+        the member's experience (exact for what it saw; the learned model lags behind a pair just
+        tried many times, and a plan on it walks in circles), at global cells: ``[B, 4]``
+        (``dense=False``: as a function of V_f over all cells, for the sweeps). A pair into a cell
+        never visited is worth γ: every pair there is untried."""
+        n, gamma = self.world.n_cells, self.config.planning.gamma
+        pairs = cells.numpy()[:, None] * N_ACTIONS + np.arange(N_ACTIONS)  # [B, 4] global pairs
+        nexts, counts = self.seen_cells[pairs], self.seen_counts[pairs]  # [B, 4, K], −1 padded
+        total = counts.sum(-1)
+        offset = (cells.numpy() // n * n)[:, None, None]
+        at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
+        weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
+        untried = torch.from_numpy(total == 0)
+        unvisited = torch.from_numpy(self.visits.reshape(-1) == 0)
+
+        def q(v_all: torch.Tensor) -> torch.Tensor:
+            v = torch.where(unvisited, 1.0, v_all)
+            return torch.where(untried, 1.0, gamma * (weight * v[at]).sum(-1))
+
+        return q if not dense else q(self.frontier.all_values())
+
+    def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
+        """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
+        replayed states until no value moves by more than 1e-4 (at most 10 sweeps per cell of the
+        longest way, the number of replayed states): V_f(s) is the discounted chance of reaching an
+        untried pair, so its greedy policy walks the known pairs to the nearest one."""
+        if not stalled:
+            return
+        n = self.world.n_cells
+        states = torch.cat([per_member[b] + b * n for b in stalled])
+        rows = self.frontier.theta.rows
+        with torch.no_grad():
+            for b in stalled:
+                rows[b * n : (b + 1) * n] = 0.0
+        q = self.frontier_q(states, dense=False)
+        for _ in range(max(1, len(states) // 10)):
+            if float(self.frontier.sweep_errors(states, q, 1.0, 10).max()) <= 1e-4:
+                break
 
 
 def _own(state: dict) -> dict:
