@@ -185,10 +185,10 @@ class OptionsConfig:
         3.0,
         ge=0.0,
         help="an execution still running after this many times the steps its option's value expects from where it "
-        "started (at least options.overrun_min) re-plans the options it runs on the current replay, once, and goes "
-        "on: a policy planned on one sampled slip of a pair can cycle between cells it believes lead on, and the "
-        "steps of the cycle are what refutes it (household 10x10 seed 46: 800 steps cut by options.max_steps); "
-        "0: never",
+        "started (at least options.overrun_min) re-plans the options it runs on the current replay and goes on, "
+        "and re-plans again each time it has run twice as long: a policy planned on one sampled slip of a pair can "
+        "cycle between cells it believes lead on, and the steps of the cycle are what refutes it (household 10x10 "
+        "seed 46: 800 steps cut by options.max_steps; count_hel seed 93: one re-plan came too early, 400); 0: never",
     )
 
 

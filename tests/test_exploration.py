@@ -496,6 +496,28 @@ def test_an_execution_that_overruns_replans_its_option_and_goes_on(replan_overru
         assert agent.replans == 0 and steps == 120 and agent.capped_steps == 120 and door.stats.successes == 0
 
 
+def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps():
+    """A re-plan that leaves the cycle as it was (here one that changes nothing) comes again each time
+    the execution has run twice as long: with replan_overrun = 3, R = max(10, ⌈3 log V_o / log γ⌉)
+    by hand, re-plans at R, 2R, 4R, ... below the cap of 400."""
+    world = World.from_map("household_2x2", slip=0.0)
+    agent = learned_agent(world, "random")
+    agent.config.options.max_steps = 400
+    door = agent.options.options["D1"]
+    cell = next(int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any())
+    door.policy[door.local[cell]] = int(np.flatnonzero(world.move[cell] == cell)[0])  # into the wall
+    first = max(10, math.ceil(3.0 * math.log(door.values.rows[door.local[cell], 0]) / math.log(0.99)))
+    at_steps = []
+    agent.replan = lambda options: at_steps.append(agent.explorer.stack[0].steps)
+    agent.explorer.decide = lambda agent, cell: door
+    for _ in range(400):
+        agent.act(cell)
+        agent.steps += 1
+        agent.explorer.after_step(agent, cell)
+    expected = [first * 2**k for k in range(10) if first * 2**k < 400]
+    assert at_steps == expected and len(expected) >= 3 and not agent.explorer.stack
+
+
 def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
     """g2's area was measured by a trip and still has untried pairs. While pairs are being tried
     for the first time the override leaves it to the greedy plan; after ``options.stall_steps``

@@ -87,8 +87,9 @@ class RandomExplorer:
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
         if self.stack and self.stack[0].steps >= self.stack[0].replan_at:
-            # Far longer than its value expects: re-plan what runs on the replay of the steps it took, once.
-            self.stack[0].replan_at = math.inf
+            # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and
+            # again each time it has run twice as long (a re-plan on the first few steps of a cycle can keep it).
+            self.stack[0].replan_at = 2 * self.stack[0].steps
             agent.replan([frame.option for frame in self.stack])
             ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
