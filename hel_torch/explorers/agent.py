@@ -305,6 +305,7 @@ class ExplorationAgent:
         self.uses_options = self.explorer.uses_options
         self.intrinsic = population.member_reward(self, index)
         self.values = population.values.member(index, self.features)
+        self.frontier = population.frontier.member(index, self.features)  # V_f (planning.stall_frontier)
         self.rng = np.random.default_rng(config.seed + 2)
         self.visits = population.visits[index]
         self.tries = population.tries[index]  # how often each pair was taken
@@ -476,6 +477,7 @@ class ExplorationAgent:
             "model": _own(self.model.state_dict()),
             "intrinsic": None if self.intrinsic is None else _own(self.intrinsic.state_dict()),
             "values": _own(self.values.state_dict()),
+            "frontier": _own(self.frontier.state_dict()),
             "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state,
             "seen_next": {f"{s},{a}": dict(nxt) for (s, a), nxt in self.seen_next.items()},
@@ -498,6 +500,8 @@ class ExplorationAgent:
         if self.intrinsic is not None:
             self.intrinsic.load_state_dict(state["intrinsic"])
         self.values.load_state_dict(state["values"])
+        if "frontier" in state:  # older checkpoints: V_f = 0 until the next plan
+            self.frontier.load_state_dict(state["frontier"])
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         seen = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
@@ -758,6 +762,7 @@ class Population:
             member.steps += 1
             if first:
                 member.last_first_try = member.steps
+                member.frontier.theta.rows.zero_()  # no longer stuck: V_f is planned afresh at the next stall
             if member.uses_options:
                 if subgoal:
                     member.options.discover(next_cell)
@@ -874,17 +879,18 @@ class Population:
 
     def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
-        replayed states until no value moves by more than 1e-4 (at most 10 sweeps per cell of the
-        longest way, the number of replayed states): V_f(s) is the discounted chance of reaching an
-        untried pair, so its greedy policy walks the known pairs to the nearest one."""
+        replayed states until no value moves by more than 1e-4 (at most one sweep per state, the
+        longest way there can be): V_f(s) is the discounted chance of reaching an untried pair, so
+        its greedy policy walks the known pairs to the nearest one."""
+        for b in stalled:
+            self.members[b].frontier.theta.rows.zero_()
+        # With no untried pair where a member has been, its V_f stays 0 and the greedy plan decides.
+        untried = (self.tries == 0).any(2) & (self.visits > 0)
+        stalled = [b for b in stalled if untried[b].any()]
         if not stalled:
             return
         n = self.world.n_cells
         states = torch.cat([per_member[b] + b * n for b in stalled])
-        rows = self.frontier.theta.rows
-        with torch.no_grad():
-            for b in stalled:
-                rows[b * n : (b + 1) * n] = 0.0
         q = self.frontier_q(states, dense=False)
         for _ in range(max(1, len(states) // 10)):
             if float(self.frontier.sweep_errors(states, q, 1.0, 10).max()) <= 1e-4:
