@@ -80,15 +80,21 @@ def test_option_models_match_dynamic_programming(name):
 
 def test_initiation_sets():
     world = World.from_map("household_10x10")
-    door = initiation_set(world, "D1", radius=6)
-    assert set(np.unique(world.cell_room[door])) == {1, 4} and door.sum() == 200
+    door = initiation_set(world, "D1", radius=6)  # rooms 1 and 4 and their doorways: D1, D2 (1-2), D6 (4-5)
+    assert set(np.unique(world.cell_room[door])) == {0, 1, 4} and door.sum() == 200 + 3
+    assert {int(c) for c in np.flatnonzero(door & (world.cell_room == 0))} == {
+        world.subgoals[d] for d in ("D1", "D2", "D6")
+    }
     goal = initiation_set(world, "g5", radius=6)  # room 5 and, one doorway away, rooms 2, 4, 8 (5–6 is solid)
     assert set(np.unique(world.cell_room[goal])) == {0, 2, 4, 5, 8}
     doors_inside = {int(c) for c in np.flatnonzero(goal & (world.cell_room == 0))}
-    assert doors_inside == {world.subgoals[d] for d in ("D4", "D6", "D7")}
-    assert goal.sum() == 4 * 100 + 3
+    assert doors_inside == {world.subgoals[d] for d in ("D1", "D2", "D3", "D4", "D6", "D7", "D9", "D10")}
+    assert goal.sum() == 4 * 100 + 8
+    assert not (door & ~initiation_set(world, "g4", radius=6)).any()  # D1 may be called inside g4
     fourrooms = World.from_map("fourrooms")
-    assert set(np.unique(fourrooms.cell_room[initiation_set(fourrooms, "H1", 6)])) == {1, 2}
+    hallway = initiation_set(fourrooms, "H1", 6)  # rooms 1 and 2 and the hallways of either
+    assert set(np.unique(fourrooms.cell_room[hallway])) == {0, 1, 2}
+    assert set(np.flatnonzero(hallway & (fourrooms.cell_room == 0))) == {25, 51, 62}
 
 
 # -- learning in the world -----------------------------------------------------------------------

@@ -81,14 +81,19 @@ def initiation_set(world: World, name: str, radius: int) -> np.ndarray:
     if world.n_rooms <= 1:
         distance = np.abs(world.cell_rc - world.cell_rc[goal]).sum(1)
         mask = distance <= radius
-    elif name in world.doors:
-        mask = np.isin(world.cell_room, world.doors[name])
     else:
-        home = world.room(goal)
-        links = [d for d, rooms in world.doors.items() if home in rooms]
-        rooms = {home} | {r for d in links for r in world.doors[d]}
+        # Rooms R and every doorway of them: the doorway's two rooms, or the goal's room and those one doorway away.
+        # A skill chain through a house goes doorway to doorway; without the doorways (cells of no room) a door
+        # option could not start at the last one's goal, and the best chain of the exact options on the paper's
+        # 10x10 task was worth -84.5 against V* = -55.7 (with them: -55.7, benchmarks/option_chain_value.py).
+        # The same rule for both kinds keeps a door option's set inside its rooms' goal options' (§4.4 step 5).
+        if name in world.doors:
+            rooms = set(world.doors[name])
+        else:
+            home = world.room(goal)
+            rooms = {home} | {r for linked in world.doors.values() if home in linked for r in linked}
         mask = np.isin(world.cell_room, sorted(rooms))
-        mask[[world.subgoals[d] for d in links]] = True
+        mask[[world.subgoals[d] for d, linked in world.doors.items() if rooms & set(linked)]] = True
     return mask
 
 
