@@ -1,6 +1,8 @@
 """The best return a chain of a run's options can reach on the Pickup-and-Place task, exactly.
 
-Run: ``python benchmarks/option_chain_value.py RUN_DIR [--config configs/plan_10x10.yaml]``.
+Run: ``python benchmarks/option_chain_value.py RUN_DIR [--config configs/plan_10x10.yaml]``, or with
+``--exact`` instead of RUN_DIR: every option of the map, planned in the true model (the option set's
+own limit, whatever a run learns).
 
 Option-based MCTS (``hel-plan``) chooses among primitives and the learned options. Where it levels
 off short of V*, is the search to blame or the options? This solves, by value iteration in the
@@ -23,10 +25,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from hel_torch.config import OptionsConfig  # noqa: E402
 from hel_torch.configtools import load_config  # noqa: E402
 from hel_torch.experiments.option_check import exact_option_model  # noqa: E402
 from hel_torch.experiments.plan import load_option_set, make_task_env  # noqa: E402
+from hel_torch.learning.transition_model import TransitionModel  # noqa: E402
 from hel_torch.planning.plan_config import PlanConfig  # noqa: E402
+from hel_torch.skills.options import OptionSet  # noqa: E402
 
 
 def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:
@@ -69,12 +74,20 @@ def option_chain_value(option_set, object_cell: int, destination: int, step: flo
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path, help="a hel-train run with learned options")
+    parser.add_argument("run_dir", type=Path, nargs="?", help="a hel-train run with learned options")
+    parser.add_argument("--exact", action="store_true", help="every option planned in the true model, no run")
     parser.add_argument("--config", default="configs/plan_10x10.yaml", help="the hel-plan task config")
     args = parser.parse_args()
     config = load_config(PlanConfig, args.config)
     env = make_task_env(config)
-    option_set, _ = load_option_set(args.run_dir, env.world)
+    if args.exact == (args.run_dir is not None):
+        parser.error("give a RUN_DIR or --exact")
+    if args.exact:
+        option_config = OptionsConfig(model_learning="simulated")  # no replay: the true model's expected steps
+        option_set = OptionSet.from_config(env.world, option_config, config.mcts.gamma)
+        option_set.discover_all().update(TransitionModel.exact(env.world))
+    else:
+        option_set, _ = load_option_set(args.run_dir, env.world)
     t = config.task
     world = env.world
     values = option_chain_value(
