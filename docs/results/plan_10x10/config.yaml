@@ -22,6 +22,6 @@ experiment:
   confidence: 0.95
   bootstrap_resamples: 2000
   optimal_tolerance: 2.0
-  options_run: runs/plan_options/HouseholdExplore-10x10-v0__surprise_hel__0 (the default make train run, seed 0)
-  out_dir: runs/plan
-  progress: true
+  options_run: runs/s10_default/HouseholdExplore-10x10-v0__surprise_hel__0 (the default make train run, seed 0, session 10)
+  out_dir: /work/main/runs/s10_plan
+  progress: false
