@@ -23,53 +23,14 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
 
 from hel_torch.config import OptionsConfig  # noqa: E402
 from hel_torch.configtools import load_config  # noqa: E402
-from hel_torch.experiments.option_check import exact_option_model  # noqa: E402
+from hel_torch.experiments.option_check import option_chain_value  # noqa: E402
 from hel_torch.experiments.plan import load_option_set, make_task_env  # noqa: E402
 from hel_torch.learning.transition_model import TransitionModel  # noqa: E402
 from hel_torch.planning.plan_config import PlanConfig  # noqa: E402
 from hel_torch.skills.options import OptionSet  # noqa: E402
-
-
-def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:
-    """V[held, cell] of the options-only task (module doc), undiscounted, to a change below 1e-9."""
-    world = option_set.world
-    n = world.n_cells
-    models = []
-    for option in option_set:
-        if option.learned:
-            u, p = exact_option_model(option, option_set.options, world, 1.0)  # γ = 1: steps, where it ends
-            models.append((option, u.sum(1), p))
-    next_cells, probs = world.true_transitions()
-    values = np.zeros((2, n))
-
-    def arrive(held: int, cells: np.ndarray) -> np.ndarray:
-        if held:
-            return np.where(cells == destination, bonus, values[1, cells])
-        return np.where(cells == object_cell, bonus + values[1, cells], values[0, cells])
-
-    for _ in range(100_000):
-        new = np.full((2, n), -np.inf)
-        for held in (0, 1):
-            for option, steps, p in models:
-                cells = np.flatnonzero(option.available_at(np.arange(n)))
-                local = option.local[cells]
-                ends = p[local].sum(1)
-                sure = np.isfinite(steps[local]) & (ends > 1 - 1e-9)  # it ends, surely
-                value = step * steps[local] + p[local] @ arrive(held, option.cells)
-                new[held, cells[sure]] = np.maximum(new[held, cells[sure]], value[sure])
-            primitive = (step + (probs * arrive(held, next_cells)).sum(-1)).max(1)
-            none = ~np.isfinite(new[held])
-            new[held, none] = primitive[none]
-        new[1, destination] = 0.0
-        change = np.abs(new - values).max()
-        values = new
-        if change < 1e-9:
-            break
-    return values
 
 
 def main() -> None:

@@ -5,12 +5,16 @@ import numpy as np
 import pytest
 import torch
 
-from hel_torch.config import TrainConfig
+from hel_torch.config import OptionsConfig, TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs import World
+from hel_torch.envs.household import PickPlaceSimulator
+from hel_torch.experiments.option_check import option_chain_value
+from hel_torch.experiments.plan import make_task_env
 from hel_torch.experiments.train import Trainer
 from hel_torch.learning.features import FeatureLinear, OneHotFeatures
 from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.planning.plan_config import PlanConfig
 from hel_torch.skills.option_model import uom_targets
 from hel_torch.skills.options import OptionSet, initiation_set, simulate_option
 
@@ -95,6 +99,42 @@ def test_initiation_sets():
     hallway = initiation_set(fourrooms, "H1", 6)  # rooms 1 and 2 and the hallways of either
     assert set(np.unique(fourrooms.cell_room[hallway])) == {0, 1, 2}
     assert set(np.flatnonzero(hallway & (fourrooms.cell_room == 0))) == {25, 51, 62}
+
+
+@pytest.mark.parametrize("doorways", [True, False])
+def test_chains_of_the_exact_options_solve_the_paper_task_optimally(doorways, monkeypatch):
+    """Pickup-and-Place on household 10x10 (object at g5, destination g9, from (1, 1)), with every
+    option planned in the true model and the options as the only choices: the best chain is worth
+    V* = -55.7 (exact DP over primitives), because a door option may start at the doorways of its
+    rooms, where the last option ended. With the initiation sets of the reading before (no doorway
+    in a door option's) it is about 29 steps worse."""
+    config = load_config(PlanConfig, "configs/plan_10x10.yaml")
+    env = make_task_env(config)
+    env.reset(seed=0)
+    world, task = env.world, config.task
+    if not doorways:  # the reading before: a door option's two rooms; a goal's rooms and its own room's doorways
+
+        def rooms_only(world, name, radius):
+            home = world.room(world.subgoals[name])
+            links = [d for d, linked in world.doors.items() if home in linked]
+            rooms = world.doors[name] if name in world.doors else {r for d in links for r in world.doors[d]}
+            mask = np.isin(world.cell_room, sorted(rooms))
+            if name not in world.doors:
+                mask[[world.subgoals[d] for d in links]] = True
+            return mask
+
+        monkeypatch.setattr("hel_torch.skills.options.initiation_set", rooms_only)
+    options = OptionSet.from_config(world, OptionsConfig(model_learning="simulated"), 0.99)
+    options.discover_all().update(TransitionModel.exact(world))
+    start = world.start_cell
+    values = option_chain_value(options, world.subgoals[task.object_at], world.subgoals[task.destination], -1.0, 10.0)
+    simulator = PickPlaceSimulator.from_env(env)
+    optimal = simulator.optimal_return(simulator.state_of_env(env), task.max_steps)
+    assert optimal == pytest.approx(-55.75, abs=0.01)
+    if doorways:
+        assert values[0, start] == pytest.approx(optimal, abs=0.1)
+    else:
+        assert values[0, start] < optimal - 25
 
 
 # -- learning in the world -----------------------------------------------------------------------

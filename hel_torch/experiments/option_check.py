@@ -261,6 +261,48 @@ def _errors(u: np.ndarray, p: np.ndarray, u_ref: np.ndarray, p_ref: np.ndarray) 
     return rel_l1(u, u_ref), rel_l1(p, p_ref), float(np.abs(p.sum(1) - p_ref.sum(1)).max())
 
 
+def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:
+    """V[held, cell] of the Pickup-and-Place task with the options as the only choices (each with its
+    true model under its own policy, undiscounted: expected steps and where it ends; primitives only
+    where no option may start; −``step`` a step, +``bonus`` on ending at the object without it and at
+    the destination with it; a pickup counts only where an option ends), by value iteration to a
+    change below 1e-9: the best any chain of these options can do (benchmarks/option_chain_value.py)."""
+    world = option_set.world
+    n = world.n_cells
+    models = []
+    for option in option_set:
+        if option.learned:
+            u, p = exact_option_model(option, option_set.options, world, 1.0)  # γ = 1: steps, where it ends
+            models.append((option, u.sum(1), p))
+    next_cells, probs = world.true_transitions()
+    values = np.zeros((2, n))
+
+    def arrive(held: int, cells: np.ndarray) -> np.ndarray:
+        if held:
+            return np.where(cells == destination, bonus, values[1, cells])
+        return np.where(cells == object_cell, bonus + values[1, cells], values[0, cells])
+
+    for _ in range(100_000):
+        new = np.full((2, n), -np.inf)
+        for held in (0, 1):
+            for option, steps, p in models:
+                cells = np.flatnonzero(option.available_at(np.arange(n)))
+                local = option.local[cells]
+                ends = p[local].sum(1)
+                sure = np.isfinite(steps[local]) & (ends > 1 - 1e-9)  # it ends, surely
+                value = step * steps[local] + p[local] @ arrive(held, option.cells)
+                new[held, cells[sure]] = np.maximum(new[held, cells[sure]], value[sure])
+            primitive = (step + (probs * arrive(held, next_cells)).sum(-1)).max(1)
+            none = ~np.isfinite(new[held])
+            new[held, none] = primitive[none]
+        new[1, destination] = 0.0
+        change = np.abs(new - values).max()
+        values = new
+        if change < 1e-9:
+            break
+    return values
+
+
 def check_option(
     option: Option, options: dict[str, Option], world: World, gamma: float, data: ReplayDynamics | None = None
 ) -> dict[str, object]:
