@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from hel_torch.config import TrainConfig  # noqa: E402
 from hel_torch.configtools import load_config  # noqa: E402
-from hel_torch.experiments.option_check import check_options, exact_option_model, learned_model  # noqa: E402
+from hel_torch.experiments.option_check import check_options, exact_option_model  # noqa: E402
 from hel_torch.experiments.train import Trainer  # noqa: E402
 
 OLD = ["options.model_iterations=5", "options.model_tolerance=0", "options.iterations=30", "options.value_tolerance=0"]
@@ -52,7 +52,7 @@ def startable_errors(option, option_set) -> dict[str, float]:
     read its model: ``Option.available``), not all the states where it acts: a state the explorer
     never tried the policy's action at has a model from no data, and the option never starts there."""
     u_true, p_true = exact_option_model(option, option_set.options, option_set.world, option_set.gamma)
-    u, p = learned_model(option)
+    u, p = option.model_rows()
     at = np.flatnonzero(option.startable)
     return {
         "u_rel_l1": float(np.abs(u[at] - u_true[at]).sum() / np.abs(u_true[at]).sum()),

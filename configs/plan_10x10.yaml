@@ -16,7 +16,9 @@ mcts:
   exploration: 0.5
   gamma: 0.99
   max_depth: 400
-  rollout: uniform
+  rollout: option_models      # leaves valued by the options' learned models (uniform: the paper's random rollouts)
+  backup: auto                # max (Bellman) with model-valued leaves, mean with rollouts
+  primitives: where_no_option # the option-based planner's primitives: only where no option may start
   rollout_steps: 400
 experiment:
   planners: both

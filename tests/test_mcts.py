@@ -23,6 +23,7 @@ from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.plan import bootstrap_ci, main, play_episode, run_seeds
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.planning.mcts import MCTS
+from hel_torch.planning.option_values import OptionModel, learned_option_models, task_values
 from hel_torch.planning.plan_config import MCTSConfig, PlanConfig, budgets, validate
 from hel_torch.skills.options import OptionSet, simulate_option
 
@@ -202,7 +203,7 @@ def test_smdp_backup_of_an_option_by_hand(map_file, options_by_slip):
     options = options_by_slip[0.0]
     _, sim = task(map_file, "g2", "g4", 0.0)
     gamma = 0.95
-    config = MCTSConfig(gamma=gamma, rollout_steps=50)
+    config = MCTSConfig(gamma=gamma, rollout="uniform", primitives="always", rollout_steps=50)  # UCT's mean
     planner = MCTS(sim, config, list(options), seed=0)
     o_g2 = 4 + [o.name for o in planner.options].index("g2")
     start = sim.state(sim.world.start_cell)
@@ -225,6 +226,81 @@ def test_smdp_backup_of_an_option_by_hand(map_file, options_by_slip):
     (right_child,) = root.children[j].values()
     m = root.counts[j]
     assert m * root.values[j] == pytest.approx(m * -1.0 + gamma * right_child.returns_sum, abs=1e-9)
+
+
+# -- leaves valued by the options' models ---------------------------------------------------------
+def test_task_values_by_hand(map_file):
+    """Two hand-made option models on the 2x2 house (g2 the object, g4 the destination): from the
+    start 3 steps to the object (duration 1 + γ + γ², ends there with γ³), from the object 2 steps to
+    the destination (1 + γ, γ²). The pickup and placing bonuses fall on an option's last step, so they
+    are discounted by γ^(k−1); a cell where no option starts takes its best primitive (slip 0: a step
+    into the destination with the object is −1 + 10)."""
+    world = World.from_map(map_file, slip=0.0)
+    gamma, start = 0.9, world.start_cell
+    obj, dest = world.subgoals["g2"], world.subgoals["g4"]
+    to_object = OptionModel(
+        np.array([start]), np.array([1 + gamma + gamma**2]), np.array([[gamma**3]]), np.array([obj])
+    )
+    to_dest = OptionModel(np.array([obj]), np.array([1 + gamma]), np.array([[gamma**2]]), np.array([dest]))
+    values = task_values(world, [to_object, to_dest], obj, dest, (-1.0, 10.0, 10.0), gamma)
+    held_at_object = -(1 + gamma) + gamma**2 * 10.0 / gamma
+    assert values[HELD, obj] == pytest.approx(held_at_object, abs=1e-9)
+    assert values[NOT_HELD, start] == pytest.approx(
+        -(1 + gamma + gamma**2) + gamma**3 * (10.0 / gamma + held_at_object), abs=1e-9
+    )
+    next_to_dest = (world.move == dest).any(1)
+    next_to_dest[[dest, start, obj]] = False
+    beside = int(np.flatnonzero(next_to_dest)[0])
+    assert values[HELD, beside] == pytest.approx(9.0, abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def exact_options(map_file):
+    """Slip 0, every option's models TD-converged in the true model: its learned U^o, P^o are exact."""
+    world = World.from_map(map_file, slip=0.0)
+    options = OptionSet(world, 6, 0.99, 6, 40, 5000, 1.0, 0.05, model_tolerance=1e-9).discover_all()
+    options.update(true_model(world))
+    return options
+
+
+@pytest.mark.parametrize("backup", ["max", "mean"])
+def test_a_bellman_backup_keeps_every_value_exact_when_the_leaves_are(map_file, exact_options, backup):
+    """Slip 0 and exact option models: the leaves (mcts.rollout=option_models) are the options' SMDP
+    values V, so with the Bellman backup every root option's Q is exactly R_o + γ^k V(where it ends),
+    the best of them V(root). UCT's mean backup averages in the exploratory choices below the root
+    and lands below (which is why `backup=auto` takes max with these leaves)."""
+    _, sim = task(map_file, "g2", "g4", 0.0)
+    config = MCTSConfig(gamma=0.99, rollout="option_models", backup=backup, primitives="where_no_option")
+    planner = MCTS(sim, config, list(exact_options), seed=0)
+    assert planner.bellman_backup == (backup == "max")
+    values = task_values(
+        sim.world, learned_option_models(exact_options), sim.object_cell, sim.destination_cell, sim.rewards, 0.99
+    )
+    start = sim.state(sim.world.start_cell)
+    root = planner.search(start, 0, 200)
+    assert all(a >= N_ACTIONS for a in root.actions)  # options only where some may start
+    exact = []
+    for i, action in enumerate(root.actions):
+        (end,) = root.children[i]  # deterministic: one outcome
+        state, reward, discount, _, _ = planner.step(start, action, 400)
+        assert state == end
+        held, cell = divmod(end, sim.n_cells)
+        exact.append(reward + discount * values[held, cell])
+    if backup == "max":
+        np.testing.assert_allclose(root.values, exact, atol=1e-4)  # float32 models
+        assert max(root.values) == pytest.approx(values[NOT_HELD, sim.world.start_cell], abs=1e-4)
+    else:
+        best = int(np.argmax(exact))
+        assert root.values[best] < exact[best] - 0.5
+
+
+def test_option_model_leaves_need_the_models_gamma(map_file, options_run, tmp_path, capsys):
+    args = ["--options", str(options_run), f"task.map_file={map_file}", "task.object_at=g2", "task.destination=g4"]
+    args += ["mcts.gamma=0.9", "experiment.planners=options", f"experiment.out_dir={tmp_path}"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mcts.gamma" in err[0] and "planning.gamma=0.99" in err[0], err
+    assert not any(tmp_path.iterdir())  # nothing written
 
 
 # -- option-based vs flat -------------------------------------------------------------------------
@@ -267,7 +343,7 @@ def test_same_seed_same_plans(map_file, options_by_slip):
 
     def trace(options, seed):
         decisions = []
-        planner = MCTS(sim, MCTSConfig(rollout_steps=100), options, seed=seed)
+        planner = MCTS(sim, MCTSConfig(rollout="uniform", primitives="always", rollout_steps=100), options, seed=seed)
         play_episode(env, sim, planner, 32, env_seed=5, trace=decisions)
         return decisions
 

@@ -20,7 +20,6 @@ from hel_torch.experiments.option_check import (
     check_options,
     exact_option_model,
     expected_steps,
-    learned_model,
     main,
     optimal_policy,
     replay_dynamics,
@@ -185,7 +184,7 @@ def test_errors_are_measured_on_the_learned_rows(learned, world):
     assert check["u_max_abs"] == pytest.approx(0.5, abs=1e-5)
     assert check["u_rel_l1"] == pytest.approx(0.5 / np.abs(u_true[acting]).sum(), rel=1e-3)
     assert check["gamma_k_error"] == pytest.approx(0.1 * p_true[s].sum(), abs=1e-5)
-    assert learned_model(option)[0][s, s] == pytest.approx(u_true[s, s], abs=1e-5)  # restored
+    assert option.model_rows()[0][s, s] == pytest.approx(u_true[s, s], abs=1e-5)  # restored
 
 
 # -- the command on a real run ----------------------------------------------------------------------

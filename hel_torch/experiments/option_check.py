@@ -63,12 +63,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 from scipy import sparse
 from scipy.sparse.csgraph import breadth_first_order
 
 from hel_torch.configtools import ConfigError
 from hel_torch.envs import N_ACTIONS, MapError, World
+from hel_torch.planning.option_values import OptionModel, task_values
 from hel_torch.skills.options import Option, OptionSet
 
 # The keys of one option's check, in the order the table shows them (the JSON has them all).
@@ -77,15 +77,6 @@ METRICS = ("u_rel_l1", "p_rel_l1", "u_max_abs", "p_max_abs", "gamma_k_error", "s
 DATA_METRICS = (
     "u_rel_l1_data", "p_rel_l1_data", "gamma_k_error_data", "step_ratio_data", "u_rel_l1_rule", "p_rel_l1_rule",
 )  # fmt: skip
-
-
-def learned_model(option: Option) -> tuple[np.ndarray, np.ndarray]:
-    """The option's learned U^o φ(s) and P^o φ(s) for every local cell s: two ``[|L|, |L|]`` arrays
-    (float64), rows by local start cell. The one place that reads the learned models, so that a
-    change of their features changes nothing else here."""
-    cells = torch.arange(option.size)
-    with torch.no_grad():
-        return option.u(cells).double().numpy(), option.p(cells).double().numpy()
 
 
 def _local_transitions(option: Option, world: World) -> tuple[np.ndarray, np.ndarray]:
@@ -263,44 +254,22 @@ def _errors(u: np.ndarray, p: np.ndarray, u_ref: np.ndarray, p_ref: np.ndarray) 
 
 def option_chain_value(option_set, object_cell: int, destination: int, step: float, bonus: float) -> np.ndarray:
     """V[held, cell] of the Pickup-and-Place task with the options as the only choices (each with its
-    true model under its own policy, undiscounted: expected steps and where it ends; primitives only
-    where no option may start; −``step`` a step, +``bonus`` on ending at the object without it and at
-    the destination with it; a pickup counts only where an option ends), by value iteration to a
-    change below 1e-9: the best any chain of these options can do (benchmarks/option_chain_value.py)."""
+    true model under its own policy, undiscounted: expected steps and where it ends; an option is a
+    choice only where it surely ends; primitives only where no option may start; ``step`` a step,
+    +``bonus`` on ending at the object without it and at the destination with it; a pickup counts
+    only where an option ends), by value iteration (:func:`hel_torch.planning.option_values.task_values`):
+    the best any chain of these options can do (benchmarks/option_chain_value.py)."""
     world = option_set.world
-    n = world.n_cells
     models = []
     for option in option_set:
         if option.learned:
             u, p = exact_option_model(option, option_set.options, world, 1.0)  # γ = 1: steps, where it ends
-            models.append((option, u.sum(1), p))
-    next_cells, probs = world.true_transitions()
-    values = np.zeros((2, n))
-
-    def arrive(held: int, cells: np.ndarray) -> np.ndarray:
-        if held:
-            return np.where(cells == destination, bonus, values[1, cells])
-        return np.where(cells == object_cell, bonus + values[1, cells], values[0, cells])
-
-    for _ in range(100_000):
-        new = np.full((2, n), -np.inf)
-        for held in (0, 1):
-            for option, steps, p in models:
-                cells = np.flatnonzero(option.available_at(np.arange(n)))
-                local = option.local[cells]
-                ends = p[local].sum(1)
-                sure = np.isfinite(steps[local]) & (ends > 1 - 1e-9)  # it ends, surely
-                value = step * steps[local] + p[local] @ arrive(held, option.cells)
-                new[held, cells[sure]] = np.maximum(new[held, cells[sure]], value[sure])
-            primitive = (step + (probs * arrive(held, next_cells)).sum(-1)).max(1)
-            none = ~np.isfinite(new[held])
-            new[held, none] = primitive[none]
-        new[1, destination] = 0.0
-        change = np.abs(new - values).max()
-        values = new
-        if change < 1e-9:
-            break
-    return values
+            starts = np.flatnonzero(option.available_at(np.arange(world.n_cells)))
+            local = option.local[starts]
+            duration, ends = u.sum(1)[local], p[local]
+            sure = np.isfinite(duration) & (ends.sum(1) > 1 - 1e-9)
+            models.append(OptionModel(starts[sure], duration[sure], ends[sure], option.cells))
+    return task_values(world, models, object_cell, destination, (step, bonus, bonus), 1.0)
 
 
 def check_option(
@@ -311,7 +280,7 @@ def check_option(
     acting = live_states(option)
     starts = np.flatnonzero(option.startable) if option.startable.any() else acting
     u_true, p_true = (m[acting] for m in exact_option_model(option, options, world, gamma))
-    u_learned, p_learned = (m[acting] for m in learned_model(option))
+    u_learned, p_learned = (m[acting] for m in option.model_rows())
     own = expected_steps(option, options, world)[starts]
     best = expected_steps(option, options, world, optimal_policy(option, world, gamma))[starts]
     with np.errstate(invalid="ignore", divide="ignore"):

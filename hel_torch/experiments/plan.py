@@ -190,6 +190,19 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
     return list(option_set), run_config.options.max_steps
 
 
+def check_model_gamma(config: PlanConfig, run_dir: Path) -> None:
+    """``mcts.rollout=option_models`` values leaves by the options' models, which are discounted by
+    the γ of the run that learned them: it must be the planner's (one-line ConfigError if not)."""
+    if config.mcts.rollout != "option_models":
+        return
+    learned = load_config(TrainConfig, run_dir / "config.yaml").planning.gamma
+    if learned != config.mcts.gamma:
+        raise ConfigError(
+            f"mcts.rollout=option_models needs mcts.gamma equal to the γ the options' models were learned with "
+            f"(planning.gamma={learned} in --options {run_dir}), got mcts.gamma={config.mcts.gamma}"
+        )
+
+
 def new_out_dir(config: PlanConfig) -> Path:
     """A fresh directory ``<map>__plan__<seed>__<time>`` under ``experiment.out_dir``."""
     stem = Path(config.task.map_file).stem
@@ -508,6 +521,7 @@ def main(argv: list[str] | None = None) -> int:
             if config.experiment.options_run is None:
                 raise ConfigError(f"experiment.planners={config.experiment.planners} needs --options RUN_DIR")
             options, option_max_steps = load_options(Path(config.experiment.options_run), env.world)
+            check_model_gamma(config, Path(config.experiment.options_run))
     except (ConfigError, MapError) as err:
         print(f"hel-plan: {err}", file=sys.stderr)
         return 2

@@ -4,8 +4,9 @@ second phase, §5.3.2, Figure 5).
 One implementation, two planners (:class:`MCTS`):
 
 * **flat**: the actions at every state are the 4 primitives;
-* **option-based** (hierarchical): the primitives plus every learned option available at the
-  state (:meth:`Option.available`). Choosing an option runs its intra-option policy in the
+* **option-based** (hierarchical): every learned option available at the state
+  (:meth:`Option.available`), and the primitives where none is (``mcts.primitives=where_no_option``,
+  the options' own SMDP) or everywhere beside them (``always``). Choosing an option runs its intra-option policy in the
   simulator until it terminates (at its goal, outside its initiation set, or after
   ``option_max_steps``), nested options call-and-return exactly as
   :func:`hel_torch.skills.options.next_primitive` / :func:`~hel_torch.skills.options.pop_terminated` execute
@@ -25,12 +26,20 @@ The search is UCT (Kocsis & Szepesvári 2006) with a generative model, the true 
 * **Expansion + rollout**: the first new child of a simulation (or the node at ``max_depth``)
   is evaluated by a rollout (``mcts.rollout``): uniform random over the planner's own actions
   (options included for the option-based planner: the paper's "rollouts of option based
-  hierarchical MCTS sometimes terminate early"), or over primitives, or not at all (value 0).
+  hierarchical MCTS sometimes terminate early"), or over primitives, or not at all (value 0);
+  or, for the option-based planner, no rollout but the value of the leaf's task state under the
+  options' *learned* models (``option_models``: V = max_o U^o r + P^o V by value iteration over the
+  options alone, :mod:`hel_torch.planning.option_values`; what the hierarchy learned of its skills
+  stands in for the random rollout, and the tree above corrects it with the true simulator). The
+  flat planner has no options, so with ``option_models`` it rolls out uniform primitives.
 * **SMDP backup** (Sutton, Precup & Singh 1999, Eq. 4 / the option's Bellman equation): an action
   that took k primitive steps with rewards r_0..r_{k-1} contributes
   R = Σ_{i<k} γ^i r_i  and discounts the return after it by γ^k, so going up the path
   G ← R + γ^k G,  and Q(s, a) is the running mean of G over the simulations through (s, a).
-  A primitive is the case k = 1.
+  A primitive is the case k = 1. With ``mcts.backup=max`` (the default where leaves are model
+  values) the G a node passes up is not the simulation's return but the value of its best action so
+  far, max_a Q(s, a): Q(s, a) is then the mean over the sampled outcomes of R + γ^k max_a' Q(s', a')
+  (a Bellman backup; Keller & Helmert 2013 call UCT with it MaxUCT).
 
 The chosen action at the root is the most visited (ties: the higher mean). Each decision builds a
 fresh tree. All randomness comes from one seeded generator, drawn in blocks: the same seed gives
@@ -52,6 +61,7 @@ import numpy as np
 
 from hel_torch.envs.household import PickPlaceSimulator
 from hel_torch.envs.world import ACTION_NAMES, N_ACTIONS
+from hel_torch.planning.option_values import learned_option_models, task_values
 from hel_torch.planning.plan_config import MCTSConfig
 from hel_torch.skills.options import Option
 
@@ -112,7 +122,7 @@ class Node:
     node, its creation rollout included (what the SMDP backup passes to the parent).
     """
 
-    __slots__ = ("state", "actions", "counts", "values", "children", "visits", "returns_sum", "returns_count")
+    __slots__ = ("state", "actions", "counts", "values", "children", "visits", "returns_sum", "returns_count", "leaf")
 
     def __init__(self, state: int, actions: list[int]):
         self.state = state
@@ -123,6 +133,15 @@ class Node:
         self.visits = 0
         self.returns_sum = 0.0
         self.returns_count = 0
+        self.leaf = -math.inf  # its leaf evaluation, once it has had one
+
+    def best_value(self) -> float:
+        """max_a Q(s, a) over the tried actions, and the node's leaf evaluation while some action is
+        untried (what a Bellman backup passes up)."""
+        tried = [v for v, c in zip(self.values, self.counts) if c]
+        if len(tried) < len(self.counts):
+            tried.append(self.leaf)
+        return max(tried)
 
     def q(self, action: int) -> float:
         """Q(s, a) of an action code (ValueError if the action is not available here)."""
@@ -179,6 +198,21 @@ class MCTS:
         self._cell = (np.arange(simulator.n_states) % simulator.n_cells).tolist()
         self._t1, self._t2 = simulator.thresholds
         self._primitives = list(range(N_ACTIONS))
+        # mcts.rollout=option_models: the leaf value of every task state (placed: 0), planned once;
+        # mcts.backup=auto backs up the best action's value where leaves are such values.
+        self._leaf_values: list[float] = []
+        if config.rollout == "option_models" and self.hierarchical:
+            values = task_values(
+                simulator.world,
+                learned_option_models(self.options),
+                simulator.object_cell,
+                simulator.destination_cell,
+                simulator.rewards,
+                self.gamma,
+            )
+            self._leaf_values = values.reshape(-1).tolist() + [0.0] * simulator.n_cells
+        backup = config.backup if config.backup != "auto" else ("max" if self._leaf_values else "mean")
+        self.bellman_backup = backup == "max"
         # Counters since construction (or the last reset_counters).
         self.tree_steps = 0
         self.rollout_steps = 0
@@ -203,7 +237,10 @@ class MCTS:
         """The planner's actions at ``state``: primitives, plus the options available there."""
         if not self.hierarchical:
             return list(self._primitives)
-        return self._primitives + list(self.compiled.available[self._cell[state]])
+        options = list(self.compiled.available[self._cell[state]])
+        if self.config.primitives == "where_no_option" and options:
+            return options
+        return self._primitives + options
 
     def action_name(self, action: int) -> str:
         return ACTION_NAMES[action] if action < N_ACTIONS else f"o_{self.options[action - N_ACTIONS].name}"
@@ -285,7 +322,9 @@ class MCTS:
         steps_left = min(self.config.rollout_steps, self.horizon - t)
         if mode == "none" or steps_left <= 0:
             return 0.0
-        if mode == "primitives" or not self.hierarchical:
+        if self._leaf_values:
+            return self._leaf_values[state]
+        if mode != "uniform" or not self.hierarchical:
             return self._rollout_primitives(state, steps_left)
         self._reserve(2 * steps_left)  # ≤ one choice and one outcome draw per primitive step
         return self._rollout_options(state, steps_left)
@@ -391,13 +430,17 @@ class MCTS:
         if leaf_node is not None:
             leaf_node.returns_sum += leaf
             leaf_node.returns_count += 1
+            leaf_node.leaf = leaf
         g = leaf
+        best_of_node = self.bellman_backup
         for node, i, reward, discount in reversed(path):
             g = reward + discount * g  # SMDP backup: R + γ^k G
             n = node.counts[i] + 1
             node.counts[i] = n
             q = node.values[i] + (g - node.values[i]) / n
             node.values[i] = q
+            if best_of_node:  # what the parent backs up: this node's best value so far, not this return
+                g = node.best_value()
             node.visits += 1
             node.returns_sum += g
             node.returns_count += 1

@@ -46,10 +46,28 @@ class MCTSConfig:
     max_depth: int = field_range(
         400, ge=1, help="decisions (primitives or options) along one simulation's tree path before the rollout"
     )
-    rollout: Literal["uniform", "primitives", "none"] = field_range(
-        "uniform",
+    rollout: Literal["uniform", "primitives", "none", "option_models"] = field_range(
+        "option_models",
         help="leaf evaluation: uniform over the planner's own actions at each state (options too, for the "
-        "option-based planner), uniform over primitives, or none (value 0)",
+        "option-based planner), uniform over primitives, none (value 0), or option_models (the leaf's value "
+        "under the options' learned models, U^o r + P^o V over the options alone; needs the options' γ = "
+        "mcts.gamma; the flat planner rolls out uniform primitives)",
+    )
+    primitives: Literal["always", "where_no_option"] = field_range(
+        "where_no_option",
+        help="the option-based planner's primitives: a choice at every state beside the options there, or only "
+        "at states where no option may start (the options' own SMDP)",
+    )
+    # auto: a Bellman backup where leaves are model values (deterministic: mean returns would drag a
+    # well-valued action down with the exploratory choices below it, and the option-based planner then
+    # preferred loops ending at a leaf: D4 and back by g5, 15 times in one episode at 64 simulations),
+    # UCT's mean where they are random rollouts (a max over noisy returns is optimistic: flat MCTS
+    # with max backups placed the object in 2 of 10 episodes at 1,024 simulations, with mean 9).
+    backup: Literal["auto", "mean", "max"] = field_range(
+        "auto",
+        help="what a node passes up to its parent: the simulation's return (mean: UCT's Q is the mean return) or "
+        "the value of its best action so far (max: Q(s, a) averages R + γ^k max_a' Q(s', a') over the sampled "
+        "s'); auto: max where leaves are valued by the options' models, mean where they are rollouts",
     )
     rollout_steps: int = field_range(400, ge=0, help="most primitive steps of one rollout; the horizon also bounds it")
 

@@ -220,6 +220,14 @@ class Option:
         """π_o at every cell where the option acts (global cell -> choice)."""
         return {int(self.cells[s]): int(self.policy[s]) for s in self.states.tolist() if self.policy[s] >= 0}
 
+    def model_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """The learned U^o φ(s) and P^o φ(s) for every local cell s: two ``[|L|, |L|]`` arrays
+        (float64), rows by local start cell. The one place that reads the learned models, so that a
+        change of their features changes nothing else."""
+        cells = torch.arange(self.size)
+        with torch.no_grad():
+            return self.u(cells).double().numpy(), self.p(cells).double().numpy()
+
     def state_dict(self) -> dict:
         return {
             "u": self.u.state_dict(),
