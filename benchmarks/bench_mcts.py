@@ -10,7 +10,8 @@ Target (issue 6): >= 200,000 simulated env steps/s in rollouts, on one core.
 2. **Budget to the optimum** on a 2x2-room house of 4x4 rooms (slip 0.2, object g2 -> g4, options
    learned by OptionSet from the true model): for budgets 2^0, 2^1, ... per decision, ``--runs``
    episodes each; the first budget whose mean return is within ``--tolerance`` of V* (exact DP),
-   per planner, and their ratio.
+   per planner (flat; option-based with the defaults; option-based as the paper reads it), and the
+   ratio flat / option-based.
 """
 
 from __future__ import annotations
@@ -41,9 +42,25 @@ def true_model_options(world: World) -> list:
     return list(options)
 
 
-def throughput(sim: PickPlaceSimulator, options: list, simulations: int, repeats: int) -> tuple[float, float, float]:
+# The planners compared: flat MCTS; option-based MCTS with the defaults (leaves valued by the options'
+# models, Bellman backups, primitives only where no option may start); and as the paper reads it
+# (uniform rollouts over primitives and options, UCT's mean, primitives everywhere).
+PAPER_OPTIONS = {"rollout": "uniform", "backup": "mean", "primitives": "always"}
+
+
+def planners(options: list, **overrides) -> list[tuple[str, list, MCTSConfig]]:
+    return [
+        ("flat", [], MCTSConfig(**overrides)),
+        ("options", options, MCTSConfig(**overrides)),
+        ("options, paper's rollouts", options, MCTSConfig(**(overrides | PAPER_OPTIONS))),
+    ]
+
+
+def throughput(
+    sim: PickPlaceSimulator, options: list, config: MCTSConfig, simulations: int, repeats: int
+) -> tuple[float, float, float]:
     """(simulations/s, simulated env steps/s, rollout steps/s) of searches from the start state."""
-    planner = MCTS(sim, MCTSConfig(), options, seed=0)
+    planner = MCTS(sim, config, options, seed=0)
     start = sim.state(sim.world.start_cell)
     planner.search(start, 0, 16)  # warm-up: first blocks of random draws
     planner.reset_counters()
@@ -61,11 +78,10 @@ def budget_to_optimum(max_log2: int, runs: int, tolerance: float) -> None:
     sim = PickPlaceSimulator.from_env(env)
     optimum = sim.optimal_return(sim.state(sim.world.start_cell), 400)
     options = true_model_options(env.world)
-    config = MCTSConfig(rollout_steps=100)
     print(f"\nfour rooms (68 cells), g2 -> g4, slip 0.2: V* = {optimum:.2f}; reached = mean >= V* - {tolerance}")
-    print(f"{'planner':8s} {'sims':>6s} {'mean return':>12s} {'s/decision':>11s}")
+    print(f"{'planner':26s} {'sims':>6s} {'mean return':>12s} {'s/decision':>11s}")
     first = {}
-    for kind, opts in (("options", options), ("flat", [])):
+    for kind, opts, config in planners(options, rollout_steps=100):
         first[kind] = None
         for k in range(max_log2 + 1):
             returns, seconds, decisions = [], 0.0, 0
@@ -76,15 +92,15 @@ def budget_to_optimum(max_log2: int, runs: int, tolerance: float) -> None:
                 returns.append(ret)
                 seconds, decisions = seconds + secs, decisions + n
             mean = float(np.mean(returns))
-            print(f"{kind:8s} {2**k:6d} {mean:12.2f} {seconds / decisions:11.4f}", flush=True)
+            print(f"{kind:26s} {2**k:6d} {mean:12.2f} {seconds / decisions:11.4f}", flush=True)
             if mean >= optimum - tolerance:
                 first[kind] = 2**k
                 break
-    print(f"first budget reaching V*: options {first['options']}, flat {first['flat']}", end="")
+    print("first budget reaching V*: " + ", ".join(f"{k} {v}" for k, v in first.items()), end="")
     if first["options"] and first["flat"]:
         print(f"; ratio flat/options = {first['flat'] / first['options']:.0f}")
     else:
-        print(f" (flat not reached by 2^{max_log2})" if first["options"] else "")
+        print(f" (not reached by 2^{max_log2}: None)")
 
 
 def main() -> None:
@@ -107,10 +123,10 @@ def main() -> None:
     else:
         options, source = true_model_options(env.world), "options learned from the true model"
     print(f"household 10x10, g5 -> g9, searches of {args.simulations} simulations from (1, 1); {source}")
-    print(f"{'planner':8s} {'simulations/s':>14s} {'sim. env steps/s':>17s} {'rollout steps/s':>16s}")
-    for kind, opts in (("flat", []), ("options", options)):
-        sims, steps, rollout = throughput(sim, opts, args.simulations, args.repeats)
-        print(f"{kind:8s} {sims:14,.0f} {steps:17,.0f} {rollout:16,.0f}", flush=True)
+    print(f"{'planner':26s} {'simulations/s':>14s} {'sim. env steps/s':>17s} {'rollout steps/s':>16s}")
+    for kind, opts, config in planners(options):
+        sims, steps, rollout = throughput(sim, opts, config, args.simulations, args.repeats)
+        print(f"{kind:26s} {sims:14,.0f} {steps:17,.0f} {rollout:16,.0f}", flush=True)
     budget_to_optimum(args.max_log2, args.runs, args.tolerance)
 
 
