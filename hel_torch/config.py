@@ -26,7 +26,11 @@ class EnvConfig:
 
 @dataclass
 class ModelConfig:
-    features: Literal["onehot", "compact"] = "onehot"
+    features: Literal["onehot", "compact"] = field_range(
+        "onehot",
+        help="φ of every linear map: one-hot (tables) or row ⊕ col ⊕ room one-hots (the model, r_int, θ_int and the "
+        "options' U^o, P^o, θ_o over their local cells generalise)",
+    )
     lr: float = field_range(
         1.0, gt=0.0, le=1000.0, help="SGD step of the model's log-likelihood (above 1e3 float32 logits overflow)"
     )

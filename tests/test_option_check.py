@@ -8,6 +8,7 @@ options call the door options of their neighbouring rooms, so the checks compose
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -245,3 +246,71 @@ def test_cli_bad_run_directory_is_one_line_and_exit_2(run_dir, tmp_path, capsys)
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.count("\n") == 1
     assert "checkpoint.pt: not a hel_torch checkpoint" in captured.err
+
+
+# -- options on the compact features (model.features=compact) -----------------------------------
+@pytest.fixture(scope="module")
+def compact_learned(world):
+    """The options on row ⊕ col ⊕ room features of their local cells, learned in the true model."""
+    options = OptionSet(
+        world, 6, GAMMA, successors=6, iterations=200, model_iterations=200, lr=1.0, min_value=0.05,
+        features="compact",
+    ).discover_all()  # fmt: skip
+    model = TransitionModel.exact(world)
+    for _ in range(2):
+        options.update(model)
+    return options
+
+
+def test_compact_options_are_linear_maps_of_their_features(compact_learned, world):
+    """Memory bounded by L^o: U^o, P^o, θ_o are [dim, |L|] maps of the 3-hot φ (not |L| x |L|
+    tables), and V_o takes its fixed values where the option ends, not the approximation's."""
+    for option in compact_learned:
+        assert not option.one_hot and option.features.active == 3
+        assert option.u.rows.shape == option.p.rows.shape == (option.features.dim, option.size)
+        assert option.features.dim < option.size
+        values = option.value_table()
+        assert values[option.local[option.goal]] == 1.0
+        ends = option.outside.clone()
+        ends[option.local[option.goal]] = False
+        assert (values[ends] == 0.0).all()
+
+
+def test_compact_options_plan_good_policies_and_stop_at_the_projected_fixed_point(compact_learned, world):
+    """With compact features the policies still reach their goals nearly as fast as the optimal
+    option (V_o is close to separable in row, col and room) and P^o is within 2%; U^o(s, ·), a
+    distribution peaked along the route from s, is not expressible by three features of s, so its
+    TD stops near the projected fixed point: a relative residual far from 0 that another update
+    leaves about where it is (bounded, not diverging), and a large error against the exact U^o."""
+    checks = check_options(compact_learned)
+    assert len(checks) == 8
+    for name, c in checks.items():
+        assert c["step_ratio"] <= 1.02 and c["worst_step_ratio"] <= 1.1, (name, c)
+        assert c["p_rel_l1"] <= 0.02 and c["gamma_k_error"] <= 0.03, (name, c)
+        assert c["u_rel_l1"] > 0.5, (name, c)  # the features' limit, reported by hel-check-options
+    before = {o.name: (o.u_table().clone(), o.td_residual) for o in compact_learned}
+    compact_learned.update(TransitionModel.exact(world))
+    for option in compact_learned:
+        u, residual = before[option.name]
+        assert 0.05 < option.td_residual == pytest.approx(residual, abs=0.05)
+        assert float(option.u_table().abs().max()) <= 2 * float(u.abs().max())  # bounded: not diverging
+
+
+def test_a_compact_run_checks_from_its_checkpoint(tmp_path, capsys):
+    """model.features=compact: the run's options are saved and rebuilt on the same features."""
+    from hel_torch.experiments.train import main as hel_train
+
+    args = ["agent=surprise_hel", "env.map_file=household_2x2", "model.features=compact", "run.total_steps=2000"]
+    args += [
+        "options.every=500",
+        "eval.every=1000",
+        "eval.images=false",
+        "run.progress=false",
+        f"run.out_dir={tmp_path}",
+    ]
+    assert hel_train(args) == 0
+    (path,) = tmp_path.iterdir()
+    capsys.readouterr()
+    assert main([str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)["options"]
+    assert report and all(math.isfinite(r["p_rel_l1"]) for r in report.values())

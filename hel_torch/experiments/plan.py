@@ -172,7 +172,7 @@ def load_option_set(
     except (KeyError, TypeError) as err:
         raise ConfigError(f"{where}: cannot read the options in checkpoint.pt ({type(err).__name__}: {err})") from err
     oc = run_config.options
-    option_set = OptionSet.from_config(world, oc, run_config.planning.gamma)
+    option_set = OptionSet.from_config(world, oc, run_config.planning.gamma, run_config.model.features)
     option_set.load_state_dict(state)
     if not any(o.learned for o in option_set):
         raise ConfigError(f"{where}: the run (agent {run_config.agent}) has no learned options")

@@ -318,7 +318,7 @@ class ExplorationAgent:
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         self._q_now: tuple[int, torch.Tensor] | None = None  # Q_int at its cell, for this step's decision
         self._options_now: tuple[int, dict[str, float]] | None = None  # and each available option's
-        self.options = OptionSet.from_config(world, config.options, config.planning.gamma)
+        self.options = OptionSet.from_config(world, config.options, config.planning.gamma, config.model.features)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
         self.area_surprise_sum = np.zeros(n)
@@ -657,8 +657,8 @@ class Population:
             for option in available[b]:
                 local = option.local[cell]
                 asked.append((b, option.name))
-                u_rows.append(option.u.rows[local])
-                p_rows.append(option.p.rows[local])
+                u_rows.append(option.u_table()[local])
+                p_rows.append(option.p_table()[local])
                 around.append(b * n + option.cells)  # the global cells of L^o
         if not asked:
             return
@@ -692,10 +692,11 @@ class Population:
                 local = torch.from_numpy(option.local[states[at]])
                 around = torch.from_numpy(option.cells)
                 rows.append(torch.from_numpy(start + at))
-                constant.append((option.u.rows @ r_o[b, around])[local])
+                u_table, p_table = option.u_table(), option.p_table()
+                constant.append((u_table @ r_o[b, around])[local])
                 # P^o φ(s) is 0 wherever the option cannot end (most of L^o): only those columns.
-                ends = torch.from_numpy(np.flatnonzero((option.p.rows.numpy() != 0).any(0)))
-                weight = option.p.rows[:, ends][local]  # [R, E]
+                ends = torch.from_numpy(np.flatnonzero((p_table.numpy() != 0).any(0)))
+                weight = p_table[:, ends][local]  # [R, E]
                 slot = torch.arange(slots, slots + len(at))[:, None].expand_as(weight)
                 entries.append((slot.flatten(), (b * n + around[ends]).repeat(len(at)), weight.flatten()))
                 slots += len(at)

@@ -17,6 +17,7 @@ rule (a TD or log-likelihood step), so no autograd graph is ever recorded, with 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -56,7 +57,9 @@ class CompactFeatures(Features):
     one_hot = False
     active = 3
 
-    def __init__(self, world: World):
+    def __init__(self, world: World, cells: np.ndarray | None = None):
+        """``cells``, if given: φ of those global cells only, indexed 0..len(cells)−1 (an option's
+        local cells L^o), with the same dimension as the world's."""
         rows, cols = world.map.shape
         rc = torch.as_tensor(world.cell_rc)
         room = torch.as_tensor(world.cell_room)
@@ -66,17 +69,18 @@ class CompactFeatures(Features):
         table[index, rc[:, 0]] = 1.0
         table[index, rows + rc[:, 1]] = 1.0
         table[index, rows + cols + room] = 1.0
-        self.table = table
+        self.table = table if cells is None else table[torch.as_tensor(cells)]
 
     def encode(self, cells: torch.Tensor) -> torch.Tensor:
         return self.table[cells]
 
 
-def make_features(kind: str, world: World) -> Features:
+def make_features(kind: str, world: World, cells: np.ndarray | None = None) -> Features:
+    """φ of every cell of ``world``, or (``cells``) of those cells only, indexed in their order."""
     if kind == "onehot":
-        return OneHotFeatures(world.n_cells)
+        return OneHotFeatures(world.n_cells if cells is None else len(cells))
     if kind == "compact":
-        return CompactFeatures(world)
+        return CompactFeatures(world, cells)
     raise ValueError(f"unknown features {kind!r}; use onehot or compact")
 
 

@@ -67,7 +67,7 @@ from torch import nn
 
 from hel_torch.config import OptionsConfig
 from hel_torch.envs.world import N_ACTIONS, World
-from hel_torch.learning.features import FeatureLinear, OneHotFeatures
+from hel_torch.learning.features import FeatureLinear, make_features
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.skills.option_model import uom_targets
 
@@ -152,7 +152,7 @@ def _count_transitions(cells: np.ndarray, actions: np.ndarray, next_cells: np.nd
 
 
 class Option:
-    def __init__(self, world: World, name: str, radius: int):
+    def __init__(self, world: World, name: str, radius: int, features: str = "onehot", gamma: float = 0.99):
         self.name = name
         self.goal = world.subgoals[name]
         self.initiation = initiation_set(world, name, radius)
@@ -173,12 +173,24 @@ class Option:
         # for execution, for the option's model and for the DP check.
         self.beta = torch.from_numpy(terminal.astype(np.float32))
         self.outside = torch.from_numpy(terminal)  # the fixed part of β: the goal and outside I^o
-        features = OneHotFeatures(self.size)
-        self.u = FeatureLinear(features, self.size)  # U^o, Eq. 19
-        self.p = FeatureLinear(features, self.size)  # P^o, Eq. 20
-        self.values = FeatureLinear(features, 1)  # θ_o: V = 1 at the goal, 0 outside I^o
-        with torch.no_grad():
-            self.values.rows[self.local[self.goal], 0] = 1.0
+        # φ over L^o (model.features): one-hot, so U^o, P^o and θ_o are tables over L^o, or compact
+        # (row ⊕ col ⊕ room of each local cell), so they generalise; memory stays bounded by L^o.
+        self.features = make_features(features, world, self.cells)
+        self.one_hot = self.features.one_hot
+        self.u = FeatureLinear(self.features, self.size)  # U^o, Eq. 19
+        self.p = FeatureLinear(self.features, self.size)  # P^o, Eq. 20
+        self.values = FeatureLinear(self.features, 1)  # θ_o: V = 1 at the goal, 0 outside I^o
+        # The values where the option ends are fixed (1 at its goal, 0 outside I^o), not approximated.
+        self.end_values = torch.zeros(self.size)
+        self.end_values[self.local[self.goal]] = 1.0
+        # Compact features: what the maps read is clipped (V_o = E[γ^K] and P^o to [0, 1], what they can
+        # be; U^o to ±1/(1 − γ), not at 0: its projected fixed point has negative entries). Off-policy
+        # expected TD with function approximation may diverge (Baird 1995); on household_2x2 after 1,000
+        # steps U^o reached 1,900 and V_o 24 unclipped.
+        self.max_occupancy = 1.0 / (1.0 - gamma)
+        if self.one_hot:  # a table: the goal's row is the fixed value itself and is never updated
+            with torch.no_grad():
+                self.values.rows[self.local[self.goal], 0] = 1.0
         self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
@@ -219,6 +231,24 @@ class Option:
     def policy_by_cell(self) -> dict[int, int]:
         """π_o at every cell where the option acts (global cell -> choice)."""
         return {int(self.cells[s]): int(self.policy[s]) for s in self.states.tolist() if self.policy[s] >= 0}
+
+    def value_table(self) -> torch.Tensor:
+        """V_o at every local cell, ``[|L|]``: θ_oᵀφ(s) where the option acts, its fixed values where
+        it ends (1 at the goal, 0 outside I^o). One-hot: the table itself (no copy)."""
+        if self.one_hot:
+            return self.values.rows[:, 0]
+        approx = (self.features.table @ self.values.rows[:, 0]).clamp(0.0, 1.0)
+        return torch.where(self.outside, self.end_values, approx)
+
+    def u_table(self) -> torch.Tensor:
+        """U^o φ(s) for every local cell s, ``[|L|, |L|]`` (one-hot: the table itself, no copy)."""
+        if self.one_hot:
+            return self.u.rows
+        return (self.features.table @ self.u.rows).clamp(-self.max_occupancy, self.max_occupancy)
+
+    def p_table(self) -> torch.Tensor:
+        """P^o φ(s) for every local cell s, ``[|L|, |L|]`` (one-hot: the table itself, no copy)."""
+        return self.p.rows if self.one_hot else (self.features.table @ self.p.rows).clamp(0.0, 1.0)
 
     def model_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """The learned U^o φ(s) and P^o φ(s) for every local cell s: two ``[|L|, |L|]`` arrays
@@ -279,7 +309,7 @@ def execution_limit(option: Option, cell: int, gamma: float, overrun: float, few
     limit of its own."""
     if overrun <= 0:
         return math.inf
-    value = float(option.values.rows[option.local[cell], 0])
+    value = float(option.value_table()[option.local[cell]])
     if value <= 0.0:
         return float(fewest)
     expected = math.log(min(value, 1.0)) / math.log(gamma)
@@ -362,6 +392,7 @@ class OptionSet:
         model_tolerance: float = OptionsConfig.model_tolerance,
         model_learning: str = "simulated",  # runs take options.model_learning (replayed); by hand, no replay needed
         call_within: float = OptionsConfig.call_within,
+        features: str = "onehot",
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
@@ -378,16 +409,18 @@ class OptionSet:
         self.value_tolerance = value_tolerance
         self.model_tolerance = model_tolerance
         self.model_learning = model_learning
+        self.features = features  # φ of the options' local cells (model.features)
         self.call_within = call_within
         self.options: dict[str, Option] = {}
         self._available: dict[int, list[Option]] = {}  # cell -> options that may start there, until they change
 
     @classmethod
-    def from_config(cls, world: World, config: OptionsConfig, gamma: float) -> OptionSet:
+    def from_config(cls, world: World, config: OptionsConfig, gamma: float, features: str = "onehot") -> OptionSet:
         c = config
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
+            features,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -409,7 +442,7 @@ class OptionSet:
         for name, goal in self.world.subgoals.items():
             if goal == cell and name not in self.options:
                 self._available.clear()
-                self.options[name] = Option(self.world, name, self.radius)
+                self.options[name] = Option(self.world, name, self.radius, self.features, self.gamma)
                 return self.options[name]
         return None
 
@@ -511,15 +544,17 @@ class OptionSet:
         # Every cell where P^c puts mass, not only the ``successors`` most likely: a cut would drop
         # mass that the outer option's V_o and U^o then never see. Where the replay holds c's pairs
         # its rows end at its goal alone; where the model fills in, they spread thinly.
-        ends = torch.from_numpy(np.flatnonzero((inner.p.rows.numpy() > 0).any(0)))
+        inner_p = inner.p_table()
+        ends = torch.from_numpy(np.flatnonzero((inner_p.numpy() > 0).any(0)))
         cells = torch.zeros(len(states_global), max(len(ends), 1), dtype=torch.int64)
         weights = torch.zeros(len(states_global), max(len(ends), 1))
         cells[at, : len(ends)] = into_outer[ends]
-        weights[at, : len(ends)] = inner.p.rows[:, ends][rows].clamp(min=0.0)
+        weights[at, : len(ends)] = inner_p[:, ends][rows].clamp(min=0.0)
+        inner_u = inner.u_table()
 
         def occupancy(called: torch.Tensor) -> torch.Tensor:
             out = torch.zeros(len(called), outer.size)
-            out[:, into_outer] = inner.u.rows[torch.from_numpy(inner.local[states_global[called.numpy()]])]
+            out[:, into_outer] = inner_u[torch.from_numpy(inner.local[states_global[called.numpy()]])]
             return out
 
         return Successors(cells, weights, torch.from_numpy(usable), occupancy=occupancy)
@@ -536,13 +571,13 @@ class OptionSet:
         stacked = _stack(choices)
         for sweep in range(self.iterations + 1):
             q = self._choice_values(option, stacked)
-            delta = q.max(1).values - option.values.rows[states, 0]
+            delta = q.max(1).values - option.value_table()[states]
             option.value_residual, option.value_sweeps = float(delta.abs().max()), sweep
             if option.value_residual <= self.value_tolerance or sweep == self.iterations:
                 break
-            option.values.sgd_step(states, -delta[:, None], self.lr)
+            option.values.sgd_step(states, -delta[:, None], self.lr / option.features.active)
         startable = np.zeros(option.size, dtype=bool)
-        startable[states.numpy()] = (option.values.rows[states, 0] >= self.min_value).numpy()
+        startable[states.numpy()] = (option.value_table()[states] >= self.min_value).numpy()
         option.set_startable(startable, self.stop_where_lost)
         option.policy[states.numpy()] = self._choose(q)  # q is of the final V_o: no step after it
 
@@ -565,7 +600,7 @@ class OptionSet:
         """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice: ``[S, C]``
         (``stacked`` is :func:`_stack` of the choices)."""
         cells, weights, available = stacked
-        return (weights * option.values.rows[:, 0][cells]).sum(-1).masked_fill(~available, -torch.inf)
+        return (weights * option.value_table()[cells]).sum(-1).masked_fill(~available, -torch.inf)
 
     def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy: the step of each acting state
@@ -591,7 +626,10 @@ class OptionSet:
         stops = torch.zeros(shape).index_put_(tuple(where), weights * beta, accumulate=True)
         # P^o is 0 in every column where the option never ends (most of L^o: the TD target there is
         # C·0 + 0), so its TD runs on the others only: where a step stops or P^o already has mass.
-        ends = np.flatnonzero((stops.numpy() != 0).any(0) | (option.p.rows.numpy() != 0).any(0))
+        if option.one_hot:
+            ends = np.flatnonzero((stops.numpy() != 0).any(0) | (option.p.rows.numpy() != 0).any(0))
+        else:  # a step of compact features moves every column it has error in: all of them
+            ends = np.arange(option.size)
         self._td(option, occupancy, continues, stops[:, ends], torch.from_numpy(ends))
 
     def _replayed(self, option: Option, replayed: Counts, model: TransitionModel) -> list[Successors]:
@@ -663,14 +701,16 @@ class OptionSet:
             return largest(error) / scale if scale > 0 else 0.0
 
         for sweep in range(self.model_iterations + 1):
-            u_target, p_target = uom_targets(occupancy, continues, stops, option.u.rows, option.p.rows[:, ends])
-            u_error, p_error = option.u.rows[states] - u_target, option.p.rows[states[:, None], ends] - p_target
+            u_table, p_table = option.u_table(), option.p_table()[:, ends]
+            u_target, p_target = uom_targets(occupancy, continues, stops, u_table, p_table)
+            u_error, p_error = u_table[states] - u_target, p_table[states] - p_target
             option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
                 break
-            option.u.sgd_step(states, u_error, self.lr)
-            option.p.sgd_step(states, p_error, self.lr, columns=ends)
+            lr = self.lr / option.features.active  # compact: 3 features share a state's step
+            option.u.sgd_step(states, u_error, lr)
+            option.p.sgd_step(states, p_error, lr, columns=ends if option.one_hot else None)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -679,6 +719,6 @@ class OptionSet:
     def load_state_dict(self, state: dict) -> None:
         self.options, self._available = {}, {}
         for name, option_state in state.items():
-            option = Option(self.world, name, self.radius)
+            option = Option(self.world, name, self.radius, self.features, self.gamma)
             option.load_state_dict(option_state)
             self.options[name] = option
