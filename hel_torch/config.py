@@ -28,8 +28,8 @@ class EnvConfig:
 class ModelConfig:
     features: Literal["onehot", "compact"] = field_range(
         "onehot",
-        help="φ of every linear map: one-hot (tables) or row ⊕ col ⊕ room one-hots (the model, r_int, θ_int and the "
-        "options' U^o, P^o, θ_o over their local cells generalise)",
+        help="φ of the explorer's linear maps: one-hot (tables) or row ⊕ col ⊕ room one-hots (the model, r_int and "
+        "θ_int generalise; the options too with options.features=explorer)",
     )
     lr: float = field_range(
         1.0, gt=0.0, le=1000.0, help="SGD step of the model's log-likelihood (above 1e3 float32 logits overflow)"
@@ -114,6 +114,16 @@ class OptionsConfig:
         ge=0.0,
         help="the TD sweeps of U^o and P^o stop when max |target - current| over the option's acting states, "
         "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations",
+    )
+    # "explorer" is issue 13's reading (the options on the explorer's features); it is not the default
+    # because it does not work yet: in the default 10x10 run with model.features=compact, after 10k steps
+    # the options' TD had diverged (U^o entries 2.5e4, step ratios in the thousands) and capped
+    # executions took 80% of the steps (4% with tables); on household_2x2 in the true model it plans
+    # policies within 1% of the optimal option's steps, P^o within 1%, U^o not expressible (117-147%).
+    features: Literal["tables", "explorer"] = field_range(
+        "tables",
+        help="φ of the options' U^o, P^o and θ_o over their local cells: tables (one-hot), or the explorer's "
+        "model.features (compact: linear maps of row ⊕ col ⊕ room; experimental, see config.py)",
     )
     model_learning: Literal["replayed", "simulated"] = field_range(
         "replayed",

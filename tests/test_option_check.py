@@ -25,6 +25,7 @@ from hel_torch.experiments.option_check import (
     optimal_policy,
     replay_dynamics,
 )
+from hel_torch.experiments.plan import load_option_set
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.skills.options import OptionSet, simulate_option
 
@@ -248,7 +249,7 @@ def test_cli_bad_run_directory_is_one_line_and_exit_2(run_dir, tmp_path, capsys)
     assert "checkpoint.pt: not a hel_torch checkpoint" in captured.err
 
 
-# -- options on the compact features (model.features=compact) -----------------------------------
+# -- options on the compact features (model.features=compact options.features=explorer) ----------
 @pytest.fixture(scope="module")
 def compact_learned(world):
     """The options on row ⊕ col ⊕ room features of their local cells, learned in the true model."""
@@ -297,10 +298,12 @@ def test_compact_options_plan_good_policies_and_stop_at_the_projected_fixed_poin
 
 
 def test_a_compact_run_checks_from_its_checkpoint(tmp_path, capsys):
-    """model.features=compact: the run's options are saved and rebuilt on the same features."""
+    """options.features=explorer with model.features=compact: the run's options are saved and rebuilt
+    on the same features (and with the default options.features=tables they stay tables)."""
     from hel_torch.experiments.train import main as hel_train
 
     args = ["agent=surprise_hel", "env.map_file=household_2x2", "model.features=compact", "run.total_steps=2000"]
+    args += ["options.features=explorer"]
     args += [
         "options.every=500",
         "eval.every=1000",
@@ -314,3 +317,7 @@ def test_a_compact_run_checks_from_its_checkpoint(tmp_path, capsys):
     assert main([str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)["options"]
     assert report and all(math.isfinite(r["p_rel_l1"]) for r in report.values())
+    option_set, config = load_option_set(path)
+    assert config.options.features == "explorer" and not any(o.one_hot for o in option_set)
+    config.options.features = "tables"
+    assert OptionSet.from_config(option_set.world, config.options, 0.99, "compact").features == "onehot"

@@ -416,7 +416,9 @@ class OptionSet:
 
     @classmethod
     def from_config(cls, world: World, config: OptionsConfig, gamma: float, features: str = "onehot") -> OptionSet:
+        """``features``: the explorer's model.features, which the options take with options.features=explorer."""
         c = config
+        features = features if c.features == "explorer" else "onehot"
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
