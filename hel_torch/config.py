@@ -116,8 +116,8 @@ class OptionsConfig:
         "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations",
     )
     # "explorer" is issue 13's reading (the options on the explorer's features); it is not the default
-    # because it does not work yet: in the default 10x10 run with model.features=compact, at 20k steps
-    # the options' TD had diverged (U^o entries 2.5e4, step ratios in the thousands) and capped
+    # because it does not work yet: in the default 10x10 run with model.features=compact, at 40k steps
+    # the options' TD had diverged (U^o φ(s) 2.5e4 before the clip, step ratios in the thousands) and capped
     # executions took 8,000 of the first 10,000 steps (400 with tables); on household_2x2 in the true
     # model it plans policies within 1% of the optimal option's steps, P^o within 1%, but U^o is not
     # expressible by the features (relative L1 error 1.16-1.47; README, "Checking the options").

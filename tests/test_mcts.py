@@ -273,6 +273,10 @@ def test_a_bellman_backup_keeps_every_value_exact_when_the_leaves_are(map_file, 
     config = MCTSConfig(gamma=0.99, rollout="option_models", backup=backup, primitives="where_no_option")
     planner = MCTS(sim, config, list(exact_options), seed=0)
     assert planner.bellman_backup == (backup == "max")
+    # backup=auto: max where leaves are model values, UCT's mean for rollouts and the flat planner
+    assert MCTS(sim, MCTSConfig(), list(exact_options)).bellman_backup
+    assert not MCTS(sim, MCTSConfig(rollout="uniform"), list(exact_options)).bellman_backup
+    assert not MCTS(sim, MCTSConfig(), ()).bellman_backup
     values = task_values(
         sim.world, learned_option_models(exact_options), sim.object_cell, sim.destination_cell, sim.rewards, 0.99
     )

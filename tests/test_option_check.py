@@ -321,3 +321,11 @@ def test_a_compact_run_checks_from_its_checkpoint(tmp_path, capsys):
     assert config.options.features == "explorer" and not any(o.one_hot for o in option_set)
     config.options.features = "tables"
     assert OptionSet.from_config(option_set.world, config.options, 0.99, "compact").features == "onehot"
+    # A config that says tables beside a checkpoint of compact options: one line, exit 2.
+    text = (path / "config.yaml").read_text()
+    assert text.count("features: explorer") == 1
+    (path / "config.yaml").write_text(text.replace("features: explorer", "features: tables"))
+    capsys.readouterr()
+    assert main([str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "do not fit its config.yaml" in err[0] and "options.features=tables" in err[0], err

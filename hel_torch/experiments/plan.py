@@ -173,7 +173,13 @@ def load_option_set(
         raise ConfigError(f"{where}: cannot read the options in checkpoint.pt ({type(err).__name__}: {err})") from err
     oc = run_config.options
     option_set = OptionSet.from_config(world, oc, run_config.planning.gamma, run_config.model.features)
-    option_set.load_state_dict(state)
+    try:
+        option_set.load_state_dict(state)
+    except RuntimeError as err:  # torch's size mismatch: the checkpoint's options have other features
+        raise ConfigError(
+            f"{where}: the options in checkpoint.pt do not fit its config.yaml (options.features="
+            f"{oc.features}, model.features={run_config.model.features}): {str(err).splitlines()[-1].strip()}"
+        ) from None
     if not any(o.learned for o in option_set):
         raise ConfigError(f"{where}: the run (agent {run_config.agent}) has no learned options")
     return option_set, run_config
@@ -190,12 +196,12 @@ def load_options(run_dir: Path, world: World) -> tuple[list[Option], int]:
     return list(option_set), run_config.options.max_steps
 
 
-def check_model_gamma(config: PlanConfig, run_dir: Path) -> None:
+def check_model_gamma(config: PlanConfig, options: list[Option], run_dir: Path) -> None:
     """``mcts.rollout=option_models`` values leaves by the options' models, which are discounted by
     the γ of the run that learned them: it must be the planner's (one-line ConfigError if not)."""
     if config.mcts.rollout != "option_models":
         return
-    learned = load_config(TrainConfig, run_dir / "config.yaml").planning.gamma
+    learned = options[0].gamma
     if learned != config.mcts.gamma:
         raise ConfigError(
             f"mcts.rollout=option_models needs mcts.gamma equal to the γ the options' models were learned with "
@@ -521,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
             if config.experiment.options_run is None:
                 raise ConfigError(f"experiment.planners={config.experiment.planners} needs --options RUN_DIR")
             options, option_max_steps = load_options(Path(config.experiment.options_run), env.world)
-            check_model_gamma(config, Path(config.experiment.options_run))
+            check_model_gamma(config, options, Path(config.experiment.options_run))
     except (ConfigError, MapError) as err:
         print(f"hel-plan: {err}", file=sys.stderr)
         return 2

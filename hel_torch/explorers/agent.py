@@ -657,8 +657,8 @@ class Population:
             for option in available[b]:
                 local = option.local[cell]
                 asked.append((b, option.name))
-                u_rows.append(option.u_table()[local])
-                p_rows.append(option.p_table()[local])
+                u_rows.append(option.u_table(local))
+                p_rows.append(option.p_table(local))
                 around.append(b * n + option.cells)  # the global cells of L^o
         if not asked:
             return

@@ -198,6 +198,7 @@ class MCTS:
         self._cell = (np.arange(simulator.n_states) % simulator.n_cells).tolist()
         self._t1, self._t2 = simulator.thresholds
         self._primitives = list(range(N_ACTIONS))
+        self._options_only = config.primitives == "where_no_option"  # primitives where no option may start
         # mcts.rollout=option_models: the leaf value of every task state (placed: 0), planned once;
         # mcts.backup=auto backs up the best action's value where leaves are such values.
         self._leaf_values: list[float] = []
@@ -238,7 +239,7 @@ class MCTS:
         if not self.hierarchical:
             return list(self._primitives)
         options = list(self.compiled.available[self._cell[state]])
-        if self.config.primitives == "where_no_option" and options:
+        if self._options_only and options:
             return options
         return self._primitives + options
 

@@ -176,7 +176,7 @@ class Option:
         # φ over L^o (model.features): one-hot, so U^o, P^o and θ_o are tables over L^o, or compact
         # (row ⊕ col ⊕ room of each local cell), so they generalise; memory stays bounded by L^o.
         self.features = make_features(features, world, self.cells)
-        self.one_hot = self.features.one_hot
+        self.gamma = gamma  # the discount its models are learned with (OptionSet's)
         self.u = FeatureLinear(self.features, self.size)  # U^o, Eq. 19
         self.p = FeatureLinear(self.features, self.size)  # P^o, Eq. 20
         self.values = FeatureLinear(self.features, 1)  # θ_o: V = 1 at the goal, 0 outside I^o
@@ -187,7 +187,6 @@ class Option:
         # be; U^o to ±1/(1 − γ), not at 0: its projected fixed point has negative entries). Off-policy
         # expected TD with function approximation may diverge (Baird 1995); on household_2x2 after 1,000
         # steps U^o reached 1,900 and V_o 24 unclipped.
-        self.max_occupancy = 1.0 / (1.0 - gamma)
         if self.one_hot:  # a table: the goal's row is the fixed value itself and is never updated
             with torch.no_grad():
                 self.values.rows[self.local[self.goal], 0] = 1.0
@@ -232,6 +231,10 @@ class Option:
         """π_o at every cell where the option acts (global cell -> choice)."""
         return {int(self.cells[s]): int(self.policy[s]) for s in self.states.tolist() if self.policy[s] >= 0}
 
+    @property
+    def one_hot(self) -> bool:
+        return self.features.one_hot
+
     def value_table(self) -> torch.Tensor:
         """V_o at every local cell, ``[|L|]``: θ_oᵀφ(s) where the option acts, its fixed values where
         it ends (1 at the goal, 0 outside I^o). One-hot: the table itself (no copy)."""
@@ -240,23 +243,24 @@ class Option:
         approx = (self.features.table @ self.values.rows[:, 0]).clamp(0.0, 1.0)
         return torch.where(self.outside, self.end_values, approx)
 
-    def u_table(self) -> torch.Tensor:
-        """U^o φ(s) for every local cell s, ``[|L|, |L|]`` (one-hot: the table itself, no copy)."""
+    def u_table(self, rows=slice(None)) -> torch.Tensor:
+        """U^o φ(s) for the local cells ``rows`` (all: ``[|L|, |L|]``); one-hot: the table itself
+        (no copy for all rows), compact: clipped to ±1/(1 − γ)."""
         if self.one_hot:
-            return self.u.rows
-        return (self.features.table @ self.u.rows).clamp(-self.max_occupancy, self.max_occupancy)
+            return self.u.rows[rows]
+        bound = 1.0 / (1.0 - self.gamma)
+        return (self.features.table[rows] @ self.u.rows).clamp(-bound, bound)
 
-    def p_table(self) -> torch.Tensor:
-        """P^o φ(s) for every local cell s, ``[|L|, |L|]`` (one-hot: the table itself, no copy)."""
-        return self.p.rows if self.one_hot else (self.features.table @ self.p.rows).clamp(0.0, 1.0)
+    def p_table(self, rows=slice(None)) -> torch.Tensor:
+        """P^o φ(s) for the local cells ``rows`` (all: ``[|L|, |L|]``); compact: clipped to [0, 1]."""
+        if self.one_hot:
+            return self.p.rows[rows]
+        return (self.features.table[rows] @ self.p.rows).clamp(0.0, 1.0)
 
     def model_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """The learned U^o φ(s) and P^o φ(s) for every local cell s: two ``[|L|, |L|]`` arrays
-        (float64), rows by local start cell. The one place that reads the learned models, so that a
-        change of their features changes nothing else."""
-        cells = torch.arange(self.size)
-        with torch.no_grad():
-            return self.u(cells).double().numpy(), self.p(cells).double().numpy()
+        """The learned U^o φ(s) and P^o φ(s) for every local cell s, as the option uses them: two
+        ``[|L|, |L|]`` float64 arrays, rows by local start cell."""
+        return self.u_table().double().numpy(), self.p_table().double().numpy()
 
     def state_dict(self) -> dict:
         return {
