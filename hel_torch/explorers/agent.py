@@ -43,6 +43,7 @@ from hel_torch.skills.options import (
     execution_limit,
     next_primitive,
     pop_terminated,
+    update_together,
     visit_trust,
 )
 
@@ -367,7 +368,7 @@ class ExplorationAgent:
         """Re-plan ``options`` (their policies, then their models) on the current replay, between the
         updates every T steps: what an execution that overran does (``options.replan_overrun``)."""
         self.replans += 1
-        self.options.update(self.model, self.tries, self.replay.transitions(), only={o.name for o in options})
+        self.population.update_options([self.index], [{o.name for o in options}])
 
     def available_options(self, cell: int) -> list[Option]:
         return self.options.available(cell) if self.uses_options else []
@@ -764,15 +765,26 @@ class Population:
             if first:
                 member.last_first_try = member.steps
                 member.frontier.theta.rows.zero_()  # no longer stuck: V_f is planned afresh at the next stall
-            if member.uses_options:
-                if subgoal:
-                    member.options.discover(next_cell)
-                if member.steps % member.config.options.every == 0:
-                    member.options.update(member.model, member.tries, member.replay.transitions())
+            if member.uses_options and subgoal:
+                member.options.discover(next_cell)
+        # The members take the same steps, so they update their options together (Alg. 1 lines 14–16).
+        if self.members[0].uses_options and self.members[0].steps % self.config.options.every == 0:
+            self.update_options()
+        for member, next_cell in zip(self.members, next_cells.tolist()):
             member.explorer.after_step(member, next_cell)
         if self.explorer_plans and self.members[0].steps % self.config.planning.every == 0:
             self.plan()
         return surprise
+
+    def update_options(self, members: list[int] | None = None, only: list[set[str]] | None = None) -> None:
+        """Every member's options (or those of ``members``, each only the options named in its entry
+        of ``only``) plan their policies and learn their models on its own data, as one batched
+        computation over the members (:func:`~hel_torch.skills.options.update_together`)."""
+        chosen = [self.members[b] for b in (range(len(self.members)) if members is None else members)]
+        update_together(
+            [m.options for m in chosen], [m.model for m in chosen], [m.tries for m in chosen],
+            [m.replay.transitions() for m in chosen], only,
+        )  # fmt: skip
 
     def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Count s' as seen from each (distinct) global pair."""

@@ -131,6 +131,76 @@ def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch
     return cells, weights, torch.stack([succ.available for succ in choices], 1)
 
 
+# The non-zero successors of every (state, choice) slot of M options, flat: (slot m·S·C + s·C + c,
+# successor m·|L| + s', weight), slot by slot in order.
+Entries = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def _choice_entries(choices: list[list[Successors]], size: int) -> tuple[Entries, torch.Tensor]:
+    """The successors of every choice of each option of a group (``choices[m]``: option m's, over
+    ``size`` local cells) as :data:`Entries`, and ``[M, S, C]`` availability (False where an option
+    has fewer than C choices)."""
+    c = max(len(mine) for mine in choices)
+    available = torch.zeros(len(choices), len(choices[0][0].available), c, dtype=torch.bool)
+    slots, successors, weights = [], [], []
+    for m, mine in enumerate(choices):
+        cells, weight, available[m, :, : len(mine)] = _stack(mine)  # [S, C_m, K_m]
+        s, j, k = torch.nonzero(weight, as_tuple=True)
+        slots.append((m * available.shape[1] + s) * c + j)
+        successors.append(m * size + cells[s, j, k])
+        weights.append(weight[s, j, k])
+    return (torch.cat(slots), torch.cat(successors), torch.cat(weights)), available
+
+
+def _choice_values(values: torch.Tensor, entries: Entries, available: torch.Tensor) -> torch.Tensor:
+    """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice of M options:
+    ``[M, S, C]`` (``values``: ``[M, |L|]``), −inf where not available. Summed entry by entry in
+    order (a serial ``index_add`` on CPU), so each option's values have the same bits whichever
+    options are beside it: a population's runs equal runs on their own."""
+    slot, successor, weight = entries
+    q = torch.zeros(available.numel()).index_add_(0, slot, weight * values.flatten()[successor])
+    return q.view(available.shape).masked_fill(~available, -torch.inf)
+
+
+class _Group:
+    """The options of one subgoal in the option sets that update together (one per member of a
+    population: the same local cells L^o and features, each with its own tables and data), whose
+    policies are planned as one computation (:meth:`OptionSet._plan`). With one-hot features their
+    values θ_o are stacked along a leading member dimension for the sweeps and written back after
+    them (:meth:`write_back`); compact ones are read and stepped option by option (a matmul each).
+    Their models then learn option by option (:meth:`OptionSet._learn_model`): a TD sweep is work on
+    dense rows of U^o, not overhead, and side by side every option would take the slowest one's sweeps."""
+
+    def __init__(self, options: list[Option]):
+        self.options = options
+        first = options[0]
+        self.states, self.size, self.features, self.one_hot = first.states, first.size, first.features, first.one_hot
+        if self.one_hot:
+            self.values = torch.stack([option.values.rows[:, 0] for option in options])  # [M, |L|]
+
+    def __len__(self) -> int:
+        return len(self.options)
+
+    def value_table(self) -> torch.Tensor:
+        """:meth:`Option.value_table` of each option: ``[M, |L|]``."""
+        return self.values if self.one_hot else torch.stack([option.value_table() for option in self.options])
+
+    def step(self, error: torch.Tensor, lr: float, going: torch.Tensor) -> None:
+        """The SGD step (:meth:`FeatureLinear.sgd_step`) of θ_o at the acting states of the options still
+        ``going``, with errors ``error`` (``[M, S]``)."""
+        if self.one_hot:  # φ(s) = e_s at distinct states: each state's value moves by its error, in place
+            self.values[:, self.states] -= lr * (error * going[:, None])  # the others' do not move
+            return
+        for m in torch.nonzero(going)[:, 0].tolist():
+            self.options[m].values.sgd_step(self.states, error[m][:, None], lr)
+
+    def write_back(self) -> None:
+        """Each option's own θ_o from the stack (one-hot; compact ones were stepped in place)."""
+        if self.one_hot:
+            for option, values in zip(self.options, self.values):
+                option.values.rows[:, 0] = values
+
+
 def visit_trust(tries: np.ndarray, kappa: float) -> torch.Tensor:
     """n / (n + κ) for pairs tried n times (``tries``, any shape): how far a plan trusts what the
     model learned of a pair (options.trust_visits, planning.trust_visits); 1 everywhere if κ = 0."""
@@ -471,7 +541,6 @@ class OptionSet:
         ]
 
     # -- learning ------------------------------------------------------------------------------
-    @torch.no_grad()
     def update(
         self,
         model: TransitionModel,
@@ -491,25 +560,23 @@ class OptionSet:
 
         ``transitions`` (cells, actions, next cells: the whole replay) are what the option models
         learn from with ``model_learning="replayed"`` (see :meth:`_replayed`); required then.
+        The update of one set is :func:`update_together` of one member.
         """
-        if self.model_learning == "replayed" and transitions is None:
-            raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
-        replayed = None if self.model_learning == "simulated" else _count_transitions(*transitions)
-        self._available.clear()
-        for option in sorted(self.options.values(), key=lambda o: int(o.initiation.sum())):
-            if only is not None and option.name not in only:
-                continue
-            usable = self.usable_inside(option)
-            inner = [self._inner_successors(option, c) for c in usable]
-            if replayed is None:
-                primitives = self._primitive_successors(option, model)
-            else:
-                primitives = self._replayed(option, replayed, model)
-            planned = primitives if tries is None else self._doubted(option, primitives, tries)
-            self._plan(option, planned + inner)
-            option.inner = [c.name for c in usable]
-            self._learn_model(option, primitives + inner)
-            option.learned = True
+        update_together([self], [model], [tries], [transitions], [only])
+
+    def _successors(
+        self, option: Option, model: TransitionModel, tries: np.ndarray | None, replayed: Counts | None
+    ) -> tuple[list[Successors], list[Successors], list[Option]]:
+        """What the option's policy may choose from each acting state: the successors to plan with
+        (primitives doubted by ``tries``), those to learn the model with, and the inner options."""
+        usable = self.usable_inside(option)
+        inner = [self._inner_successors(option, c) for c in usable]
+        if replayed is None:
+            primitives = self._primitive_successors(option, model)
+        else:
+            primitives = self._replayed(option, replayed, model)
+        planned = primitives if tries is None else self._doubted(option, primitives, tries)
+        return planned + inner, primitives + inner, usable
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
         trust = visit_trust(tries[option.cells[option.states.numpy()]], self.trust_visits)  # [S, 4]
@@ -565,48 +632,53 @@ class OptionSet:
 
         return Successors(cells, weights, torch.from_numpy(usable), occupancy=occupancy)
 
-    def _plan(self, option: Option, choices: list[Successors]) -> None:
-        """Gradient value iteration over I^o (minus the goal) with the termination values fixed,
-        warm-started, until the largest change max |backup − V_o| is at most ``value_tolerance``
-        (or ``iterations`` sweeps; ``option.value_residual`` says where it stopped).
+    def _plan(self, group: _Group, choices: list[list[Successors]]) -> None:
+        """Gradient value iteration over I^o (minus the goal) of each option of ``group`` (``choices``:
+        each one's), with the termination values fixed, warm-started, until the largest change max
+        |backup − V_o| is at most ``value_tolerance`` (or ``iterations`` sweeps; ``value_residual``
+        says where it stopped); an option that has converged takes no more steps while the others go on.
         The option may then start only where V_o ≥ ``min_value`` (a route to the goal is known),
         so it is not launched from states its model cannot navigate; with ``stop_where_lost`` it
         also ends where V_o < ``min_value`` instead of acting there (every choice scores about 0
         there, so its argmax is arbitrary: the robot would bump a wall until the step cap)."""
-        states = option.states
-        stacked = _stack(choices)
+        states = group.states
+        entries, available = _choice_entries(choices, group.size)
+        going = torch.ones(len(group), dtype=torch.bool)
         for sweep in range(self.iterations + 1):
-            q = self._choice_values(option, stacked)
-            delta = q.max(1).values - option.value_table()[states]
-            option.value_residual, option.value_sweeps = float(delta.abs().max()), sweep
-            if option.value_residual <= self.value_tolerance or sweep == self.iterations:
+            values = group.value_table()
+            q = _choice_values(values, entries, available)  # [M, S, C]
+            delta = q.max(2).values - values[:, states]
+            largest = delta.abs().amax(1)
+            done = going & ((largest <= self.value_tolerance) | (sweep == self.iterations))
+            for m in torch.nonzero(done)[:, 0].tolist():
+                group.options[m].value_residual, group.options[m].value_sweeps = float(largest[m]), sweep
+            going &= ~done
+            if not going.any():
                 break
-            option.values.sgd_step(states, -delta[:, None], self.lr / option.features.active)
-        startable = np.zeros(option.size, dtype=bool)
-        startable[states.numpy()] = (option.value_table()[states] >= self.min_value).numpy()
-        option.set_startable(startable, self.stop_where_lost)
-        option.policy[states.numpy()] = self._choose(q)  # q is of the final V_o: no step after it
+            group.step(-delta, self.lr / group.features.active, going)
+        # q is of each option's final V_o: an option that stopped took no step after it.
+        policy = self._choose(q).numpy()
+        startable = (group.value_table()[:, states] >= self.min_value).numpy()
+        for option, policy_m, startable_m in zip(group.options, policy, startable):
+            where = np.zeros(option.size, dtype=bool)
+            where[states.numpy()] = startable_m
+            option.set_startable(where, self.stop_where_lost)
+            option.policy[states.numpy()] = policy_m
 
-    def _choose(self, q: torch.Tensor) -> np.ndarray:
-        """π_o from the choice values ``[S, C]`` (primitives first, then inner options): the best
+    def _choose(self, q: torch.Tensor) -> torch.Tensor:
+        """π_o from the choice values ``[..., C]`` (primitives first, then inner options): the best
         choice, except that an inner option worth at least (1 − ``call_within``) of the best is
         taken instead (the last such, so the widest). In a model as exact as the replay's, calling a
         skill is never strictly better than the primitives it is made of, only as good where its
-        route is the outer option's, and the hierarchy of §4.4 step 5 is there to be used then."""
-        best = q.argmax(1)
-        options = q[:, N_ACTIONS:]
-        if options.shape[1] == 0:
-            return best.numpy()
-        near = options >= (1.0 - self.call_within) * q.max(1, keepdim=True).values
-        last = options.shape[1] - 1 - near.flip(1).int().argmax(1)
-        return torch.where(near.any(1), N_ACTIONS + last, best).numpy()
-
-    @staticmethod
-    def _choice_values(option: Option, stacked: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        """Q_o(s, c) = Σ_{s'} w_c(s, s') V_o(s') for every acting state and choice: ``[S, C]``
-        (``stacked`` is :func:`_stack` of the choices)."""
-        cells, weights, available = stacked
-        return (weights * option.value_table()[cells]).sum(-1).masked_fill(~available, -torch.inf)
+        route is the outer option's, and the hierarchy of §4.4 step 5 is there to be used then.
+        Choices of value −inf (not available, or padding) are never taken."""
+        best = q.argmax(-1)
+        options = q[..., N_ACTIONS:]
+        if options.shape[-1] == 0:
+            return best
+        near = options >= (1.0 - self.call_within) * q.max(-1, keepdim=True).values
+        last = options.shape[-1] - 1 - near.flip(-1).int().argmax(-1)
+        return torch.where(near.any(-1), N_ACTIONS + last, best)
 
     def _learn_model(self, option: Option, choices: list[Successors]) -> None:
         """TD on U^o and P^o (Eqs. 19–20) under the option's policy: the step of each acting state
@@ -728,3 +800,42 @@ class OptionSet:
             option = Option(self.world, name, self.radius, self.features, self.gamma)
             option.load_state_dict(option_state)
             self.options[name] = option
+
+
+@torch.no_grad()
+def update_together(
+    sets: list[OptionSet],
+    models: list[TransitionModel],
+    tries: list[np.ndarray | None],
+    transitions: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None],
+    only: list[set[str] | None] | None = None,
+) -> None:
+    """:meth:`OptionSet.update` of several option sets at once, each with its own model, counts,
+    replay and ``only`` (the members of a population): the options of one subgoal in all of them
+    (the same local cells) plan and learn their models as one computation, each stopping at its own
+    tolerance, so each set's numbers are those of its update alone. Subgoals go in order of
+    increasing initiation set (inner options are current when outer ones use them; options with
+    equal sets never call each other). The sets share their settings (a population's members share
+    their method's config): the first's are used."""
+    first = sets[0]
+    only = [None] * len(sets) if only is None else only
+    if first.model_learning == "replayed" and any(replay is None for replay in transitions):
+        raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
+    replayed = [None if first.model_learning == "simulated" else _count_transitions(*replay) for replay in transitions]
+    for option_set in sets:
+        option_set._available.clear()
+    named = {name: option for option_set in sets for name, option in option_set.options.items()}
+    for name in sorted(named, key=lambda name: (int(named[name].initiation.sum()), name)):
+        members = [b for b, s in enumerate(sets) if name in s.options and (only[b] is None or name in only[b])]
+        if not members:
+            continue
+        group = _Group([sets[b].options[name] for b in members])
+        planned, learned, usable = zip(
+            *(sets[b]._successors(sets[b].options[name], models[b], tries[b], replayed[b]) for b in members)
+        )
+        first._plan(group, list(planned))
+        group.write_back()
+        for option, choices, inner in zip(group.options, learned, usable):
+            option.inner = [c.name for c in inner]
+            first._learn_model(option, choices)
+            option.learned = True
