@@ -96,8 +96,8 @@ def test_decisions_value_each_option_as_the_plan_does():
     for s in range(n):
         members = [b for b, m in enumerate(population.members) if m.available_options(s)]
         available = {b: population.members[b].available_options(s) for b in members}
-        population.option_values_now(members, np.full(len(members), s), available)
-        for b in members:
+        now = population.option_values_now(members, np.full(len(members), s), available)
+        for b, values in zip(members, now):
             member = population.members[b]
             r_o = member.intrinsic(torch.arange(n)).mean(1)
             v = member.values.all_values()
@@ -105,11 +105,10 @@ def test_decisions_value_each_option_as_the_plan_does():
             for o in available[b]:
                 local = o.local[s]
                 want.append(float(o.u.rows[local] @ r_o[o.cells] + o.p.rows[local] @ v[o.cells]))
-            got = [member._options_now[1][o.name] for o in available[b]]
+            got = [values[o.name] for o in available[b]]
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
             np.testing.assert_allclose(sorted(plan_values[b, s]), sorted(want), rtol=1e-5, atol=1e-4)
             checked += len(want)
-            member._options_now = None
     assert checked > 10
 
 

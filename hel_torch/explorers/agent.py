@@ -317,8 +317,10 @@ class ExplorationAgent:
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.replans = 0  # executions whose options were re-planned as they overran (options.replan_overrun)
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
-        self._q_now: tuple[int, torch.Tensor] | None = None  # Q_int at its cell, for this step's decision
-        self._options_now: tuple[int, dict[str, float]] | None = None  # and each available option's
+        # What Population.act computed for this step's decision at ``cell``, for all deciding members at once:
+        # Q_int over primitives ("q"), of each available option ("options"), Q_f ("frontier", when stuck),
+        # the untried pairs of every cell ("untried").
+        self._now: dict[str, object] = {}
         self.options = OptionSet.from_config(world, config.options, config.planning.gamma, config.model.features)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
         # what "the area the model knows worst" is measured on (Alg. 2 line 4).
@@ -332,8 +334,15 @@ class ExplorationAgent:
         stall = self.config.options.stall_steps
         return bool(stall) and self.steps - self.last_first_try >= stall
 
+    def this_step(self, what: str, cell: int):
+        """What :meth:`Population.act` computed for this step's decision at ``cell`` (None if nothing)."""
+        return self._now.get(what) if self._now.get("cell") == cell else None
+
     def frontier_q(self, cell: int) -> torch.Tensor:
         """Q_f(s, a) of the frontier plan at one cell, ``[4]`` (:meth:`Population.frontier_q`)."""
+        now = self.this_step("frontier", cell)
+        if now is not None:
+            return now
         return self.population.frontier_q(torch.tensor([self.index * self.world.n_cells + cell]))[0]
 
     @property
@@ -346,18 +355,18 @@ class ExplorationAgent:
     def q_values(self, cells: torch.Tensor) -> torch.Tensor:
         """Q_int(s, a) = r_int(s, a) + γ E_P[V(s')|s, a] over primitives: ``[B, 4]`` (:func:`explore_q`;
         computed by the population, which does it for all deciding members at once in :meth:`Population.act`)."""
-        if self._q_now is not None and len(cells) == 1 and self._q_now[0] == int(cells[0]):
-            return self._q_now[1][None]
+        now = self.this_step("q", int(cells[0])) if len(cells) == 1 else None
+        if now is not None:
+            return now[None]
         population = self.population
         return population.primitive_q(cells + self.index * self.world.n_cells)(population.values.all_values())
 
     def option_values_at(self, cell: int, options: list[Option]) -> list[float]:
         """Q_int(cell, o) of each of ``options`` (available at ``cell``), as :meth:`Population.act`
         computes them for all deciding members at once."""
-        if self._options_now is not None and self._options_now[0] == cell:  # this step's, from Population.act
-            return [self._options_now[1][o.name] for o in options]
-        self.population.option_values_now([self.index], np.array([cell]), {self.index: options})
-        values, self._options_now = self._options_now[1], None  # computed for this call only
+        values = self.this_step("options", cell)
+        if values is None:
+            values = self.population.option_values_now([self.index], np.array([cell]), {self.index: options})[0]
         return [values[o.name] for o in options]
 
     def state_rewards(self) -> torch.Tensor:
@@ -398,7 +407,8 @@ class ExplorationAgent:
             return np.add.reduceat(per_cell[near], starts)
 
         if measure == "untried":
-            untried = (self.tries == 0).sum(1)
+            untried = self._now.get("untried")  # this step's, from Population.act, if it is deciding
+            untried = (self.tries == 0).sum(1) if untried is None else untried
             return area_sums(untried) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
             return area_sums(self.state_rewards().double().numpy()) / np.array([len(area) for area in areas])
@@ -627,17 +637,36 @@ class Population:
         now (greedy ones with no option running) is computed for all of them at once."""
         deciding = [b for b, m in enumerate(self.members) if m.explorer.plans and not m.explorer.stack]
         if deciding:
-            at = torch.from_numpy(cells[deciding] + np.array(deciding) * self.world.n_cells)
-            q = self.primitive_q(at)(self.values.all_values())
-            for row, b in enumerate(deciding):
-                self.members[b]._q_now = (int(cells[b]), q[row])
-            with_options = [b for b in deciding if self.members[b].uses_options]
-            available = {b: self.members[b].available_options(int(cells[b])) for b in with_options}
-            self.option_values_now(with_options, cells[with_options], available)
+            self._prepare_decisions(deciding, cells)
         actions = np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
         for b in deciding:
-            self.members[b]._q_now = self.members[b]._options_now = None
+            self.members[b]._now = {}
         return actions
+
+    def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
+        """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
+        for all of them at once: Q_int over primitives and options, Q_f where the member is stuck
+        (planning.stall_frontier), and for the hierarchy's areas each member's untried pairs by cell."""
+        n = self.world.n_cells
+        members = [self.members[b] for b in deciding]
+        at = cells[deciding] + np.array(deciding) * n
+        q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
+        for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
+            member._now = {"cell": cell, "q": q[row]}
+        with_options = [b for b in deciding if self.members[b].uses_options]
+        available = {b: self.members[b].available_options(int(cells[b])) for b in with_options}
+        for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options], available)):
+            self.members[b]._now["options"] = values
+        if self.config.planning.stall_frontier:
+            stuck = [row for row, member in enumerate(members) if member.stalled]
+            if stuck:
+                frontier = self.frontier_q(torch.from_numpy(at[stuck]))
+                for row, q_f in zip(stuck, frontier):
+                    members[row]._now["frontier"] = q_f
+        if isinstance(members[0].explorer, HierarchicalExplorer) and self.config.options.area_measure == "untried":
+            untried = (self.tries[deciding] == 0).sum(2)
+            for member, per_cell in zip(members, untried):
+                member._now["untried"] = per_cell
 
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``
@@ -647,14 +676,16 @@ class Population:
             return self.reward(torch.arange(len(self.members) * n)).mean(1).view(-1, n)
         return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
 
-    def option_values_now(self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]) -> None:
+    def option_values_now(
+        self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]
+    ) -> list[dict[str, float]]:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option ``available[b]`` at
-        member b's cell, kept for its decision (``_options_now``): one sum per (member, option) over its
-        local cells, all of them in one product with every member's r_o and V."""
+        member b's cell, for each of ``members`` ({option name: value}): one sum per (member, option)
+        over its local cells, all of them in one product with every member's r_o and V."""
         n = self.world.n_cells
         asked, u_rows, p_rows, around = [], [], [], []
+        out = {b: {} for b in members}
         for b, cell in zip(members, cells.tolist()):
-            self.members[b]._options_now = (cell, {})
             for option in available[b]:
                 local = option.local[cell]
                 asked.append((b, option.name))
@@ -662,7 +693,7 @@ class Population:
                 p_rows.append(option.p_table(local))
                 around.append(b * n + option.cells)  # the global cells of L^o
         if not asked:
-            return
+            return [out[b] for b in members]
         at = torch.from_numpy(np.concatenate(around))
         terms = (
             torch.cat(u_rows) * self.state_rewards().flatten()[at] + torch.cat(p_rows) * self.values.all_values()[at]
@@ -670,7 +701,8 @@ class Population:
         slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor([len(cells) for cells in around]))
         values = torch.zeros(len(asked)).index_add_(0, slot, terms)
         for (b, name), value in zip(asked, values.tolist()):
-            self.members[b]._options_now[1][name] = value
+            out[b][name] = value
+        return [out[b] for b in members]
 
     def _option_map(self, per_member: list[torch.Tensor]) -> tuple[torch.Tensor, ...] | None:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every member's options at every state of
