@@ -683,22 +683,23 @@ class Population:
         member b's cell, for each of ``members`` ({option name: value}): one sum per (member, option)
         over its local cells, all of them in one product with every member's r_o and V."""
         n = self.world.n_cells
-        asked, u_rows, p_rows, around = [], [], [], []
+        asked, u_rows, p_rows, around, offsets = [], [], [], [], []
         out = {b: {} for b in members}
         for b, cell in zip(members, cells.tolist()):
             for option in available[b]:
-                local = option.local[cell]
+                u_row, p_row = option.model_row(int(option.local[cell]))
                 asked.append((b, option.name))
-                u_rows.append(option.u_table(local))
-                p_rows.append(option.p_table(local))
-                around.append(b * n + option.cells)  # the global cells of L^o
+                u_rows.append(u_row)
+                p_rows.append(p_row)
+                around.append(option.cells)  # L^o, global cells of member b once offset by b·n
+                offsets.append(b * n)
         if not asked:
             return [out[b] for b in members]
-        at = torch.from_numpy(np.concatenate(around))
-        terms = (
-            torch.cat(u_rows) * self.state_rewards().flatten()[at] + torch.cat(p_rows) * self.values.all_values()[at]
-        )
-        slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor([len(cells) for cells in around]))
+        sizes = [len(cells) for cells in around]
+        at = torch.from_numpy(np.concatenate(around) + np.repeat(offsets, sizes))
+        u_rows, p_rows = torch.from_numpy(np.concatenate(u_rows)), torch.from_numpy(np.concatenate(p_rows))
+        terms = u_rows * self.state_rewards().flatten()[at] + p_rows * self.values.all_values()[at]
+        slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor(sizes))
         values = torch.zeros(len(asked)).index_add_(0, slot, terms)
         for (b, name), value in zip(asked, values.tolist()):
             out[b][name] = value

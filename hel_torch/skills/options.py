@@ -327,6 +327,13 @@ class Option:
             return self.p.rows[rows]
         return (self.features.table[rows] @ self.p.rows).clamp(0.0, 1.0)
 
+    def model_row(self, local: int) -> tuple[np.ndarray, np.ndarray]:
+        """U^o φ(s) and P^o φ(s) at one local cell, as the option uses them: two float32 ``[|L|]``
+        arrays (one-hot: the tables' rows, no copy; what a decision reads, every step)."""
+        if self.one_hot:
+            return self.u.rows.numpy()[local], self.p.rows.numpy()[local]
+        return self.u_table(local).numpy(), self.p_table(local).numpy()
+
     def model_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """The learned U^o φ(s) and P^o φ(s) for every local cell s, as the option uses them: two
         ``[|L|, |L|]`` float64 arrays, rows by local start cell."""
