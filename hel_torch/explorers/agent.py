@@ -318,8 +318,7 @@ class ExplorationAgent:
         self.replans = 0  # executions whose options were re-planned as they overran (options.replan_overrun)
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         # What Population.act computed for this step's decision at ``cell``, for all deciding members at once:
-        # Q_int over primitives ("q"), of each available option ("options"), Q_f ("frontier", when stuck),
-        # the untried pairs of every cell ("untried").
+        # Q_int over primitives ("q"), of each available option ("options") and Q_f ("frontier", when stuck).
         self._now: dict[str, object] = {}
         self.options = OptionSet.from_config(world, config.options, config.planning.gamma, config.model.features)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
@@ -407,8 +406,7 @@ class ExplorationAgent:
             return np.add.reduceat(per_cell[near], starts)
 
         if measure == "untried":
-            untried = self._now.get("untried")  # this step's, from Population.act, if it is deciding
-            untried = (self.tries == 0).sum(1) if untried is None else untried
+            untried = (self.tries == 0) @ np.ones(N_ACTIONS, dtype=np.int64)  # per cell (a sum over 4 is slower)
             return area_sums(untried) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
             return area_sums(self.state_rewards().double().numpy()) / np.array([len(area) for area in areas])
@@ -645,8 +643,8 @@ class Population:
 
     def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
         """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
-        for all of them at once: Q_int over primitives and options, Q_f where the member is stuck
-        (planning.stall_frontier), and for the hierarchy's areas each member's untried pairs by cell."""
+        for all of them at once: Q_int over primitives and options, and Q_f where the member is stuck
+        (planning.stall_frontier)."""
         n = self.world.n_cells
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
@@ -663,10 +661,6 @@ class Population:
                 frontier = self.frontier_q(torch.from_numpy(at[stuck]))
                 for row, q_f in zip(stuck, frontier):
                     members[row]._now["frontier"] = q_f
-        if isinstance(members[0].explorer, HierarchicalExplorer) and self.config.options.area_measure == "untried":
-            untried = (self.tries[deciding] == 0).sum(2)
-            for member, per_cell in zip(members, untried):
-                member._now["untried"] = per_cell
 
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``

@@ -55,6 +55,6 @@ def uom_targets(
         or stops.shape != (occupancy.shape[0], p_rows.shape[1])
     ):
         raise ValueError("uom_targets: shapes must be [B, d], [B, d], [B, e], [d, d] and [d, e]")
-    u_target = occupancy + continues @ u_rows
-    p_target = continues @ p_rows + stops
+    u_target = torch.addmm(occupancy, continues, u_rows)  # occupancy + C U, in one pass
+    p_target = torch.addmm(stops, continues, p_rows)
     return u_target.detach(), p_target.detach()

@@ -794,8 +794,8 @@ class OptionSet:
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
                 break
             lr = self.lr / option.features.active  # compact: 3 features share a state's step
-            option.u.sgd_step(states, u_error, lr)
-            option.p.sgd_step(states, p_error, lr, columns=ends if option.one_hot else None)
+            option.u.sgd_step(states, u_error, lr, distinct=True)
+            option.p.sgd_step(states, p_error, lr, columns=ends if option.one_hot else None, distinct=True)
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
