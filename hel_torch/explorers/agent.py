@@ -370,7 +370,7 @@ class ExplorationAgent:
 
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) for every cell: r_int(s, ·) averaged over actions, ``[n_cells]``."""
-        return self.intrinsic(torch.arange(self.world.n_cells)).mean(1)
+        return self.intrinsic.every_pair().mean(1)
 
     def replan(self, options: list[Option]) -> None:
         """Re-plan ``options`` (their policies, then their models) on the current replay, between the
@@ -474,7 +474,7 @@ class ExplorationAgent:
         """r_int(s, a) for every pair, ``[n_cells, 4]``; None for an explorer without one."""
         if self.intrinsic is None:
             return None
-        return self.intrinsic(torch.arange(self.world.n_cells)).numpy()
+        return self.intrinsic.every_pair().numpy()
 
     def mean_surprise_by_cell(self) -> np.ndarray:
         return self.surprise_sum / np.maximum(self.surprise_count, 1)
@@ -667,7 +667,7 @@ class Population:
         (one read of the population's table; EX2's bonus is each member's own)."""
         n = self.world.n_cells
         if self.reward is not None:
-            return self.reward(torch.arange(len(self.members) * n)).mean(1).view(-1, n)
+            return self.reward.every_pair().mean(1).view(-1, n)
         return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
 
     def option_values_now(

@@ -46,6 +46,10 @@ class CountBonus(nn.Module):
         """β / √n(s, a) for every action; n = 0 reads as one visit (the bonus starts at β)."""
         return self.beta * self.counts[cells].clamp(min=1).to(torch.float32).rsqrt()
 
+    def every_pair(self) -> torch.Tensor:
+        """The bonus of every pair, ``[n_cells, n_actions]`` (``self(arange)`` without the gather)."""
+        return self.beta * self.counts.clamp(min=1).to(torch.float32).rsqrt()
+
     def observe(self, cell: int, action: int, next_cell: int) -> None:
         self.observe_many(np.array([cell]), np.array([action]), np.array([next_cell]))
 
@@ -139,6 +143,10 @@ class Ex2Bonus(nn.Module):
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         return self.table[cells, None].expand(-1, self.n_actions)
+
+    def every_pair(self) -> torch.Tensor:
+        """The bonus of every pair, ``[n_cells, n_actions]``."""
+        return self.table[:, None].expand(-1, self.n_actions)
 
     def observe(self, cell: int, action: int, next_cell: int) -> None:
         self.recent.append(next_cell)

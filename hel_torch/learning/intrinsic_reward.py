@@ -101,6 +101,13 @@ class IntrinsicReward(nn.Module):
         """r_int(s, ·) for a batch of cells: ``[B, n_actions]``."""
         return self.table(cells).clamp(self.floor, self.initial)
 
+    def every_pair(self) -> torch.Tensor:
+        """r_int(s, ·) of every state, ``[dim, n_actions]`` (the same numbers as ``self(arange)``,
+        without the gather: what decisions read every step)."""
+        if self.features.one_hot:
+            return (self.table.rows + self.table.linear.bias).clamp(self.floor, self.initial)
+        return self(torch.arange(len(self.features.table)))  # compact: φ of every cell
+
     def update(self, cell: int, action: int, log_m: float) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit; returns (new r_int(s, a), α used)."""
         new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]))
