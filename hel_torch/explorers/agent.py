@@ -301,7 +301,7 @@ class ExplorationAgent:
         n = world.n_cells
         self.features = population.features
         self.model = population.model.member(index)
-        self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1)
+        self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1, storage=population.replays[index])
         self.explorer = EXPLORERS[config.agent]()
         self.uses_options = self.explorer.uses_options
         self.intrinsic = population.member_reward(self, index)
@@ -559,6 +559,8 @@ class Population:
         self.frontier = LinearValues(self.features, initial_value=0.0, members=b)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
+        # Every member's replay: (cells, actions, next cells) × capacity, written and sampled for all at once.
+        self.replays = np.zeros((b, 3, config.replay.capacity), dtype=np.int64)
         self.surprise_sum = np.zeros((b, n))  # each member's surprise summed by cell it left, and how often
         self.surprise_count = np.zeros((b, n), dtype=np.int64)
         self.is_subgoal = np.zeros(n, dtype=bool)  # where an option may be discovered
@@ -757,15 +759,18 @@ class Population:
         −log P(s'|s, a) under its model before it learned from it (SPEC item 2): ``[B]``."""
         n, batch = self.world.n_cells, self.config.model.batch_size
         offset = np.arange(len(self.members)) * n
-        drawn = []
-        for member, cell, action, next_cell in zip(self.members, cells.tolist(), actions.tolist(), next_cells.tolist()):
-            member.replay.add(cell, action, next_cell)
-            # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
-            drawn.append(member.replay.sample_with_newest(batch))
-        sample_cells = torch.cat([c + int(o) for (c, _, _), o in zip(drawn, offset)])
-        log_likelihood = self.model.learn(
-            sample_cells, torch.cat([a for _, a, _ in drawn]), torch.cat([s for *_, s in drawn])
-        )
+        rows = np.arange(len(self.members))
+        replays = [member.replay for member in self.members]
+        self.replays[rows, :, [replay.cursor for replay in replays]] = np.stack([cells, actions, next_cells], 1)
+        for replay in replays:
+            replay.advance()
+        # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones, each
+        # member's drawn by its own generator.
+        slots = np.stack([replay.indices_with_newest(batch) for replay in replays])  # [B, batch]
+        drawn = self.replays[rows[:, None, None], np.arange(3)[:, None], slots[:, None, :]]  # [B, 3, batch]
+        drawn[:, 0] += offset[:, None]  # global cells
+        sample_cells, sample_actions, sample_next = torch.from_numpy(drawn.transpose(1, 0, 2).reshape(3, -1))
+        log_likelihood = self.model.learn(sample_cells, sample_actions, sample_next)
         surprise = -log_likelihood.view(len(self.members), batch)[:, 0].double().numpy()  # the new transitions'
         cells_g = cells + offset  # global cells
         pairs = cells_g * N_ACTIONS + actions
@@ -776,7 +781,6 @@ class Population:
             self.reward.update_many(cells_g, actions, log_m.double().numpy())
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
-        rows = np.arange(len(self.members))
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
         first_try = self.tries[rows, cells, actions] == 1

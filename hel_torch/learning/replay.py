@@ -2,7 +2,9 @@
 
 Storage is preallocated, so memory is fixed by ``capacity`` however long a run is; once full,
 the oldest transition is overwritten. Sampling uses the buffer's own generator, whose state is
-part of :meth:`state_dict` so that a resumed run draws the same minibatches.
+part of :meth:`state_dict` so that a resumed run draws the same minibatches. The storage may be a
+member's row of a population's arrays (``storage``), which the population writes and reads for all
+its members at once (:meth:`~hel_torch.explorers.agent.Population.observe`).
 """
 
 from __future__ import annotations
@@ -12,13 +14,16 @@ import torch
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, seed: int):
+    def __init__(self, capacity: int, seed: int, storage: np.ndarray | None = None):
+        """``storage``: the ``[3, capacity]`` int64 array to keep (cells, actions, next cells) in (a
+        view, shared: a member's row of a population's); zeros of its own otherwise."""
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
-        self.cells = np.zeros(capacity, dtype=np.int64)
-        self.actions = np.zeros(capacity, dtype=np.int64)
-        self.next_cells = np.zeros(capacity, dtype=np.int64)
+        storage = np.zeros((3, capacity), dtype=np.int64) if storage is None else storage
+        if storage.shape != (3, capacity):
+            raise ValueError(f"replay storage must be [3, {capacity}], got {list(storage.shape)}")
+        self.cells, self.actions, self.next_cells = storage
         self.size = 0
         self.cursor = 0
         self.rng = np.random.default_rng(seed)
@@ -29,7 +34,11 @@ class ReplayBuffer:
     def add(self, cell: int, action: int, next_cell: int) -> None:
         i = self.cursor
         self.cells[i], self.actions[i], self.next_cells[i] = cell, action, next_cell
-        self.cursor = (i + 1) % self.capacity
+        self.advance()
+
+    def advance(self) -> None:
+        """Count the transition just written at ``cursor`` (by :meth:`add`, or into the storage directly)."""
+        self.cursor = (self.cursor + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -39,8 +48,12 @@ class ReplayBuffer:
     def sample_with_newest(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Like :meth:`sample`, with the transition added last in front (the current experience
         a learner sees together with ``batch_size − 1`` replayed ones)."""
+        return self._at(self.indices_with_newest(batch_size))
+
+    def indices_with_newest(self, batch_size: int) -> np.ndarray:
+        """The storage slots :meth:`sample_with_newest` reads: the newest, then ``batch_size − 1`` drawn."""
         newest = (self.cursor - 1) % self.capacity
-        return self._at(np.concatenate([[newest], self._draw(batch_size - 1)]))
+        return np.concatenate([[newest], self._draw(batch_size - 1)])
 
     def _draw(self, batch_size: int) -> np.ndarray:
         if self.size == 0:
