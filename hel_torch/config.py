@@ -179,6 +179,11 @@ class OptionsConfig:
         "robot there",
     )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
+    in_greedy: bool = field_range(
+        True,
+        help="the greedy choice (Alg. 2 l. 2) and the exploration plan weigh the available options beside the "
+        "primitives (the paper); false: over primitives only, so options run only when the override sends them",
+    )
     stall_steps: int = field_range(
         200,
         ge=0,

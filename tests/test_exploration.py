@@ -229,12 +229,32 @@ def test_the_options_that_may_start_at_a_cell_follow_their_updates(house):
 
 
 # -- the override of Alg. 2 -----------------------------------------------------------------------------
-def learned_agent(world: World, explorer: str) -> ExplorationAgent:
+def learned_agent(world: World, explorer: str, **options) -> ExplorationAgent:
     """An agent with the true model and every option discovered and learned on it."""
-    agent = make_agent(world, explorer)
+    agent = make_agent(world, explorer, **options)
     agent.model = TransitionModel.exact(world)
     agent.options.discover_all().update(agent.model, transitions=agent.replay.transitions())  # empty replay: the model
     return agent
+
+
+def test_without_options_in_the_greedy_choice_only_the_override_launches_them(house):
+    """options.in_greedy = false: an option worth far more than every primitive is not chosen by the
+    greedy choice, nor weighed by the plan; the override still sends the robot to the least known area."""
+    cell = house.cell(1, 2)
+    for in_greedy in (True, False):
+        agent = learned_agent(house, "surprise_hel", in_greedy=in_greedy)
+        agent.tries[:] = 1  # everything known alike: no override
+        options = agent.available_options(cell)
+        assert options
+        set_r_int(agent, np.arange(house.n_cells), 1e-6)
+        agent.values.theta.rows[options[0].goal] = 1e3  # reaching this option's goal is worth a lot
+        choice = agent.explorer.greedy(agent, cell, agent.greedy_options(cell))
+        assert (not isinstance(choice, int)) == in_greedy  # an option, or a primitive
+        assert (agent.population._option_map([torch.arange(house.n_cells)]) is not None) == in_greedy
+    g2 = house.subgoals["g2"]
+    radius = agent.config.options.area_radius
+    agent.tries[np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= radius, :1] = 0  # g2's area least known
+    assert agent.explorer.decide(agent, cell).name == "g2"
 
 
 def test_override_takes_the_option_whose_goal_area_is_least_known(house):

@@ -137,7 +137,7 @@ class GreedyExplorer(RandomExplorer):
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
-        return self.greedy(agent, cell, agent.available_options(cell))
+        return self.greedy(agent, cell, agent.greedy_options(cell))
 
 
 class HierarchicalExplorer(GreedyExplorer):
@@ -177,7 +177,7 @@ class HierarchicalExplorer(GreedyExplorer):
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
-        choice = self.greedy(agent, cell, options)
+        choice = self.greedy(agent, cell, agent.greedy_options(cell))
         # An option whose goal lies in the robot's own area shows nothing new: not a candidate.
         here = set(agent.population.area(cell).tolist())
         candidates = [o for o in options if o.goal not in here]
@@ -380,6 +380,11 @@ class ExplorationAgent:
 
     def available_options(self, cell: int) -> list[Option]:
         return self.options.available(cell) if self.uses_options else []
+
+    def greedy_options(self, cell: int) -> list[Option]:
+        """The options the greedy choice weighs at ``cell``: the available ones, or none with
+        ``options.in_greedy`` false (then the override alone launches options)."""
+        return self.available_options(cell) if self.config.options.in_greedy else []
 
     def area_surprise(self, cells: list[int]) -> np.ndarray:
         """How little the model knows the area around each of ``cells`` (Alg. 2 l. 4): the cells
@@ -653,7 +658,7 @@ class Population:
         q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
         for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
             member._now = {"cell": cell, "q": q[row]}
-        with_options = [b for b in deciding if self.members[b].uses_options]
+        with_options = [b for b in deciding if self.members[b].uses_options and self.config.options.in_greedy]
         available = {b: self.members[b].available_options(int(cells[b])) for b in with_options}
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options], available)):
             self.members[b]._now["options"] = values
@@ -708,7 +713,7 @@ class Population:
         slots, the constant part r_oᵀ U^o φ(s) of each, and P^o φ(s)'s entries at the cells where
         the option can end as (slot, global cell, weight). Built once a plan, applied every sweep
         (:meth:`plan`); None without options."""
-        if not self.members[0].uses_options:  # the members are runs of one explorer
+        if not (self.members[0].uses_options and self.config.options.in_greedy):  # runs of one explorer
             return None
         n, r_o = self.world.n_cells, self.state_rewards()
         rows, constant, entries = [], [], []
