@@ -9,7 +9,7 @@ import torch
 from hel_torch.envs import World
 from hel_torch.learning.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
 from hel_torch.learning.intrinsic_reward import IntrinsicReward, alpha_rule
-from hel_torch.learning.replay import ReplayBuffer
+from hel_torch.learning.replay import ReplayBuffer, ReplayTable
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.learning.value_iteration import LinearValues
 
@@ -248,3 +248,26 @@ def test_optimistic_initial_values(fourrooms):
     for phi in (OneHotFeatures(fourrooms.n_cells), CompactFeatures(fourrooms)):
         values = LinearValues(phi, initial_value=20.0)
         torch.testing.assert_close(values(torch.arange(fourrooms.n_cells)), torch.full((fourrooms.n_cells,), 20.0))
+
+
+def test_a_replay_table_serves_each_run_as_its_own_buffer_would():
+    """B runs' buffers in one array: each run's minibatch is its newest transition, then draws of its
+    own generator from its own transitions (here past a wrap-around of the capacity), exactly as the
+    same buffer on its own would give them."""
+    seeds, capacity, batch = [3, 7, 11], 4, 5
+    table = ReplayTable(capacity, seeds)
+    alone = [ReplayBuffer(capacity, seed) for seed in seeds]
+    rng = np.random.default_rng(0)
+    for step in range(6):
+        cells, actions, next_cells = rng.integers(0, 50, 3), rng.integers(0, 4, 3), rng.integers(0, 50, 3)
+        table.add(cells, actions, next_cells)
+        for b, buffer in enumerate(alone):
+            buffer.add(int(cells[b]), int(actions[b]), int(next_cells[b]))
+        drawn = table.sample_with_newest(batch)  # [3, B, batch]
+        for b, buffer in enumerate(alone):
+            want = np.stack([t.numpy() for t in buffer._at(buffer._with_newest(batch))])
+            np.testing.assert_array_equal(drawn[:, b], want)
+            assert tuple(drawn[:, b, 0]) == (cells[b], actions[b], next_cells[b])  # the newest in front
+            assert len(table.member(b)) == min(step + 1, capacity)
+    for b in range(len(seeds)):
+        np.testing.assert_array_equal(table.member(b).transitions(), alone[b].transitions())

@@ -5,6 +5,7 @@ generators, so a run's numbers do not depend on the runs beside it: the tests co
 bit (model logits, values, counts, final metrics), against the same seeds run on their own.
 """
 
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -18,6 +19,7 @@ from hel_torch.configtools import load_config
 from hel_torch.experiments.sweep import SweepConfig, batches, execute, plan_runs
 from hel_torch.experiments.train import Trainer, batch_of_trainers, take_steps_together
 from hel_torch.explorers.agent import Population
+from hel_torch.skills.options import update_together
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -110,6 +112,65 @@ def test_decisions_value_each_option_as_the_plan_does():
             np.testing.assert_allclose(sorted(plan_values[b, s]), sorted(want), rtol=1e-5, atol=1e-4)
             checked += len(want)
     assert checked > 10
+
+
+def test_decisions_read_what_the_population_computed_for_all_deciding_members():
+    """Population.act's inputs of each deciding member (Q_int, option values, Q_f where stuck),
+    computed for all of them at once, equal those computed for that member alone."""
+    trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1, 2)], [None] * 3)
+    take_steps_together(trainers, 400)
+    population = trainers[0].agent.population
+    n = population.world.n_cells
+    # Where each member has options to weigh; members 0 and 2 stuck (their frontier plan read), 1 not.
+    cells = np.array([next(c for c in range(n) if m.available_options(c)) for m in population.members])
+    for b in (0, 2):
+        population.members[b].last_first_try = -population.config.options.stall_steps
+    population._prepare_decisions([0, 1, 2], cells)
+    checked = {"q": 0, "options": 0, "frontier": 0}
+    for b, (member, cell) in enumerate(zip(population.members, cells.tolist())):
+        alone_q = population.primitive_q(torch.tensor([b * n + cell]))(population.values.all_values())[0]
+        torch.testing.assert_close(member.this_step("q", cell), alone_q, rtol=0, atol=0)
+        checked["q"] += 1
+        options = member.available_options(cell)
+        alone = population.option_values_now([b], np.array([cell]), {b: options})[0]
+        assert member.this_step("options", cell) == alone and len(alone) == len(options)
+        checked["options"] += 1
+        assert (member.this_step("frontier", cell) is not None) == member.stalled == (b != 1)
+        if member.stalled:
+            alone_f = population.frontier_q(torch.tensor([b * n + cell]))[0]
+            torch.testing.assert_close(member.this_step("frontier", cell), alone_f, rtol=0, atol=0)
+            checked["frontier"] += 1
+        assert member.this_step("q", cell + 1) is None  # another cell: nothing computed for it
+    assert checked == {"q": 3, "options": 3, "frontier": 2}
+
+
+def test_option_sets_updated_together_equal_each_updated_alone():
+    """update_together over members with different option sets, data and ``only``: every option's
+    tables, policy and where it may start equal those of its set updated on its own."""
+    agents = []
+    for seed in (0, 1, 2):
+        trainer = Trainer(config("surprise_hel", seed))
+        trainer.take_steps(300)
+        agents.append(trainer.agent)
+    agents[1].options.discover_all()  # more options than the others, some never learned
+    only = [None, None, {name for name in list(agents[2].options.options)[:1]}]
+    copies = [copy.deepcopy(agent.options) for agent in agents]
+    for agent, options, names in zip(agents, copies, only):
+        options.update(agent.model, agent.tries, agent.replay.transitions(), only=names)
+    update_together(
+        [a.options for a in agents], [a.model for a in agents], [a.tries for a in agents],
+        [a.replay.transitions() for a in agents], only,
+    )  # fmt: skip
+    compared = 0
+    for agent, alone in zip(agents, copies):
+        for name, option in agent.options.options.items():
+            other = alone.options[name]
+            for mine, theirs in [(option.u.rows, other.u.rows), (option.p.rows, other.p.rows),
+                                 (option.values.rows, other.values.rows)]:  # fmt: skip
+                assert torch.equal(mine, theirs), name
+            assert np.array_equal(option.policy, other.policy) and np.array_equal(option.startable, other.startable)
+            compared += option.learned
+    assert compared >= 5
 
 
 def test_a_members_checkpoint_holds_its_own_rows_only(tmp_path):

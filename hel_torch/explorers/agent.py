@@ -32,7 +32,7 @@ from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
 from hel_torch.learning.features import make_features
 from hel_torch.learning.intrinsic_reward import IntrinsicReward
-from hel_torch.learning.replay import ReplayBuffer
+from hel_torch.learning.replay import ReplayTable
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.learning.value_iteration import LinearValues
 from hel_torch.skills.options import (
@@ -301,7 +301,7 @@ class ExplorationAgent:
         n = world.n_cells
         self.features = population.features
         self.model = population.model.member(index)
-        self.replay = ReplayBuffer(config.replay.capacity, seed=config.seed + 1, storage=population.replays[index])
+        self.replay = population.replay.member(index)
         self.explorer = EXPLORERS[config.agent]()
         self.uses_options = self.explorer.uses_options
         self.intrinsic = population.member_reward(self, index)
@@ -381,10 +381,15 @@ class ExplorationAgent:
     def available_options(self, cell: int) -> list[Option]:
         return self.options.available(cell) if self.uses_options else []
 
+    @property
+    def weighs_options(self) -> bool:
+        """Whether its greedy choice and exploration plan weigh options beside the primitives
+        (``options.in_greedy``; without, the override alone launches options)."""
+        return self.uses_options and self.config.options.in_greedy
+
     def greedy_options(self, cell: int) -> list[Option]:
-        """The options the greedy choice weighs at ``cell``: the available ones, or none with
-        ``options.in_greedy`` false (then the override alone launches options)."""
-        return self.available_options(cell) if self.config.options.in_greedy else []
+        """The options the greedy choice weighs at ``cell`` (:attr:`weighs_options`)."""
+        return self.available_options(cell) if self.weighs_options else []
 
     def area_surprise(self, cells: list[int]) -> np.ndarray:
         """How little the model knows the area around each of ``cells`` (Alg. 2 l. 4): the cells
@@ -564,8 +569,7 @@ class Population:
         self.frontier = LinearValues(self.features, initial_value=0.0, members=b)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
-        # Every member's replay: (cells, actions, next cells) × capacity, written and sampled for all at once.
-        self.replays = np.zeros((b, 3, config.replay.capacity), dtype=np.int64)
+        self.replay = ReplayTable(config.replay.capacity, [c.seed + 1 for c in configs])  # every member's replay
         self.surprise_sum = np.zeros((b, n))  # each member's surprise summed by cell it left, and how often
         self.surprise_count = np.zeros((b, n), dtype=np.int64)
         self.is_subgoal = np.zeros(n, dtype=bool)  # where an option may be discovered
@@ -658,8 +662,8 @@ class Population:
         q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
         for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
             member._now = {"cell": cell, "q": q[row]}
-        with_options = [b for b in deciding if self.members[b].uses_options and self.config.options.in_greedy]
-        available = {b: self.members[b].available_options(int(cells[b])) for b in with_options}
+        with_options = [b for b in deciding if self.members[b].weighs_options]
+        available = {b: self.members[b].greedy_options(int(cells[b])) for b in with_options}
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options], available)):
             self.members[b]._now["options"] = values
         if self.config.planning.stall_frontier:
@@ -713,7 +717,7 @@ class Population:
         slots, the constant part r_oᵀ U^o φ(s) of each, and P^o φ(s)'s entries at the cells where
         the option can end as (slot, global cell, weight). Built once a plan, applied every sweep
         (:meth:`plan`); None without options."""
-        if not (self.members[0].uses_options and self.config.options.in_greedy):  # runs of one explorer
+        if not self.members[0].weighs_options:  # the members are runs of one explorer
             return None
         n, r_o = self.world.n_cells, self.state_rewards()
         rows, constant, entries = [], [], []
@@ -764,18 +768,11 @@ class Population:
         −log P(s'|s, a) under its model before it learned from it (SPEC item 2): ``[B]``."""
         n, batch = self.world.n_cells, self.config.model.batch_size
         offset = np.arange(len(self.members)) * n
-        rows = np.arange(len(self.members))
-        replays = [member.replay for member in self.members]
-        self.replays[rows, :, [replay.cursor for replay in replays]] = np.stack([cells, actions, next_cells], 1)
-        for replay in replays:
-            replay.advance()
-        # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones, each
-        # member's drawn by its own generator.
-        slots = np.stack([replay.indices_with_newest(batch) for replay in replays])  # [B, batch]
-        drawn = self.replays[rows[:, None, None], np.arange(3)[:, None], slots[:, None, :]]  # [B, 3, batch]
-        drawn[:, 0] += offset[:, None]  # global cells
-        sample_cells, sample_actions, sample_next = torch.from_numpy(drawn.transpose(1, 0, 2).reshape(3, -1))
-        log_likelihood = self.model.learn(sample_cells, sample_actions, sample_next)
+        self.replay.add(cells, actions, next_cells)
+        # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
+        drawn = self.replay.sample_with_newest(batch)  # [3, B, batch]
+        drawn[0] += offset[:, None]  # global cells
+        log_likelihood = self.model.learn(*torch.from_numpy(drawn.reshape(3, -1)))
         surprise = -log_likelihood.view(len(self.members), batch)[:, 0].double().numpy()  # the new transitions'
         cells_g = cells + offset  # global cells
         pairs = cells_g * N_ACTIONS + actions
@@ -786,6 +783,7 @@ class Population:
             self.reward.update_many(cells_g, actions, log_m.double().numpy())
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
+        rows = np.arange(len(self.members))
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
         first_try = self.tries[rows, cells, actions] == 1

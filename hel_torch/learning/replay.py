@@ -2,9 +2,9 @@
 
 Storage is preallocated, so memory is fixed by ``capacity`` however long a run is; once full,
 the oldest transition is overwritten. Sampling uses the buffer's own generator, whose state is
-part of :meth:`state_dict` so that a resumed run draws the same minibatches. The storage may be a
-member's row of a population's arrays (``storage``), which the population writes and reads for all
-its members at once (:meth:`~hel_torch.explorers.agent.Population.observe`).
+part of :meth:`state_dict` so that a resumed run draws the same minibatches. :class:`ReplayTable`
+keeps the buffers of a population's runs in one array, written and sampled for all of them at once
+(each buffer still draws with its own generator).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import torch
 class ReplayBuffer:
     def __init__(self, capacity: int, seed: int, storage: np.ndarray | None = None):
         """``storage``: the ``[3, capacity]`` int64 array to keep (cells, actions, next cells) in (a
-        view, shared: a member's row of a population's); zeros of its own otherwise."""
+        view, shared: a member's row of a :class:`ReplayTable`); zeros of its own otherwise."""
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
@@ -34,10 +34,10 @@ class ReplayBuffer:
     def add(self, cell: int, action: int, next_cell: int) -> None:
         i = self.cursor
         self.cells[i], self.actions[i], self.next_cells[i] = cell, action, next_cell
-        self.advance()
+        self._advance()
 
-    def advance(self) -> None:
-        """Count the transition just written at ``cursor`` (by :meth:`add`, or into the storage directly)."""
+    def _advance(self) -> None:
+        """Count the transition just written at ``cursor`` (by :meth:`add` or :meth:`ReplayTable.add`)."""
         self.cursor = (self.cursor + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -45,13 +45,9 @@ class ReplayBuffer:
         """A uniform minibatch (with replacement) of (cells, actions, next_cells) tensors."""
         return self._at(self._draw(batch_size))
 
-    def sample_with_newest(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Like :meth:`sample`, with the transition added last in front (the current experience
-        a learner sees together with ``batch_size − 1`` replayed ones)."""
-        return self._at(self.indices_with_newest(batch_size))
-
-    def indices_with_newest(self, batch_size: int) -> np.ndarray:
-        """The storage slots :meth:`sample_with_newest` reads: the newest, then ``batch_size − 1`` drawn."""
+    def _with_newest(self, batch_size: int) -> np.ndarray:
+        """The slots of a minibatch with the transition added last in front (the current experience a
+        learner sees together with ``batch_size − 1`` replayed ones, :meth:`ReplayTable.sample_with_newest`)."""
         newest = (self.cursor - 1) % self.capacity
         return np.concatenate([[newest], self._draw(batch_size - 1)])
 
@@ -95,3 +91,31 @@ class ReplayBuffer:
         self.cells[:n], self.actions[:n], self.next_cells[:n] = state["cells"], state["actions"], state["next_cells"]
         self.size, self.cursor = n, state["cursor"]
         self.rng.bit_generator.state = state["rng"]
+
+
+class ReplayTable:
+    """The replay buffers of B runs (one seed each) in one ``[B, 3, capacity]`` array: :meth:`add`
+    and :meth:`sample_with_newest` serve every run at once; :meth:`member` is run b's own buffer, a
+    view of its row."""
+
+    def __init__(self, capacity: int, seeds: list[int]):
+        self.storage = np.zeros((len(seeds), 3, capacity), dtype=np.int64)
+        self.buffers = [ReplayBuffer(capacity, seed, storage=row) for seed, row in zip(seeds, self.storage)]
+        self._rows = np.arange(len(seeds))
+
+    def member(self, b: int) -> ReplayBuffer:
+        return self.buffers[b]
+
+    def add(self, cells: np.ndarray, actions: np.ndarray, next_cells: np.ndarray) -> None:
+        """Run b's transition (cells[b], actions[b], next_cells[b]) into its buffer, for every run."""
+        self.storage[self._rows, :, [buffer.cursor for buffer in self.buffers]] = np.stack(
+            [cells, actions, next_cells], 1
+        )
+        for buffer in self.buffers:
+            buffer._advance()
+
+    def sample_with_newest(self, batch_size: int) -> np.ndarray:
+        """Each run's newest transition and ``batch_size − 1`` replayed ones, drawn by its own
+        generator: ``[3, B, batch_size]`` (cells, actions, next cells; run b's in row b)."""
+        slots = np.stack([buffer._with_newest(batch_size) for buffer in self.buffers])  # [B, batch]
+        return self.storage[self._rows[:, None, None], np.arange(3)[:, None], slots[:, None, :]].transpose(1, 0, 2)

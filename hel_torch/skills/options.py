@@ -818,9 +818,10 @@ def update_together(
     only: list[set[str] | None] | None = None,
 ) -> None:
     """:meth:`OptionSet.update` of several option sets at once, each with its own model, counts,
-    replay and ``only`` (the members of a population): the options of one subgoal in all of them
-    (the same local cells) plan and learn their models as one computation, each stopping at its own
-    tolerance, so each set's numbers are those of its update alone. Subgoals go in order of
+    replay and ``only`` (the members of a population): the policies of one subgoal's options in all
+    of them (the same local cells) are planned as one computation, each stopping at its own
+    tolerance, then their models learn option by option (:class:`_Group`); each set's numbers are
+    those of its update alone. Subgoals go in order of
     increasing initiation set (inner options are current when outer ones use them; options with
     equal sets never call each other). The sets share their settings (a population's members share
     their method's config): the first's are used."""
