@@ -184,6 +184,12 @@ class OptionsConfig:
         help="the greedy choice (Alg. 2 l. 2) and the exploration plan weigh the available options beside the "
         "primitives (the paper); false: over primitives only, so options run only when the override sends them",
     )
+    route_reward: Literal["mean", "policy"] = field_range(
+        "mean",
+        help="r_o(s) in an option's value r_o^T U^o phi(s) (SPEC item 5): mean, the exploration reward r(s, .) "
+        "averaged over the four actions (SPEC); policy, r(s, a) of the primitive a the option takes at s (through "
+        "the inner options it calls): the reward its route collects, as UOM's r^pi(s) = r(s, pi(s))",
+    )
     stall_steps: int = field_range(
         200,
         ge=0,

@@ -681,6 +681,26 @@ class Population:
             return self.reward.every_pair().mean(1).view(-1, n)
         return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
 
+    def pair_rewards(self) -> torch.Tensor:
+        """r(s, a) of every member at every pair: ``[B, n_cells, 4]`` (EX2's bonus is each member's own)."""
+        n = self.world.n_cells
+        if self.reward is not None:
+            return self.reward.every_pair().view(-1, n, N_ACTIONS)
+        return torch.stack(
+            [m.intrinsic.every_pair() if m.intrinsic is not None else torch.zeros(n, N_ACTIONS) for m in self.members]
+        )
+
+    def route_rewards(self, option: Option, pairs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """r_o over the option's local cells L^o (``options.route_reward``), from one member's rewards of every
+        pair (``pairs``: ``[n_cells, 4]``) and of every state (``states``: ``[n_cells]``, :meth:`state_rewards`):
+        ``mean``, the state's; ``policy``, the pair its route takes there (``Option.route``), the state's
+        where the option does not act (U^o φ(s) never counts those cells, but for the start)."""
+        cells = torch.from_numpy(option.cells)
+        if self.config.options.route_reward == "mean":
+            return states[cells]
+        route = torch.from_numpy(option.route)
+        return torch.where(route >= 0, pairs[cells, route.clamp(min=0)], states[cells])
+
     def option_values_now(
         self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]
     ) -> list[dict[str, float]]:
@@ -703,7 +723,14 @@ class Population:
         sizes = [len(cells) for cells in around]
         at = torch.from_numpy(np.concatenate(around) + np.repeat(offsets, sizes))
         u_rows, p_rows = torch.from_numpy(np.concatenate(u_rows)), torch.from_numpy(np.concatenate(p_rows))
-        terms = u_rows * self.state_rewards().flatten()[at] + p_rows * self.values.all_values()[at]
+        if self.config.options.route_reward == "mean":
+            rewards = self.state_rewards().flatten()[at]
+        else:
+            pairs, states = self.pair_rewards(), self.state_rewards()
+            rewards = torch.cat(
+                [self.route_rewards(self.members[b].options.options[name], pairs[b], states[b]) for b, name in asked]
+            )
+        terms = u_rows * rewards + p_rows * self.values.all_values()[at]
         slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor(sizes))
         values = torch.zeros(len(asked)).index_add_(0, slot, terms)
         for (b, name), value in zip(asked, values.tolist()):
@@ -720,6 +747,7 @@ class Population:
         if not self.members[0].weighs_options:  # the members are runs of one explorer
             return None
         n, r_o = self.world.n_cells, self.state_rewards()
+        r_pairs = self.pair_rewards() if self.config.options.route_reward == "policy" else None
         rows, constant, entries = [], [], []
         start = slots = 0
         for b, (member, states) in enumerate(zip(self.members, per_member)):
@@ -732,7 +760,8 @@ class Population:
                 around = torch.from_numpy(option.cells)
                 rows.append(torch.from_numpy(start + at))
                 u_table, p_table = option.u_table(), option.p_table()
-                constant.append((u_table @ r_o[b, around])[local])
+                rewards = r_o[b, around] if r_pairs is None else self.route_rewards(option, r_pairs[b], r_o[b])
+                constant.append((u_table @ rewards)[local])
                 # P^o φ(s) is 0 wherever the option cannot end (most of L^o): only those columns.
                 ends = torch.from_numpy(np.flatnonzero((p_table.numpy() != 0).any(0)))
                 weight = p_table[:, ends][local]  # [R, E]

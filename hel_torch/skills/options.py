@@ -261,6 +261,9 @@ class Option:
             with torch.no_grad():
                 self.values.rows[self.local[self.goal], 0] = 1.0
         self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
+        # The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
+        # through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act.
+        self.route = np.full(self.size, -1, dtype=np.int64)
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
         self.stats = OptionStats()
@@ -807,6 +810,23 @@ class OptionSet:
             option = Option(self.world, name, self.radius, self.features, self.gamma)
             option.load_state_dict(option_state)
             self.options[name] = option
+        resolve_routes(self.options)
+
+
+def resolve_routes(options: dict[str, Option]) -> None:
+    """Each option's ``route`` (after its policy changed): at each local cell where it acts, the primitive
+    an execution deciding there takes, its policy's choice resolved through the inner options it calls
+    (call-and-return: at the cell of a call the inner option decides, and so on down). Inner options go
+    first: their initiation sets are smaller (options with equal sets never call each other)."""
+    for option in sorted(options.values(), key=lambda o: (int(o.initiation.sum()), o.name)):
+        route = option.policy.copy()
+        for j, name in enumerate(option.inner):
+            calls = np.flatnonzero(route == N_ACTIONS + j)
+            if len(calls):
+                inner = options[name]
+                local = inner.local[option.cells[calls]]  # a call is made only where the inner option may start
+                route[calls] = np.where(local >= 0, inner.route[local], -1)
+        option.route = route
 
 
 @torch.no_grad()
@@ -847,3 +867,5 @@ def update_together(
             option.inner = [c.name for c in inner]
             first._learn_model(option, choices)
             option.learned = True
+    for option_set in sets:
+        resolve_routes(option_set.options)
