@@ -10,6 +10,7 @@ import torch
 
 from hel_torch.config import TrainConfig
 from hel_torch.envs import World
+from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.option_check import check_option, live_states
 from hel_torch.explorers.agent import EXPLORERS, ExplorationAgent, HierarchicalExplorer
 from hel_torch.explorers.bonuses import CountBonus
@@ -255,6 +256,59 @@ def test_without_options_in_the_greedy_choice_only_the_override_launches_them(ho
     radius = agent.config.options.area_radius
     agent.tries[np.abs(house.cell_rc - house.cell_rc[g2]).sum(1) <= radius, :1] = 0  # g2's area least known
     assert agent.explorer.decide(agent, cell).name == "g2"
+
+
+def hand_route(option, options) -> np.ndarray:
+    """The primitive an execution of ``option`` deciding at each local cell takes there, by walking
+    the calls one by one (-1 where it does not act)."""
+    route = np.full(option.size, -1)
+    for s in np.flatnonzero(option.policy >= 0):
+        running, choice = option, int(option.policy[s])
+        while choice >= N_ACTIONS:
+            running = options[running.inner[choice - N_ACTIONS]]
+            choice = int(running.policy[running.local[option.cells[s]]])
+        route[s] = choice
+    return route
+
+
+@pytest.mark.parametrize("rule", ["mean", "policy"])
+def test_an_options_value_collects_the_rewards_its_route_takes(house, rule):
+    """options.route_reward: Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ with r_o(s') the reward of the
+    action o's route takes at s' (through the inner options it calls; policy) or r(s', ·) averaged over
+    the actions (mean), by hand from U^o, P^o and a reward that differs by action; the decision and the
+    plan's option map read the same; the routes survive a checkpoint."""
+    agent = learned_agent(house, "surprise_hel", route_reward=rule)
+    options = agent.options.options
+    r = np.random.default_rng(0).uniform(0.1, 1.0, (house.n_cells, N_ACTIONS)).astype(np.float32)
+    with torch.no_grad():
+        agent.intrinsic.table.rows[:] = torch.from_numpy(r) - agent.intrinsic.table.linear.bias
+    option = next(o for o in agent.options if (o.policy >= N_ACTIONS).any())  # a goal option calling a door option
+    for o in agent.options:
+        assert np.array_equal(o.route, hand_route(o, options))
+    calls = np.flatnonzero(option.policy >= N_ACTIONS)
+    assert (option.route[calls] >= 0).all() and (option.route[calls] < N_ACTIONS).all()
+    cell = int(option.cells[calls[0]])  # it starts with a call
+    assert option.available(cell)
+    u_row, p_row = (row.astype(np.float64) for row in option.model_row(int(option.local[cell])))
+    mean, taken = r[option.cells].mean(1), r[option.cells, option.route.clip(min=0)]
+    r_o = np.where(option.route >= 0, taken, mean) if rule == "policy" else mean
+    v = agent.values.all_values().double().numpy()[option.cells]
+    expected, other = u_row @ r_o + p_row @ v, u_row @ (mean if rule == "policy" else taken) + p_row @ v
+    assert abs(expected - other) > 1e-3  # the two readings differ here
+    assert agent.option_values_at(cell, [option])[0] == pytest.approx(expected, rel=1e-5)
+    rows, constant, *_ = agent.population._option_map([torch.arange(house.n_cells)])
+    slot = 0
+    for o in agent.options:
+        at = np.flatnonzero(o.available_at(np.arange(house.n_cells)))
+        if o is option:
+            slot += int(np.searchsorted(at, cell))
+            break
+        slot += len(at)
+    assert int(rows[slot]) == cell
+    assert float(constant[slot]) == pytest.approx(u_row @ r_o, rel=1e-5)
+    again = OptionSet.from_config(house, agent.config.options, agent.config.planning.gamma, agent.config.model.features)
+    again.load_state_dict(agent.options.state_dict())
+    assert all(np.array_equal(again.options[name].route, o.route) for name, o in options.items())
 
 
 def test_override_takes_the_option_whose_goal_area_is_least_known(house):
