@@ -84,6 +84,13 @@ class PlanningConfig:
         "of reaching an untried pair), not among the little-tried pairs its doubt keeps near-optimistic; false: "
         "the greedy plan throughout",
     )
+    stall_below: int = field_range(
+        0,
+        ge=0,
+        help="what the frontier plan of a stuck explorer (planning.stall_frontier) walks to: the nearest pair tried "
+        "at most this many times; 0, an untried one; k > 0 also evens out the little-tried pairs once every pair "
+        "where the robot has been is tried (household 10x10 seed 14: three slips at a doorway hid a room 15k steps)",
+    )
 
 
 @dataclass
