@@ -504,6 +504,39 @@ def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
     assert cell == target
 
 
+@pytest.mark.parametrize("stall_below", [0, 2])
+def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
+    """``planning.stall_below`` = 2: every pair of a slip-free 2x2 house tried three times but one,
+    tried twice; the frontier plan's V_f is γ^d to that pair's cell (by hand) and the stuck robot
+    walks there from the farthest cell. With 0 (untried pairs only) there is nowhere to walk: V_f
+    stays 0 and the greedy plan decides."""
+    world = World.from_map("household_2x2", slip=0.0)
+    config = TrainConfig(agent="surprise_hel")
+    config.planning.stall_below = stall_below
+    agent = ExplorationAgent(config, world)
+    target, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
+    cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))
+    for times in range(3):
+        some = (cells != target) | (actions != 0) | (times < 2)
+        population.count_seen(0, cells[some], actions[some], world.move[cells[some], actions[some]])
+        agent.tries[cells[some], actions[some]] += 1
+    assert agent.tries[target, 0] == 2 and agent.tries.sum() == 3 * agent.tries.size - 1
+    agent.visits[:] = 3
+    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    distance = walking_distance(world, target)
+    expected = gamma**distance if stall_below else np.zeros(world.n_cells)
+    np.testing.assert_allclose(population.frontier.all_values().numpy(), expected, rtol=1e-4)
+    if not stall_below:
+        return
+    cell = int(np.argmax(distance))
+    agent.last_first_try, agent.steps = 0, config.options.stall_steps
+    for _ in range(distance[cell]):
+        assert agent.stalled and not agent.explorer.stack
+        cell = int(world.move[cell, agent.act(cell)])
+        agent.steps += 1
+    assert cell == target
+
+
 # -- options that finish: an execution hands back after a few times its expected length ---------------
 @pytest.mark.parametrize("overrun", [3.0, 0.0])
 def test_an_execution_that_loops_hands_back_after_its_overrun(overrun):
