@@ -33,6 +33,7 @@ def uom_targets(
     stops: torch.Tensor,
     u_rows: torch.Tensor,
     p_rows: torch.Tensor,
+    u_out: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """TD targets for U φ(s_t) and P φ(s_t) of a batch of steps: both ``[B, d]``.
 
@@ -45,6 +46,7 @@ def uom_targets(
         u_rows: ``[d, d]`` current U φ(s') for every s' (detached).
         p_rows: ``[d, e]`` current P φ(s') for every s' (detached): all d columns, or only the e
             where the option can end (P is 0 in the others, and so is its target).
+        u_out: ``[B, d]`` storage for U's targets (a loop of sweeps reuses one; the same numbers).
     """
     d = u_rows.shape[1]
     if (
@@ -55,6 +57,6 @@ def uom_targets(
         or stops.shape != (occupancy.shape[0], p_rows.shape[1])
     ):
         raise ValueError("uom_targets: shapes must be [B, d], [B, d], [B, e], [d, d] and [d, e]")
-    u_target = torch.addmm(occupancy, continues, u_rows)  # occupancy + C U, in one pass
+    u_target = torch.addmm(occupancy, continues, u_rows, out=u_out)  # occupancy + C U, in one pass
     p_target = torch.addmm(stops, continues, p_rows)
     return u_target.detach(), p_target.detach()

@@ -788,10 +788,13 @@ class OptionSet:
             scale = largest(target) if target.numel() else 0.0
             return largest(error) / scale if scale > 0 else 0.0
 
+        # U's targets and errors are [S, |L|] (dense rows): one storage each for every sweep, not one a sweep.
+        u_target, u_error = torch.empty(len(states), option.size), torch.empty(len(states), option.size)
         for sweep in range(self.model_iterations + 1):
             u_table, p_table = option.u_table(), option.p_table()[:, ends]
-            u_target, p_target = uom_targets(occupancy, continues, stops, u_table, p_table)
-            u_error, p_error = u_table[states] - u_target, p_table[states] - p_target
+            u_target, p_target = uom_targets(occupancy, continues, stops, u_table, p_table, u_out=u_target)
+            torch.index_select(u_table, 0, states, out=u_error).sub_(u_target)  # U φ(s) − target, in place
+            p_error = p_table[states] - p_target
             option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
