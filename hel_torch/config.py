@@ -87,8 +87,9 @@ class PlanningConfig:
     stall_below: int = field_range(
         0,
         ge=0,
-        help="what the frontier plan of a stuck explorer (planning.stall_frontier) walks to: the nearest pair tried "
-        "at most this many times; 0, an untried one; k > 0 also evens out the little-tried pairs once every pair "
+        help="what the frontier plan of a stuck explorer (planning.stall_frontier) walks to once no untried pair is "
+        "left where it has been: the nearest pair tried at most this many times (0: none, the greedy plan decides); "
+        "k > 0 evens out the little-tried pairs once every pair "
         "where the robot has been is tried (household 10x10 seed 14: three slips at a doorway hid a room 15k steps)",
     )
 

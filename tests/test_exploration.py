@@ -509,7 +509,8 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
     """``planning.stall_below`` = 2: every pair of a slip-free 2x2 house tried three times but one,
     tried twice; the frontier plan's V_f is γ^d to that pair's cell (by hand) and the stuck robot
     walks there from the farthest cell. With 0 (untried pairs only) there is nowhere to walk: V_f
-    stays 0 and the greedy plan decides."""
+    stays 0 and the greedy plan decides. An untried pair comes first: with one left elsewhere, V_f is
+    γ^d to that one's cell instead."""
     world = World.from_map("household_2x2", slip=0.0)
     config = TrainConfig(agent="surprise_hel")
     config.planning.stall_below = stall_below
@@ -535,6 +536,15 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
         cell = int(world.move[cell, agent.act(cell)])
         agent.steps += 1
     assert cell == target
+    untried = world.cell(3, 3)
+    assert walking_distance(world, untried).max() > 0 and untried != target
+    agent.tries[untried, 1] = 0
+    pair = untried * N_ACTIONS + 1
+    population.seen_cells[pair], population.seen_counts[pair] = -1, 0
+    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    np.testing.assert_allclose(
+        population.frontier.all_values().numpy(), gamma ** walking_distance(world, untried), rtol=1e-4
+    )
 
 
 # -- options that finish: an execution hands back after a few times its expected length ---------------

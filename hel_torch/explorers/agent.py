@@ -932,8 +932,8 @@ class Population:
             self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member)
 
     def frontier_q(self, cells: torch.Tensor, dense: bool = True):
-        """Q_f(s, a) = 1 for a pair it walks to (tried at most ``planning.stall_below`` times: untried, by
-        default), else γ Σ_s' Q̂(s'|s, a) V_f(s') in the frequencies of
+        """Q_f(s, a) = 1 for a pair it walks to (untried; tried at most ``planning.stall_below`` times once
+        none is left, :meth:`frontier_levels`), else γ Σ_s' Q̂(s'|s, a) V_f(s') in the frequencies of
         the member's experience (exact for what it saw; the learned model lags behind a pair just
         tried many times, and a plan on it walks in circles), at global cells: ``[B, 4]``
         (``dense=False``: as a function of V_f over all cells, for the sweeps). A pair into a cell
@@ -945,7 +945,8 @@ class Population:
         offset = (cells.numpy() // n * n)[:, None, None]
         at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
         weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
-        untried = torch.from_numpy(total <= self.config.planning.stall_below)  # the pairs it walks to
+        level = self.frontier_levels()[cells.numpy() // n][:, None]
+        untried = torch.from_numpy(total <= level)  # the pairs it walks to
         unvisited = torch.from_numpy(self.visits.reshape(-1) == 0)
 
         def q(v_all: torch.Tensor) -> torch.Tensor:
@@ -954,6 +955,15 @@ class Population:
 
         return q if not dense else q(self.frontier.all_values())
 
+    def frontier_levels(self) -> np.ndarray:
+        """Per member, the most tries of a pair its frontier plan walks to: 0 (untried pairs) while it knows
+        one where it has been, else ``planning.stall_below`` (the little-tried ones): ``[B]``."""
+        below = self.config.planning.stall_below
+        if not below:
+            return np.zeros(len(self.members), dtype=np.int64)
+        untried = ((self.tries == 0).any(2) & (self.visits > 0)).any(1)
+        return np.where(untried, 0, below)
+
     def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
         replayed states until no value moves by more than 1e-4 (at most one sweep per state, the
@@ -961,8 +971,8 @@ class Population:
         tried at most ``planning.stall_below`` times), so its greedy policy walks the known pairs to the nearest one."""
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
-        # With no untried pair where a member has been, its V_f stays 0 and the greedy plan decides.
-        untried = (self.tries <= self.config.planning.stall_below).any(2) & (self.visits > 0)
+        # With no pair to walk to where a member has been, its V_f stays 0 and the greedy plan decides.
+        untried = (self.tries <= self.frontier_levels()[:, None, None]).any(2) & (self.visits > 0)
         stalled = [b for b in stalled if untried[b].any()]
         if not stalled:
             return
