@@ -88,9 +88,9 @@ class PlanningConfig:
         0,
         ge=0,
         help="what the frontier plan of a stuck explorer (planning.stall_frontier) walks to once no untried pair is "
-        "left where it has been: the nearest pair tried at most this many times (0: none, the greedy plan decides); "
-        "k > 0 evens out the little-tried pairs once every pair "
-        "where the robot has been is tried (household 10x10 seed 14: three slips at a doorway hid a room 15k steps)",
+        "left where it has been: the nearest pair tried at most this many times (0: none, the greedy plan decides). "
+        "2 ended household 10x10 seed 14's trap (three slips at a doorway hid a room for 15k steps) but cost the "
+        "other seeds 0.04-0.08 nats of KL at 20k (25 seeds): walking to them allocates worse than the greedy plan",
     )
 
 
