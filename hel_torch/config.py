@@ -224,12 +224,6 @@ class OptionsConfig:
         "cycle between cells it believes lead on, and the steps of the cycle are what refutes it (household 10x10 "
         "seed 46: 800 steps cut by options.max_steps; count_hel seed 93: one re-plan came too early, 400); 0: never",
     )
-    replan_spacing: Literal["doubling", "constant"] = field_range(
-        "doubling",
-        help="when an execution that still overruns after its re-plan re-plans again: doubling, each time it has run "
-        "twice as long (R, 2R, 4R, ... steps, R the first re-plan's); constant, every R steps (household 20x20 count "
-        "seed 17: re-plans at 10, 20, ... 320 steps found the way to D1 only at 320; the execution was cut at 400)",
-    )
 
 
 @dataclass

@@ -613,14 +613,12 @@ def test_an_execution_that_overruns_replans_its_option_and_goes_on(replan_overru
         assert agent.replans == 0 and steps == 120 and agent.capped_steps == 120 and door.stats.successes == 0
 
 
-@pytest.mark.parametrize("spacing", ["doubling", "constant"])
-def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps(spacing):
+def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps():
     """A re-plan that leaves the cycle as it was (here one that changes nothing) comes again each time
     the execution has run twice as long: with replan_overrun = 3, R = max(10, ⌈3 log V_o / log γ⌉)
-    by hand, re-plans at R, 2R, 4R, ... below the cap of 400; with ``options.replan_spacing`` =
-    constant at R, 2R, 3R, ..."""
+    by hand, re-plans at R, 2R, 4R, ... below the cap of 400."""
     world = World.from_map("household_2x2", slip=0.0)
-    agent = learned_agent(world, "random", replan_spacing=spacing)
+    agent = learned_agent(world, "random")
     agent.config.options.max_steps = 400
     door = agent.options.options["D1"]
     cell = next(int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any())
@@ -633,8 +631,7 @@ def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps(spaci
         agent.act(cell)
         agent.steps += 1
         agent.explorer.after_step(agent, cell)
-    at = [first * 2**k for k in range(10)] if spacing == "doubling" else [first * k for k in range(1, 41)]
-    expected = [step for step in at if step < 400]
+    expected = [first * 2**k for k in range(10) if first * 2**k < 400]
     assert at_steps == expected and len(expected) >= 3 and not agent.explorer.stack
 
 

@@ -82,18 +82,15 @@ class RandomExplorer:
             oc, gamma = agent.config.options, agent.config.planning.gamma
             limit = execution_limit(choice, cell, gamma, oc.overrun, oc.overrun_min)
             replan_at = execution_limit(choice, cell, gamma, oc.replan_overrun, oc.overrun_min)
-            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at, replan_every=replan_at))
+            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at))
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
         if self.stack and self.stack[0].steps >= self.stack[0].replan_at:
             # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and
-            # again each time it has run twice as long (a re-plan on the first few steps of a cycle can keep it),
-            # or (options.replan_spacing=constant) every as many steps as the first re-plan took.
-            frame = self.stack[0]
-            constant = agent.config.options.replan_spacing == "constant" and math.isfinite(frame.replan_every)
-            frame.replan_at = frame.steps + frame.replan_every if constant else 2 * frame.steps
+            # again each time it has run twice as long (a re-plan on the first few steps of a cycle can keep it).
+            self.stack[0].replan_at = 2 * self.stack[0].steps
             agent.replan([frame.option for frame in self.stack])
             ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
@@ -108,12 +105,11 @@ class RandomExplorer:
         agent.capped_steps += capped
 
     def state_dict(self) -> dict:
-        return {"stack": [(f.option.name, f.steps, f.limit, f.replan_at, f.replan_every) for f in self.stack]}
+        return {"stack": [(f.option.name, f.steps, f.limit, f.replan_at) for f in self.stack]}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
         # (name, steps) entries come from checkpoints written before options.overrun: no limit of their own;
-        # (name, steps, limit) from before options.replan_overrun: no re-plan; (name, steps, limit, replan_at) from
-        # before options.replan_spacing: re-plans doubling
+        # (name, steps, limit) from before options.replan_overrun: no re-plan
         self.stack = [Frame(options.options[name], *rest) for name, *rest in state["stack"]]
 
 

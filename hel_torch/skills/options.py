@@ -382,7 +382,6 @@ class Frame:
     steps: int = 0
     limit: float = math.inf
     replan_at: float = math.inf
-    replan_every: float = math.inf  # the first re-plan's steps (options.replan_spacing=constant: every this many)
 
 
 def execution_limit(option: Option, cell: int, gamma: float, overrun: float, fewest: int) -> float:
