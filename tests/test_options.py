@@ -1,6 +1,8 @@
 """Options: Eqs. 19–20 by hand, option models against dynamic programming, learned options
 reaching their goals in the true world, discovery, nested execution."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ from hel_torch.learning.features import FeatureLinear, OneHotFeatures
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.planning.plan_config import PlanConfig
 from hel_torch.skills.option_model import uom_targets
-from hel_torch.skills.options import OptionSet, initiation_set, simulate_option
+from hel_torch.skills.options import OptionSet, initiation_set, resolve_routes, simulate_option
 
 # -- Eqs. 19 and 20: one TD step by hand ---------------------------------------------------------
 U_ROWS = [[0.5, 0.1, 0.0], [0.2, 0.3, 0.1], [0.0, 0.0, 1.0]]  # U φ(s) for s = 0, 1, 2
@@ -263,3 +265,26 @@ def test_initiation_set_on_a_map_without_rooms():
     goal_rc = world.cell_rc[world.subgoals["g1"]]
     distance = np.abs(world.cell_rc - goal_rc).sum(1)
     np.testing.assert_array_equal(mask, distance <= 2)
+
+
+def test_routes_resolve_calls_of_calls_by_hand():
+    """resolve_routes on three hand-made options over global cells 0–5: A calls B at cells 1–2, B calls C
+    at cell 2, C takes primitives. A's route is the primitive the innermost running option takes at each
+    cell (at cell 2 C's, through B); -1 where A does not act. Given in any order, inner options resolve first."""
+
+    def option(name, cells, policy, inner):
+        cells = np.array(cells)
+        local = np.full(6, -1)
+        local[cells] = np.arange(len(cells))
+        initiation = np.zeros(6, dtype=bool)
+        initiation[cells] = True
+        return SimpleNamespace(name=name, cells=cells, local=local, initiation=initiation,
+                               policy=np.array(policy), inner=inner, route=None)  # fmt: skip
+
+    a = option("A", [0, 1, 2, 3, 4], [0, 4, 4, 3, -1], ["B"])
+    b = option("B", [1, 2, 3], [2, 4, 1], ["C"])
+    c = option("C", [2, 3], [3, 0], [])
+    resolve_routes({"A": a, "B": b, "C": c})
+    assert c.route.tolist() == [3, 0]
+    assert b.route.tolist() == [2, 3, 1]  # at cell 2 B calls C, which goes 3
+    assert a.route.tolist() == [0, 2, 3, 3, -1]  # cell 1: B's 2; cell 2: B calls C: 3

@@ -673,16 +673,9 @@ class Population:
                 for row, q_f in zip(stuck, frontier):
                     members[row]._now["frontier"] = q_f
 
-    def state_rewards(self) -> torch.Tensor:
-        """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``
-        (one read of the population's table; EX2's bonus is each member's own)."""
-        n = self.world.n_cells
-        if self.reward is not None:
-            return self.reward.every_pair().mean(1).view(-1, n)
-        return torch.stack([m.state_rewards() if m.intrinsic is not None else torch.zeros(n) for m in self.members])
-
     def pair_rewards(self) -> torch.Tensor:
-        """r(s, a) of every member at every pair: ``[B, n_cells, 4]`` (EX2's bonus is each member's own)."""
+        """r(s, a) of every member at every pair: ``[B, n_cells, 4]`` (one read of the population's table;
+        EX2's bonus is each member's own)."""
         n = self.world.n_cells
         if self.reward is not None:
             return self.reward.every_pair().view(-1, n, N_ACTIONS)
@@ -690,16 +683,9 @@ class Population:
             [m.intrinsic.every_pair() if m.intrinsic is not None else torch.zeros(n, N_ACTIONS) for m in self.members]
         )
 
-    def route_rewards(self, option: Option, pairs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        """r_o over the option's local cells L^o (``options.route_reward``), from one member's rewards of every
-        pair (``pairs``: ``[n_cells, 4]``) and of every state (``states``: ``[n_cells]``, :meth:`state_rewards`):
-        ``mean``, the state's; ``policy``, the pair its route takes there (``Option.route``), the state's
-        where the option does not act (U^o φ(s) never counts those cells, but for the start)."""
-        cells = torch.from_numpy(option.cells)
-        if self.config.options.route_reward == "mean":
-            return states[cells]
-        route = torch.from_numpy(option.route)
-        return torch.where(route >= 0, pairs[cells, route.clamp(min=0)], states[cells])
+    def state_rewards(self) -> torch.Tensor:
+        """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``."""
+        return self.pair_rewards().mean(2)
 
     def option_values_now(
         self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]
@@ -726,10 +712,8 @@ class Population:
         if self.config.options.route_reward == "mean":
             rewards = self.state_rewards().flatten()[at]
         else:
-            pairs, states = self.pair_rewards(), self.state_rewards()
-            rewards = torch.cat(
-                [self.route_rewards(self.members[b].options.options[name], pairs[b], states[b]) for b, name in asked]
-            )
+            pairs = self.pair_rewards()
+            rewards = torch.cat([self.members[b].options.options[name].route_rewards(pairs[b]) for b, name in asked])
         terms = u_rows * rewards + p_rows * self.values.all_values()[at]
         slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor(sizes))
         values = torch.zeros(len(asked)).index_add_(0, slot, terms)
@@ -746,8 +730,8 @@ class Population:
         (:meth:`plan`); None without options."""
         if not self.members[0].weighs_options:  # the members are runs of one explorer
             return None
-        n, r_o = self.world.n_cells, self.state_rewards()
-        r_pairs = self.pair_rewards() if self.config.options.route_reward == "policy" else None
+        n, r_pairs = self.world.n_cells, self.pair_rewards()
+        r_o, by_route = r_pairs.mean(2), self.config.options.route_reward == "policy"
         rows, constant, entries = [], [], []
         start = slots = 0
         for b, (member, states) in enumerate(zip(self.members, per_member)):
@@ -760,7 +744,7 @@ class Population:
                 around = torch.from_numpy(option.cells)
                 rows.append(torch.from_numpy(start + at))
                 u_table, p_table = option.u_table(), option.p_table()
-                rewards = r_o[b, around] if r_pairs is None else self.route_rewards(option, r_pairs[b], r_o[b])
+                rewards = option.route_rewards(r_pairs[b]) if by_route else r_o[b, around]
                 constant.append((u_table @ rewards)[local])
                 # P^o φ(s) is 0 wherever the option cannot end (most of L^o): only those columns.
                 ends = torch.from_numpy(np.flatnonzero((p_table.numpy() != 0).any(0)))
@@ -945,13 +929,12 @@ class Population:
         offset = (cells.numpy() // n * n)[:, None, None]
         at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
         weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
-        level = self.frontier_levels()[cells.numpy() // n][:, None]
-        untried = torch.from_numpy(total <= level)  # the pairs it walks to
+        targets = torch.from_numpy(total <= self.frontier_levels()[cells.numpy() // n][:, None])  # walked to
         unvisited = torch.from_numpy(self.visits.reshape(-1) == 0)
 
         def q(v_all: torch.Tensor) -> torch.Tensor:
             v = torch.where(unvisited, 1.0, v_all)
-            return torch.where(untried, 1.0, gamma * (weight * v[at]).sum(-1))
+            return torch.where(targets, 1.0, gamma * (weight * v[at]).sum(-1))
 
         return q if not dense else q(self.frontier.all_values())
 
@@ -972,8 +955,8 @@ class Population:
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
         # With no pair to walk to where a member has been, its V_f stays 0 and the greedy plan decides.
-        untried = (self.tries <= self.frontier_levels()[:, None, None]).any(2) & (self.visits > 0)
-        stalled = [b for b in stalled if untried[b].any()]
+        targets = (self.tries <= self.frontier_levels()[:, None, None]).any(2) & (self.visits > 0)
+        stalled = [b for b in stalled if targets[b].any()]
         if not stalled:
             return
         n = self.world.n_cells

@@ -330,6 +330,13 @@ class Option:
             return self.p.rows[rows]
         return (self.features.table[rows] @ self.p.rows).clamp(0.0, 1.0)
 
+    def route_rewards(self, pairs: torch.Tensor) -> torch.Tensor:
+        """r_o over L^o under ``options.route_reward=policy``: r(s, a) of the primitive a its route takes at
+        each local cell (:attr:`route`), r(s, ·) averaged over actions where it does not act (U^o φ(s) counts
+        those only as a start), from one run's rewards of every pair ``pairs`` (``[n_cells, 4]``): ``[|L|]``."""
+        at, route = pairs[torch.from_numpy(self.cells)], torch.from_numpy(self.route)
+        return torch.where(route >= 0, at.gather(1, route.clamp(min=0)[:, None])[:, 0], at.mean(1))
+
     def model_row(self, local: int) -> tuple[np.ndarray, np.ndarray]:
         """U^o φ(s) and P^o φ(s) at one local cell, as the option uses them: two float32 ``[|L|]``
         arrays (one-hot: the tables' rows, no copy; what a decision reads, every step)."""
