@@ -158,6 +158,16 @@ class OptionsConfig:
         "replay's own frequencies; a doubt compounds along a route: with 1 the options of a 50k-step run took a "
         "median 11 percent more steps than the optimal ones, against 2.7 with 0)",
     )
+    untried_hope: float = field_range(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        help="h: intra-option planning (Alg. 2 l. 20-29) values a primitive never taken at a state of I^o as "
+        "h * gamma * the best V_o among the cells that state was seen to lead to by any move (a move not yet tried "
+        "may lead wherever the state's other moves and slips have led), instead of the transition model's guess "
+        "for an untrained pair (worth almost nothing): a skill whose known way hangs on slips tries the direct "
+        "move. Only the policy is planned so; U^o and P^o describe what it does in the model. 0: off",
+    )
     call_within: float = field_range(
         0.01,
         ge=0.0,

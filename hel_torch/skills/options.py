@@ -118,6 +118,43 @@ class Successors:
     occupancy: Callable[[torch.Tensor], torch.Tensor] | None = None  # rows [R] of S -> [R, |L|]
 
 
+@dataclass
+class Hope:
+    """What an option's plan hopes of the primitives never taken at its acting states
+    (``options.untried_hope``): which pairs those are, and the cells each state was seen to lead to
+    one step on (by any move, slips included), where an untried move may lead too."""
+
+    untried: torch.Tensor  # [S, 4] bool: n(s, a) = 0
+    seen: torch.Tensor  # [S, K] local cells seen one step from s, -1 padding
+
+
+def _hope(option: Option, tries: np.ndarray, replayed: Counts) -> Hope:
+    """The option's :class:`Hope` from the agent's ``tries`` and the replayed transitions (cells
+    outside L^o are not counted: the option ends there with value 0)."""
+    s, _, s2, _ = replayed
+    row_of = np.full(option.size, -1)
+    row_of[option.states.numpy()] = np.arange(len(option.states))
+    local, local_next = option.local[s], option.local[s2]
+    row = np.where(local >= 0, row_of[local.clip(min=0)], -1)
+    keep = (row >= 0) & (local_next >= 0)
+    pairs = np.unique(np.stack([row[keep], local_next[keep]], 1), axis=0)  # distinct (row, next), by row
+    r, nxt = pairs[:, 0], pairs[:, 1]
+    width = max(int(np.bincount(r, minlength=1).max()) if len(r) else 1, 1)
+    seen = np.full((len(option.states), width), -1, dtype=np.int64)
+    seen[r, np.arange(len(r)) - np.searchsorted(r, r)] = nxt
+    untried = tries[option.cells[option.states.numpy()]] == 0
+    return Hope(torch.from_numpy(untried), torch.from_numpy(seen))
+
+
+def _stack_hopes(hopes: list[Hope | None], worth: float) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The hopes of a group's options stacked: ``[M, S, 4]`` untried, ``[M, S, K]`` seen cells; None when off."""
+    if not hopes or hopes[0] is None:
+        return None
+    k = max(h.seen.shape[1] for h in hopes)
+    seen = torch.stack([nn.functional.pad(h.seen, (0, k - h.seen.shape[1]), value=-1) for h in hopes])
+    return torch.stack([h.untried for h in hopes]), seen, worth
+
+
 def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The successors of all choices as ``[S, C, K]`` cells and weights (zero-weight padding
     where a choice keeps fewer than K) and ``[S, C]`` availability."""
@@ -484,6 +521,7 @@ class OptionSet:
         model_learning: str = "simulated",  # runs take options.model_learning (replayed); by hand, no replay needed
         call_within: float = OptionsConfig.call_within,
         features: str = "onehot",
+        untried_hope: float = OptionsConfig.untried_hope,
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
@@ -502,6 +540,7 @@ class OptionSet:
         self.model_learning = model_learning
         self.features = features  # φ of the options' local cells (model.features)
         self.call_within = call_within
+        self.untried_hope = untried_hope
         self.options: dict[str, Option] = {}
         self._available: dict[int, list[Option]] = {}  # cell -> options that may start there, until they change
 
@@ -513,7 +552,7 @@ class OptionSet:
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
-            features,
+            features, c.untried_hope,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -583,9 +622,10 @@ class OptionSet:
 
     def _successors(
         self, option: Option, model: TransitionModel, tries: np.ndarray | None, replayed: Counts | None
-    ) -> tuple[list[Successors], list[Successors], list[Option]]:
+    ) -> tuple[list[Successors], list[Successors], list[Option], Hope | None]:
         """What the option's policy may choose from each acting state: the successors to plan with
-        (primitives doubted by ``tries``), those to learn the model with, and the inner options."""
+        (primitives doubted by ``tries``), those to learn the model with, the inner options, and the
+        untried primitives the plan hopes for (``untried_hope``; None when off)."""
         usable = self.usable_inside(option)
         inner = [self._inner_successors(option, c) for c in usable]
         if replayed is None:
@@ -593,7 +633,10 @@ class OptionSet:
         else:
             primitives = self._replayed(option, replayed, model)
         planned = primitives if tries is None else self._doubted(option, primitives, tries)
-        return planned + inner, primitives + inner, usable
+        hope = None
+        if self.untried_hope > 0 and tries is not None and replayed is not None:
+            hope = _hope(option, tries, replayed)
+        return planned + inner, primitives + inner, usable, hope
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
         trust = visit_trust(tries[option.cells[option.states.numpy()]], self.trust_visits)  # [S, 4]
@@ -649,7 +692,7 @@ class OptionSet:
 
         return Successors(cells, weights, torch.from_numpy(usable), occupancy=occupancy)
 
-    def _plan(self, group: _Group, choices: list[list[Successors]]) -> None:
+    def _plan(self, group: _Group, choices: list[list[Successors]], hopes: list[Hope | None]) -> None:
         """Gradient value iteration over I^o (minus the goal) of each option of ``group`` (``choices``:
         each one's), with the termination values fixed, warm-started, until the largest change max
         |backup − V_o| is at most ``value_tolerance`` (or ``iterations`` sweeps; ``value_residual``
@@ -657,13 +700,23 @@ class OptionSet:
         The option may then start only where V_o ≥ ``min_value`` (a route to the goal is known),
         so it is not launched from states its model cannot navigate; with ``stop_where_lost`` it
         also ends where V_o < ``min_value`` instead of acting there (every choice scores about 0
-        there, so its argmax is arbitrary: the robot would bump a wall until the step cap)."""
+        there, so its argmax is arbitrary: the robot would bump a wall until the step cap).
+
+        With ``untried_hope`` h > 0, a primitive never taken at an acting state s is worth
+        h·γ·max V_o(s') over the cells s' seen one step from s (:class:`Hope`), not what the
+        transition model guesses of an untrained pair."""
         states = group.states
         entries, available = _choice_entries(choices, group.size)
+        hoped = _stack_hopes(hopes, self.untried_hope * self.gamma)
         going = torch.ones(len(group), dtype=torch.bool)
         for sweep in range(self.iterations + 1):
             values = group.value_table()
             q = _choice_values(values, entries, available)  # [M, S, C]
+            if hoped is not None:
+                untried, seen, worth = hoped
+                seen_values = values.gather(1, seen.clamp(min=0).flatten(1)).view(seen.shape)
+                best_seen = seen_values.masked_fill(seen < 0, 0.0).amax(2)  # [M, S]; V_o >= 0
+                q[..., :N_ACTIONS] = torch.where(untried, (worth * best_seen)[..., None], q[..., :N_ACTIONS])
             delta = q.max(2).values - values[:, states]
             largest = delta.abs().amax(1)
             done = going & ((largest <= self.value_tolerance) | (sweep == self.iterations))
@@ -868,10 +921,10 @@ def update_together(
         if not members:
             continue
         group = _Group([sets[b].options[name] for b in members])
-        planned, learned, usable = zip(
+        planned, learned, usable, hopes = zip(
             *(sets[b]._successors(sets[b].options[name], models[b], tries[b], replayed[b]) for b in members)
         )
-        first._plan(group, list(planned))
+        first._plan(group, list(planned), list(hopes))
         group.write_back()
         for option, choices, inner in zip(group.options, learned, usable):
             option.inner = [c.name for c in inner]
