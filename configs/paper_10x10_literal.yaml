@@ -2,7 +2,7 @@
 # the readings that make it work (docs/results/README.md): Eq. 10 with Eq. 11's alpha (r_int stops falling once
 # the model is right), the override measured by a replay sample's KL, options that act everywhere in I^o,
 # trusting every pair of the model in the exploration plan and in the skills, option models learned by
-# simulation in the learned model. docs/results/paper_10x10_literal/ holds its results.
+# simulation in the learned model, skills that do not hope for the pairs never tried. docs/results/paper_10x10_literal/ holds its results.
 #   hel-sweep --config configs/paper_10x10_literal.yaml
 sweep:
   explorers: [surprise_hel, surprise, ex2, count, random]
@@ -25,6 +25,7 @@ train:
     trust_visits: 0.0
     model_learning: simulated
     known_below: 0.0
+    untried_hope: 0.0
   eval:
     every: 1000
     image_every: 20000

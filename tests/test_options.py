@@ -288,3 +288,48 @@ def test_routes_resolve_calls_of_calls_by_hand():
     assert c.route.tolist() == [3, 0]
     assert b.route.tolist() == [2, 3, 1]  # at cell 2 B calls C, which goes 3
     assert a.route.tolist() == [0, 2, 3, 3, -1]  # cell 1: B's 2; cell 2: B calls C: 3
+
+
+@pytest.mark.parametrize("hope", [0.0, 0.9])
+def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope):
+    """options.untried_hope by hand, on a room without walls inside, g1's goal G at (4, 6), γ = 0.99,
+    a replay of two pairs: at a = (3, 6) 'up' was taken 4 times, 3 to c = (2, 6) and once, a slip,
+    into G; at d = (3, 5) 'right' once, to a; nothing else was tried. With h = 0.9, a's three untried
+    moves are worth h·γ·max(V(c), V(G)) = hγ (G was seen from a) against γ(¾V(c) + ¼) = γ/4 for 'up'
+    (V(c) = 0: nothing was tried there), so V(a) = hγ and the policy takes the first untried move
+    (down); at d the tried move is worth γV(a) = hγ² against h·γ·V(a) = h²γ² for the untried ones: it
+    is kept. Without hope (h = 0) the untried pairs get the untrained model's guess, near nothing:
+    the policy at a waits for the slip (up), V(a) ≈ γ/4. Either way U^o and P^o learn what the policy
+    does in the model, where an untried move leads nowhere it knows."""
+    from hel_torch.envs import parse_map
+
+    rows = ["S" + "." * 11] + ["." * 12] * 2 + ["." * 5 + "1" + "." * 6] + ["." * 12] * 4
+    text = "\n".join(["#" * 14, *(f"#{row}#" for row in rows), "#" * 14]) + "\n\n1 goal g1\n"
+    world = World(parse_map(text, name="open.txt"))  # 96 cells: an untrained model guesses 1/96 each
+    gamma = 0.99
+    goal, a, c, d = world.subgoals["g1"], world.cell(3, 6), world.cell(2, 6), world.cell(3, 5)
+    cells = np.array([a, a, a, a, d])
+    actions = np.array([0, 0, 0, 0, 3])
+    next_cells = np.array([c, c, c, goal, a])
+    tries = np.zeros((world.n_cells, 4), dtype=np.int64)
+    np.add.at(tries, (cells, actions), 1)
+    options = OptionSet(world, 2, gamma, 6, 500, 2000, 1.0, 0.05, model_learning="replayed", untried_hope=hope,
+                        value_tolerance=1e-9, model_tolerance=1e-9)  # fmt: skip
+    options.discover(goal)
+    option = options.options["g1"]
+    model = TransitionModel(OneHotFeatures(world.n_cells), world.n_cells, 4, lr=1.0)  # untrained: uniform
+    options.update(model, tries=tries, transitions=(cells, actions, next_cells))
+    value = option.value_table().numpy()
+    at = option.local
+    if hope:
+        assert value[at[a]] == pytest.approx(hope * gamma, abs=1e-6)
+        assert option.policy[at[a]] == 1  # the first of the untried moves
+        assert value[at[d]] == pytest.approx(hope * gamma**2, abs=1e-6)
+        assert option.policy[at[d]] == 3
+        assert value[at[c]] == pytest.approx(0.0, abs=1e-6)
+    else:
+        assert value[at[a]] == pytest.approx(gamma / 4, abs=0.02)
+        assert option.policy[at[a]] == 0
+        assert value[at[d]] == pytest.approx(gamma**2 / 4, abs=0.02)
+    p_goal = option.p_table()[at[a], at[goal]].item()
+    assert p_goal == pytest.approx(gamma / 4 if not hope else 0.0, abs=0.02)

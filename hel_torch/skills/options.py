@@ -26,7 +26,11 @@ options are current when outer ones use them):
    choice is Σ_{s'} w(s') V(s') over its successors s' (γ·P(s'|s, a) for a primitive a,
    [P^c φ(s)]_{s'} for an inner option c, executed call-and-return). P is the dynamics its model
    is learned in (below): with ``replayed``, each pair's replayed next-state frequencies, the
-   learned transition model's only where the replay has none.
+   learned transition model's only where the replay has none. A primitive never taken at a state
+   (``untried_hope`` h > 0, the default) is worth h·γ·max V_o(s') over the cells s' that state was
+   seen to lead to by any move: the replay of a skill whose only known way hangs on lucky slips (a
+   random explorer's, say) holds no direct move to its goal, and a plan in the replay's frequencies
+   alone waits for the slips (household 10x10, random seed 7: 2,000 steps cut by the cap).
 2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets under the option's
    policy, with one of two sources of steps (``model_learning``):
 
@@ -612,7 +616,8 @@ class OptionSet:
         n / (n + ``trust_visits``). A pair tried once has a next-state distribution learned from
         one sample (all its mass on what happened once, a slip say), and a skill that counts on
         it bumps a wall waiting for that slip. The option's model is still learned without that
-        doubt (it predicts what the policy does); None trusts the model fully.
+        doubt (it predicts what the policy does); None trusts the model fully. With ``tries`` and
+        ``transitions`` the policies also hope for the pairs never tried (``untried_hope``).
 
         ``transitions`` (cells, actions, next cells: the whole replay) are what the option models
         learn from with ``model_learning="replayed"`` (see :meth:`_replayed`); required then.
@@ -621,21 +626,22 @@ class OptionSet:
         update_together([self], [model], [tries], [transitions], [only])
 
     def _successors(
-        self, option: Option, model: TransitionModel, tries: np.ndarray | None, replayed: Counts | None
+        self, option: Option, model: TransitionModel, tries: np.ndarray | None, counts: Counts | None
     ) -> tuple[list[Successors], list[Successors], list[Option], Hope | None]:
         """What the option's policy may choose from each acting state: the successors to plan with
         (primitives doubted by ``tries``), those to learn the model with, the inner options, and the
-        untried primitives the plan hopes for (``untried_hope``; None when off)."""
+        untried primitives the plan hopes for (``untried_hope``; None when off, or without ``tries`` and
+        the replay's ``counts``)."""
         usable = self.usable_inside(option)
         inner = [self._inner_successors(option, c) for c in usable]
-        if replayed is None:
+        if self.model_learning == "simulated" or counts is None:
             primitives = self._primitive_successors(option, model)
         else:
-            primitives = self._replayed(option, replayed, model)
+            primitives = self._replayed(option, counts, model)
         planned = primitives if tries is None else self._doubted(option, primitives, tries)
         hope = None
-        if self.untried_hope > 0 and tries is not None and replayed is not None:
-            hope = _hope(option, tries, replayed)
+        if self.untried_hope > 0 and tries is not None and counts is not None:
+            hope = _hope(option, tries, counts)
         return planned + inner, primitives + inner, usable, hope
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
@@ -912,7 +918,8 @@ def update_together(
     only = [None] * len(sets) if only is None else only
     if first.model_learning == "replayed" and any(replay is None for replay in transitions):
         raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
-    replayed = [None if first.model_learning == "simulated" else _count_transitions(*replay) for replay in transitions]
+    counted = first.model_learning == "replayed" or first.untried_hope > 0
+    counts = [_count_transitions(*replay) if counted and replay is not None else None for replay in transitions]
     for option_set in sets:
         option_set._available.clear()
     named = {name: option for option_set in sets for name, option in option_set.options.items()}
@@ -922,7 +929,7 @@ def update_together(
             continue
         group = _Group([sets[b].options[name] for b in members])
         planned, learned, usable, hopes = zip(
-            *(sets[b]._successors(sets[b].options[name], models[b], tries[b], replayed[b]) for b in members)
+            *(sets[b]._successors(sets[b].options[name], models[b], tries[b], counts[b]) for b in members)
         )
         first._plan(group, list(planned), list(hopes))
         group.write_back()
