@@ -141,9 +141,8 @@ def _hope(option: Option, tries: np.ndarray, replayed: Counts) -> Hope:
     local, local_next = option.local[s], option.local[s2]
     row = np.where(local >= 0, row_of[local.clip(min=0)], -1)
     keep = (row >= 0) & (local_next >= 0)
-    pairs = np.unique(np.stack([row[keep], local_next[keep]], 1), axis=0)  # distinct (row, next), by row
-    r, nxt = pairs[:, 0], pairs[:, 1]
-    width = max(int(np.bincount(r, minlength=1).max()) if len(r) else 1, 1)
+    r, nxt = np.divmod(np.unique(row[keep] * option.size + local_next[keep]), option.size)  # distinct, by row
+    width = max(int(np.bincount(r, minlength=1).max()), 1)
     seen = np.full((len(option.states), width), -1, dtype=np.int64)
     seen[r, np.arange(len(r)) - np.searchsorted(r, r)] = nxt
     untried = tries[option.cells[option.states.numpy()]] == 0
