@@ -295,8 +295,9 @@ def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope)
     """options.untried_hope by hand, on a room without walls inside, g1's goal G at (4, 6), γ = 0.99,
     a replay of two pairs: at a = (3, 6) 'up' was taken 4 times, 3 to c = (2, 6) and once, a slip,
     into G; at d = (3, 5) 'right' once, to a; nothing else was tried. With h = 0.9, a's three untried
-    moves are worth h·γ·max(V(c), V(G)) = hγ (G was seen from a) against γ(¾V(c) + ¼) = γ/4 for 'up'
-    (V(c) = 0: nothing was tried there), so V(a) = hγ and the policy takes the first untried move
+    moves are worth at least h·γ·max(V(c), V(G)) = hγ (G was seen from a; the untrained model's guess is
+    less) against γ(¾V(c) + ¼) ≈ γ/4 for 'up' (V(c) ≈ 0: nothing was tried there, nothing seen from
+    it, so only the model's guess, near nothing), so V(a) = hγ and the policy takes the first untried move
     (down); at d the tried move is worth γV(a) = hγ² against h·γ·V(a) = h²γ² for the untried ones: it
     is kept. Without hope (h = 0) the untried pairs get the untrained model's guess, near nothing:
     the policy at a waits for the slip (up), V(a) ≈ γ/4. Either way U^o and P^o learn what the policy
@@ -326,7 +327,7 @@ def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope)
         assert option.policy[at[a]] == 1  # the first of the untried moves
         assert value[at[d]] == pytest.approx(hope * gamma**2, abs=1e-6)
         assert option.policy[at[d]] == 3
-        assert value[at[c]] == pytest.approx(0.0, abs=1e-6)
+        assert value[at[c]] == pytest.approx(0.0, abs=0.02)
     else:
         assert value[at[a]] == pytest.approx(gamma / 4, abs=0.02)
         assert option.policy[at[a]] == 0

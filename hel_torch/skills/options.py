@@ -27,8 +27,8 @@ options are current when outer ones use them):
    [P^c φ(s)]_{s'} for an inner option c, executed call-and-return). P is the dynamics its model
    is learned in (below): with ``replayed``, each pair's replayed next-state frequencies, the
    learned transition model's only where the replay has none. A primitive never taken at a state
-   (``untried_hope`` h > 0, the default) is worth h·γ·max V_o(s') over the cells s' that state was
-   seen to lead to by any move: the replay of a skill whose only known way hangs on lucky slips (a
+   (``untried_hope`` h > 0, the default) is worth at least h·γ·max V_o(s') over the cells s' that
+   state was seen to lead to by any move: the replay of a skill whose only known way hangs on lucky slips (a
    random explorer's, say) holds no direct move to its goal, and a plan in the replay's frequencies
    alone waits for the slips (household 10x10, random seed 7: 2,000 steps cut by the cap).
 2. *Option model* (Eqs. 19–20): semi-gradient TD toward detached targets under the option's
@@ -707,9 +707,9 @@ class OptionSet:
         also ends where V_o < ``min_value`` instead of acting there (every choice scores about 0
         there, so its argmax is arbitrary: the robot would bump a wall until the step cap).
 
-        With ``untried_hope`` h > 0, a primitive never taken at an acting state s is worth
-        h·γ·max V_o(s') over the cells s' seen one step from s (:class:`Hope`), not what the
-        transition model guesses of an untrained pair."""
+        With ``untried_hope`` h > 0, a primitive never taken at an acting state s is worth at least
+        h·γ·max V_o(s') over the cells s' seen one step from s (:class:`Hope`): a floor on what the
+        model says of it (an untrained one-hot pair: almost nothing; a model that knows it, more)."""
         states = group.states
         entries, available = _choice_entries(choices, group.size)
         hoped = _stack_hopes(hopes, self.untried_hope * self.gamma)
@@ -721,7 +721,8 @@ class OptionSet:
                 untried, seen, worth = hoped
                 seen_values = values.gather(1, seen.clamp(min=0).flatten(1)).view(seen.shape)
                 best_seen = seen_values.masked_fill(seen < 0, 0.0).amax(2)  # [M, S]; V_o >= 0
-                q[..., :N_ACTIONS] = torch.where(untried, (worth * best_seen)[..., None], q[..., :N_ACTIONS])
+                hoped_q = torch.maximum(q[..., :N_ACTIONS], (worth * best_seen)[..., None])
+                q[..., :N_ACTIONS] = torch.where(untried, hoped_q, q[..., :N_ACTIONS])
             delta = q.max(2).values - values[:, states]
             largest = delta.abs().amax(1)
             done = going & ((largest <= self.value_tolerance) | (sweep == self.iterations))
