@@ -334,3 +334,20 @@ def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope)
         assert value[at[d]] == pytest.approx(gamma**2 / 4, abs=0.02)
     p_goal = option.p_table()[at[a], at[goal]].item()
     assert p_goal == pytest.approx(gamma / 4 if not hope else 0.0, abs=0.02)
+
+
+def test_the_hope_never_lowers_what_the_model_knows():
+    """The hope is a floor, not a replacement: on household 2x2 with the exact model, no pair tried and
+    an empty replay (nothing seen from anywhere, so every hope is 0), every option's values and policy
+    are those planned without hope, though every pair is untried."""
+    world = World.from_map("household_2x2", slip=0.2)
+    empty = (np.zeros(0, dtype=np.int64),) * 3
+    tries = np.zeros((world.n_cells, 4), dtype=np.int64)
+    planned = []
+    for hope in (0.0, 0.9):
+        options = OptionSet(world, 6, 0.99, 6, 200, 5, 1.0, 0.05, untried_hope=hope).discover_all()
+        options.update(TransitionModel.exact(world), tries=tries, transitions=empty)
+        planned.append({o.name: (o.value_table().clone(), o.policy.copy()) for o in options})
+    for name, (values, policy) in planned[0].items():
+        assert torch.equal(planned[1][name][0], values) and np.array_equal(planned[1][name][1], policy)
+    assert max(float(v.max()) for v, _ in planned[0].values()) > 0.5  # the exact model does know ways
