@@ -165,11 +165,11 @@ class OptionsConfig:
         help="h: intra-option planning (Alg. 2 l. 20-29) values a primitive never taken at a state of I^o at least "
         "h * gamma * the best V_o among the cells that state was seen to lead to by any move (a move not yet tried "
         "may lead wherever the state's other moves and slips have led), not only by the transition model's guess "
-        "(for an untrained one-hot pair worth almost nothing), so a skill whose known way hangs on lucky slips tries the "
-        "direct move; V_o and the policy are planned so, U^o and P^o learn what the policy does. 0: off (before "
-        "session 14). 0.9 (the one value measured): executions cut by the cap on 0 of 25 seeds of every 10x10 "
-        "explorer (random: 3 seeds, up to 2,000 steps, with 0), count's 20x20 seeds 17 and 20 0 (400 each), KL level "
-        "or better",
+        "(for an untrained one-hot pair worth almost nothing), so a skill whose known way hangs on lucky slips "
+        "tries the direct move; V_o and the policy are planned so, U^o and P^o learn what the policy does. 0: off "
+        "(before session 14). 0.9 (the one value measured): executions cut by the cap on 0 of 25 seeds of every "
+        "10x10 explorer (random: 3 seeds, up to 2,000 steps, without), count's 20x20 seeds 17 and 20 0 (400 "
+        "each); KL level or better",
     )
     call_within: float = field_range(
         0.01,

@@ -132,10 +132,10 @@ class Hope:
     seen: torch.Tensor  # [S, K] local cells seen one step from s, -1 padding
 
 
-def _hope(option: Option, tries: np.ndarray, replayed: Counts) -> Hope:
-    """The option's :class:`Hope` from the agent's ``tries`` and the replayed transitions (cells
-    outside L^o are not counted: the option ends there with value 0)."""
-    s, _, s2, _ = replayed
+def _hope(option: Option, tries: np.ndarray, counts: Counts) -> Hope:
+    """The option's :class:`Hope` from the agent's ``tries`` and the replay's distinct transitions
+    (cells outside L^o are not counted: the option ends there with value 0)."""
+    s, _, s2, _ = counts
     row_of = np.full(option.size, -1)
     row_of[option.states.numpy()] = np.arange(len(option.states))
     local, local_next = option.local[s], option.local[s2]
@@ -149,13 +149,13 @@ def _hope(option: Option, tries: np.ndarray, replayed: Counts) -> Hope:
     return Hope(torch.from_numpy(untried), torch.from_numpy(seen))
 
 
-def _stack_hopes(hopes: list[Hope | None], worth: float) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+def _stack_hopes(hopes: list[Hope | None]) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The hopes of a group's options stacked: ``[M, S, 4]`` untried, ``[M, S, K]`` seen cells; None when off."""
     if not hopes or hopes[0] is None:
         return None
     k = max(h.seen.shape[1] for h in hopes)
     seen = torch.stack([nn.functional.pad(h.seen, (0, k - h.seen.shape[1]), value=-1) for h in hopes])
-    return torch.stack([h.untried for h in hopes]), seen, worth
+    return torch.stack([h.untried for h in hopes]), seen
 
 
 def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -712,13 +712,13 @@ class OptionSet:
         model says of it (an untrained one-hot pair: almost nothing; a model that knows it, more)."""
         states = group.states
         entries, available = _choice_entries(choices, group.size)
-        hoped = _stack_hopes(hopes, self.untried_hope * self.gamma)
+        hoped, worth = _stack_hopes(hopes), self.untried_hope * self.gamma
         going = torch.ones(len(group), dtype=torch.bool)
         for sweep in range(self.iterations + 1):
             values = group.value_table()
             q = _choice_values(values, entries, available)  # [M, S, C]
             if hoped is not None:
-                untried, seen, worth = hoped
+                untried, seen = hoped
                 seen_values = values.gather(1, seen.clamp(min=0).flatten(1)).view(seen.shape)
                 best_seen = seen_values.masked_fill(seen < 0, 0.0).amax(2)  # [M, S]; V_o >= 0
                 hoped_q = torch.maximum(q[..., :N_ACTIONS], (worth * best_seen)[..., None])
