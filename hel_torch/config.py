@@ -167,7 +167,7 @@ class OptionsConfig:
         "may lead wherever the state's other moves and slips have led), not only by the transition model's guess "
         "(for an untrained one-hot pair worth almost nothing), so a skill whose known way hangs on lucky slips "
         "tries the direct move; V_o and the policy are planned so, U^o and P^o learn what the policy does. 0: off "
-        "(before session 14). 0.9 (the one value measured): household 10x10, 100 seeds of every explorer, one "
+        "(before session 14; 0.5 left Surprise-HEL as with 0). 0.9: household 10x10, 100 seeds of every explorer, one "
         "random seed with an execution cut by the cap (400 steps; 14 random seeds above 0.5 percent without), "
         "count's 20x20 seeds 17 and 20 none (400 each without); KL level or better (25 seeds, paired)",
     )
