@@ -314,8 +314,9 @@ def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope)
     next_cells = np.array([c, c, c, goal, a])
     tries = np.zeros((world.n_cells, 4), dtype=np.int64)
     np.add.at(tries, (cells, actions), 1)
-    options = OptionSet(world, 2, gamma, 6, 500, 2000, 1.0, 0.05, model_learning="replayed", untried_hope=hope,
-                        value_tolerance=1e-9, model_tolerance=1e-9)  # fmt: skip
+    config = OptionsConfig(radius=2, iterations=500, model_iterations=2000, value_tolerance=1e-9,
+                           model_tolerance=1e-9, untried_hope=hope)  # fmt: skip
+    options = OptionSet.from_config(world, config, gamma)  # the setting as a run passes it
     options.discover(goal)
     option = options.options["g1"]
     model = TransitionModel(OneHotFeatures(world.n_cells), world.n_cells, 4, lr=1.0)  # untrained: uniform

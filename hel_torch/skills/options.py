@@ -132,16 +132,23 @@ class Hope:
     seen: torch.Tensor  # [S, K] local cells seen one step from s, -1 padding
 
 
+def _acting_transitions(option: Option, counts: Counts) -> Counts:
+    """The replay's distinct transitions (s, a, s') from the option's acting states into L^o, as (row of
+    s among ``option.states``, a, local s', count)."""
+    s, a, s2, n = counts
+    local, local_next = option.local[s], option.local[s2]
+    row_of = np.full(option.size, -1)
+    row_of[option.states.numpy()] = np.arange(len(option.states))
+    row = row_of[local.clip(min=0)]
+    keep = (local >= 0) & (row >= 0) & (local_next >= 0)
+    return row[keep], a[keep], local_next[keep], n[keep]
+
+
 def _hope(option: Option, tries: np.ndarray, counts: Counts) -> Hope:
     """The option's :class:`Hope` from the agent's ``tries`` and the replay's distinct transitions
     (cells outside L^o are not counted: the option ends there with value 0)."""
-    s, _, s2, _ = counts
-    row_of = np.full(option.size, -1)
-    row_of[option.states.numpy()] = np.arange(len(option.states))
-    local, local_next = option.local[s], option.local[s2]
-    row = np.where(local >= 0, row_of[local.clip(min=0)], -1)
-    keep = (row >= 0) & (local_next >= 0)
-    r, nxt = np.divmod(np.unique(row[keep] * option.size + local_next[keep]), option.size)  # distinct, by row
+    row, _, local_next, _ = _acting_transitions(option, counts)
+    r, nxt = np.divmod(np.unique(row * option.size + local_next), option.size)  # distinct, by row
     width = max(int(np.bincount(r, minlength=1).max()), 1)
     seen = np.full((len(option.states), width), -1, dtype=np.int64)
     seen[r, np.arange(len(r)) - np.searchsorted(r, r)] = nxt
@@ -801,13 +808,7 @@ class OptionSet:
         more steps than the optimal option for their goal; planned in the replay without that
         doubt, the default run's took 0.8–2.4% more).
         Pairs without a replayed transition keep the model's successors (computed for those only)."""
-        s, a, s2, n = replayed
-        local, local_next = option.local[s], option.local[s2]
-        row_of = np.full(option.size, -1)
-        row_of[option.states.numpy()] = np.arange(len(option.states))
-        row = row_of[local.clip(min=0)]
-        keep = (local >= 0) & (row >= 0) & (local_next >= 0)
-        row, a, local_next, n = row[keep], a[keep], local_next[keep], n[keep]
+        row, a, local_next, n = _acting_transitions(option, replayed)
         by_action = []
         for action in range(N_ACTIONS):
             mine = a == action
@@ -918,8 +919,7 @@ def update_together(
     only = [None] * len(sets) if only is None else only
     if first.model_learning == "replayed" and any(replay is None for replay in transitions):
         raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
-    counted = first.model_learning == "replayed" or first.untried_hope > 0
-    counts = [_count_transitions(*replay) if counted and replay is not None else None for replay in transitions]
+    counts = [None if replay is None else _count_transitions(*replay) for replay in transitions]
     for option_set in sets:
         option_set._available.clear()
     named = {name: option for option_set in sets for name, option in option_set.options.items()}
