@@ -98,7 +98,7 @@ def test_decisions_value_each_option_as_the_plan_does():
     for s in range(n):
         members = [b for b, m in enumerate(population.members) if m.available_options(s)]
         available = {b: population.members[b].available_options(s) for b in members}
-        now = population.option_values_now(members, np.full(len(members), s), available)
+        now = population.option_values_now(members, np.full(len(members), s))
         for b, values in zip(members, now):
             member = population.members[b]
             r_o = member.intrinsic(torch.arange(n)).mean(1)
@@ -132,7 +132,7 @@ def test_decisions_read_what_the_population_computed_for_all_deciding_members():
         torch.testing.assert_close(member.this_step("q", cell), alone_q, rtol=0, atol=0)
         checked["q"] += 1
         options = member.available_options(cell)
-        alone = population.option_values_now([b], np.array([cell]), {b: options})[0]
+        alone = population.option_values_now([b], np.array([cell]))[0]
         assert member.this_step("options", cell) == alone and len(alone) == len(options)
         checked["options"] += 1
         assert (member.this_step("frontier", cell) is not None) == member.stalled == (b != 1)
@@ -142,6 +142,27 @@ def test_decisions_read_what_the_population_computed_for_all_deciding_members():
             checked["frontier"] += 1
         assert member.this_step("q", cell + 1) is None  # another cell: nothing computed for it
     assert checked == {"q": 3, "options": 3, "frontier": 2}
+
+
+def test_what_decisions_read_of_the_options_follows_their_updates():
+    """OptionSet.rows_at (the rows a decision at a cell reads, looked up once per cell) holds each available
+    option's current U^o φ(s), P^o φ(s) and route after the options update, not those of the last lookup."""
+    trainers = batch_of_trainers([config("surprise_hel", 0)], [None])
+    take_steps_together(trainers, 400)
+    agent = trainers[0].agent
+    cells = [c for c in range(agent.world.n_cells) if agent.available_options(c)]
+    before = {c: agent.options.rows_at(c).u.copy() for c in cells}
+    take_steps_together(trainers, 150)  # through the next option update
+    changed = 0
+    for c in cells:
+        rows = agent.options.rows_at(c)
+        assert [o.name for o in rows.options] == [o.name for o in agent.available_options(c)]
+        local = [int(o.local[c]) for o in rows.options]
+        np.testing.assert_array_equal(rows.u, np.concatenate([o.model_row(s)[0] for o, s in zip(rows.options, local)]))
+        np.testing.assert_array_equal(rows.p, np.concatenate([o.model_row(s)[1] for o, s in zip(rows.options, local)]))
+        np.testing.assert_array_equal(rows.route_pairs, np.concatenate([o.route_pairs for o in rows.options]))
+        changed += len(rows.u) != len(before[c]) or not np.array_equal(rows.u, before[c])
+    assert changed > 0  # the update moved what some decision reads
 
 
 def test_option_sets_updated_together_equal_each_updated_alone():

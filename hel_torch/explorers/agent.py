@@ -43,6 +43,7 @@ from hel_torch.skills.options import (
     execution_limit,
     next_primitive,
     pop_terminated,
+    route_rewards,
     update_together,
     visit_trust,
 )
@@ -365,7 +366,7 @@ class ExplorationAgent:
         computes them for all deciding members at once."""
         values = self.this_step("options", cell)
         if values is None:
-            values = self.population.option_values_now([self.index], np.array([cell]), {self.index: options})[0]
+            values = self.population.option_values_now([self.index], np.array([cell]))[0]
         return [values[o.name] for o in options]
 
     def state_rewards(self) -> torch.Tensor:
@@ -416,8 +417,8 @@ class ExplorationAgent:
             return np.add.reduceat(per_cell[near], starts)
 
         if measure == "untried":
-            untried = (self.tries == 0) @ np.ones(N_ACTIONS, dtype=np.int64)  # per cell (a sum over 4 is slower)
-            return area_sums(untried) / (N_ACTIONS * np.array([len(area) for area in areas]))
+            untried = (self.tries[near] == 0).sum(1)  # at the areas' cells only, not the world's
+            return np.add.reduceat(untried, starts) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
             return area_sums(self.state_rewards().double().numpy()) / np.array([len(area) for area in areas])
         unvisited = self.visits == 0
@@ -663,8 +664,7 @@ class Population:
         for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
             member._now = {"cell": cell, "q": q[row]}
         with_options = [b for b in deciding if self.members[b].weighs_options]
-        available = {b: self.members[b].greedy_options(int(cells[b])) for b in with_options}
-        for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options], available)):
+        for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
         if self.config.planning.stall_frontier:
             stuck = [row for row, member in enumerate(members) if member.stalled]
@@ -687,39 +687,30 @@ class Population:
         """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``."""
         return self.pair_rewards().mean(2)
 
-    def option_values_now(
-        self, members: list[int], cells: np.ndarray, available: dict[int, list[Option]]
-    ) -> list[dict[str, float]]:
-        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option ``available[b]`` at
-        member b's cell, for each of ``members`` ({option name: value}): one sum per (member, option)
-        over its local cells, all of them in one product with every member's r_o and V."""
+    def option_values_now(self, members: list[int], cells: np.ndarray) -> list[dict[str, float]]:
+        """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option available at member
+        b's cell, for each of ``members`` ({option name: value}): one sum per (member, option) over its
+        local cells, all of them in one product with every member's r_o and V (what each reads of its
+        options there: :meth:`OptionSet.rows_at`)."""
         n = self.world.n_cells
-        asked, u_rows, p_rows, around, offsets = [], [], [], [], []
-        out = {b: {} for b in members}
-        for b, cell in zip(members, cells.tolist()):
-            for option in available[b]:
-                u_row, p_row = option.model_row(int(option.local[cell]))
-                asked.append((b, option.name))
-                u_rows.append(u_row)
-                p_rows.append(p_row)
-                around.append(option.cells)  # L^o, global cells of member b once offset by b·n
-                offsets.append(b * n)
-        if not asked:
-            return [out[b] for b in members]
-        sizes = [len(cells) for cells in around]
-        at = torch.from_numpy(np.concatenate(around) + np.repeat(offsets, sizes))
-        u_rows, p_rows = torch.from_numpy(np.concatenate(u_rows)), torch.from_numpy(np.concatenate(p_rows))
+        rows = [self.members[b].options.rows_at(cell) for b, cell in zip(members, cells.tolist())]
+        sizes = np.concatenate([r.sizes for r in rows] or [np.zeros(0, dtype=np.int64)])
+        if not len(sizes):
+            return [{} for _ in members]
+        offset = np.repeat(np.asarray(members) * n, [len(r.cells) for r in rows])  # member b's cells: b·n + s
+        at = torch.from_numpy(np.concatenate([r.cells for r in rows]) + offset)
+        u_rows = torch.from_numpy(np.concatenate([r.u for r in rows]))
+        p_rows = torch.from_numpy(np.concatenate([r.p for r in rows]))
         if self.config.options.route_reward == "mean":
             rewards = self.state_rewards().flatten()[at]
         else:
-            pairs = self.pair_rewards()
-            rewards = torch.cat([self.members[b].options.options[name].route_rewards(pairs[b]) for b, name in asked])
+            route = np.concatenate([r.route_pairs for r in rows])
+            route = torch.from_numpy(np.where(route >= 0, route + offset * N_ACTIONS, -1))
+            rewards = route_rewards(route, at, self.pair_rewards())
         terms = u_rows * rewards + p_rows * self.values.all_values()[at]
-        slot = torch.repeat_interleave(torch.arange(len(asked)), torch.tensor(sizes))
-        values = torch.zeros(len(asked)).index_add_(0, slot, terms)
-        for (b, name), value in zip(asked, values.tolist()):
-            out[b][name] = value
-        return [out[b] for b in members]
+        slot = torch.repeat_interleave(torch.arange(len(sizes)), torch.from_numpy(sizes))
+        values = iter(torch.zeros(len(sizes)).index_add_(0, slot, terms).tolist())
+        return [{option.name: next(values) for option in r.options} for r in rows]
 
     def _option_map(self, per_member: list[torch.Tensor]) -> tuple[torch.Tensor, ...] | None:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int of every member's options at every state of

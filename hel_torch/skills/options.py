@@ -123,6 +123,20 @@ class Successors:
 
 
 @dataclass
+class OptionRows:
+    """The options available at one cell as a decision there reads them (:meth:`OptionSet.rows_at`), their
+    entries concatenated in order: U^o φ(s) and P^o φ(s) at the cell (copies), the global cells of L^o
+    they are over and :attr:`Option.route_pairs`; ``sizes``: |L^o| of each."""
+
+    options: list[Option]
+    u: np.ndarray
+    p: np.ndarray
+    cells: np.ndarray
+    route_pairs: np.ndarray
+    sizes: np.ndarray
+
+
+@dataclass
 class Hope:
     """What an option's plan hopes of the primitives never taken at its acting states
     (``options.untried_hope``): which pairs those are, and the cells each state was seen to lead to
@@ -268,6 +282,16 @@ def _count_transitions(cells: np.ndarray, actions: np.ndarray, next_cells: np.nd
     return s, a, s2, counts.astype(np.float64)
 
 
+def route_rewards(route_pairs: torch.Tensor, cells: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """r_o at local cells of options (one option's L^o, or several concatenated) under
+    ``options.route_reward=policy``: r(s, a) of the primitive a each one's route takes there
+    (``route_pairs``: the pair s · 4 + a in ``pairs`` flattened, ``[..., 4]`` rewards of every pair of one
+    run, or of a population indexed by b · n_cells + s), r(s, ·) averaged over actions where it does not
+    act (−1; ``cells``: each entry's cell in the same indexing; U^o φ(s) counts those only as a start)."""
+    taken = pairs.reshape(-1)[route_pairs.clamp(min=0)]
+    return torch.where(route_pairs >= 0, taken, pairs.reshape(-1, N_ACTIONS)[cells].mean(1))
+
+
 class Option:
     def __init__(self, world: World, name: str, radius: int, features: str = "onehot", gamma: float = 0.99):
         self.name = name
@@ -308,9 +332,7 @@ class Option:
             with torch.no_grad():
                 self.values.rows[self.local[self.goal], 0] = 1.0
         self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
-        # The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
-        # through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act.
-        self.route = np.full(self.size, -1, dtype=np.int64)
+        self.route = np.full(self.size, -1, dtype=np.int64)  # none yet (the property's setter)
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
         self.stats = OptionStats()
@@ -378,11 +400,20 @@ class Option:
         return (self.features.table[rows] @ self.p.rows).clamp(0.0, 1.0)
 
     def route_rewards(self, pairs: torch.Tensor) -> torch.Tensor:
-        """r_o over L^o under ``options.route_reward=policy``: r(s, a) of the primitive a its route takes at
-        each local cell (:attr:`route`), r(s, ·) averaged over actions where it does not act (U^o φ(s) counts
-        those only as a start), from one run's rewards of every pair ``pairs`` (``[n_cells, 4]``): ``[|L|]``."""
-        at, route = pairs[torch.from_numpy(self.cells)], torch.from_numpy(self.route)
-        return torch.where(route >= 0, at.gather(1, route.clamp(min=0)[:, None])[:, 0], at.mean(1))
+        """r_o over L^o under ``options.route_reward=policy`` (:func:`route_rewards`) from one run's rewards
+        of every pair ``pairs`` (``[n_cells, 4]``): ``[|L|]``."""
+        return route_rewards(torch.from_numpy(self.route_pairs), torch.from_numpy(self.cells), pairs)
+
+    @property
+    def route(self) -> np.ndarray:
+        """The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
+        through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act."""
+        return self._route
+
+    @route.setter
+    def route(self, route: np.ndarray) -> None:
+        self._route = route
+        self.route_pairs = np.where(route >= 0, self.cells * N_ACTIONS + route, -1)  # the pair cell · 4 + a
 
     def model_row(self, local: int) -> tuple[np.ndarray, np.ndarray]:
         """U^o φ(s) and P^o φ(s) at one local cell, as the option uses them: two float32 ``[|L|]``
@@ -553,6 +584,7 @@ class OptionSet:
         self.untried_hope = untried_hope
         self.options: dict[str, Option] = {}
         self._available: dict[int, list[Option]] = {}  # cell -> options that may start there, until they change
+        self._rows: dict[int, OptionRows] = {}  # cell -> what a decision there reads of them, until they change
 
     @classmethod
     def from_config(cls, world: World, config: OptionsConfig, gamma: float, features: str = "onehot") -> OptionSet:
@@ -579,11 +611,33 @@ class OptionSet:
             found = self._available[cell] = [o for o in self.options.values() if o.available(cell)]
         return found
 
+    def rows_at(self, cell: int) -> OptionRows:
+        """What a decision at ``cell`` reads of the options :meth:`available` there (:class:`OptionRows`):
+        built once per cell between updates, where their tables change."""
+        found = self._rows.get(cell)
+        if found is None:
+            options = self.available(cell)
+            rows = [option.model_row(int(option.local[cell])) for option in options]
+            found = self._rows[cell] = OptionRows(
+                options,
+                np.concatenate([u for u, _ in rows] or [np.zeros(0, np.float32)]),
+                np.concatenate([p for _, p in rows] or [np.zeros(0, np.float32)]),
+                np.concatenate([option.cells for option in options] or [np.zeros(0, np.int64)]),
+                np.concatenate([option.route_pairs for option in options] or [np.zeros(0, np.int64)]),
+                np.array([option.size for option in options], dtype=np.int64),
+            )
+        return found
+
+    def _changed(self) -> None:
+        """Forget what was looked up per cell: the options or their policies and tables change."""
+        self._available.clear()
+        self._rows.clear()
+
     def discover(self, cell: int) -> Option | None:
         """Create the option of the subgoal at ``cell`` on its first visit (Alg. 1 lines 5–8)."""
         for name, goal in self.world.subgoals.items():
             if goal == cell and name not in self.options:
-                self._available.clear()
+                self._changed()
                 self.options[name] = Option(self.world, name, self.radius, self.features, self.gamma)
                 return self.options[name]
         return None
@@ -875,7 +929,8 @@ class OptionSet:
         return {name: option.state_dict() for name, option in self.options.items()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.options, self._available = {}, {}
+        self.options = {}
+        self._changed()
         for name, option_state in state.items():
             option = Option(self.world, name, self.radius, self.features, self.gamma)
             option.load_state_dict(option_state)
@@ -921,7 +976,7 @@ def update_together(
         raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
     counts = [None if replay is None else _count_transitions(*replay) for replay in transitions]
     for option_set in sets:
-        option_set._available.clear()
+        option_set._changed()
     named = {name: option for option_set in sets for name, option in option_set.options.items()}
     for name in sorted(named, key=lambda name: (int(named[name].initiation.sum()), name)):
         members = [b for b, s in enumerate(sets) if name in s.options and (only[b] is None or name in only[b])]
