@@ -130,8 +130,7 @@ class GreedyExplorer(RandomExplorer):
             if q_frontier.max() > 0:
                 noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
                 return int(np.argmax(q_frontier.numpy() + noise))
-        cells = torch.tensor([cell])
-        q = agent.q_values(cells)[0].tolist()
+        q = agent.q_at(cell).tolist()
         if options:
             q += agent.option_values_at(cell, options)
         best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
@@ -360,6 +359,11 @@ class ExplorationAgent:
             return now[None]
         population = self.population
         return population.primitive_q(cells + self.index * self.world.n_cells)(population.values.all_values())
+
+    def q_at(self, cell: int) -> torch.Tensor:
+        """:meth:`q_values` at one cell: ``[4]``."""
+        now = self.this_step("q", cell)
+        return self.q_values(torch.tensor([cell]))[0] if now is None else now
 
     def option_values_at(self, cell: int, options: list[Option]) -> list[float]:
         """Q_int(cell, o) of each of ``options`` (available at ``cell``), as :meth:`Population.act`
