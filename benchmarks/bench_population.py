@@ -5,6 +5,8 @@ or e.g. ``--agents surprise_hel --sizes 10x10 20x20 --batches 1 16 --steps 500``
 ``--from-runs runs/paper_10x10_s7 --agents surprise_hel --batches 1 25 --steps 1000`` continues the finished
 runs of a sweep (seeds 0..B-1, copies of their directories from their last checkpoint) by ``--steps`` timed
 steps, with every option discovered, the replay full and option updates every T steps among them.
+The memory of a late run without one: ``--all-options --sizes 20x20 --agents surprise_hel --batches 20 30
+--warmup 0 --steps 1000`` (every member discovers every option first; step 1,000 updates them all).
 
 Each (world, explorer, B) runs in a fresh subprocess pinned to one core with one torch thread,
 so its peak RSS is its own: B runs of seeds 0..B-1 take ``--warmup`` steps (not timed: the start
@@ -32,8 +34,9 @@ AGENTS = ("surprise_hel", "surprise", "count_hel", "count", "ex2", "random", "or
 SHARED = ["env.slip=0.2", "planning.every=100", "options.every=1000", "eval.images=false", "run.progress=false"]
 
 
-def measure(size: str, agent: str, batch: int, warmup: int, steps: int) -> dict:
-    """One configuration, in this process: aggregate steps/s and peak RSS."""
+def measure(size: str, agent: str, batch: int, warmup: int, steps: int, all_options: bool = False) -> dict:
+    """One configuration, in this process: aggregate steps/s and peak RSS. ``all_options``: every member
+    discovers every option first, so its tables exist from the start, as late in a run (the memory bound)."""
     import torch
 
     from hel_torch.config import TrainConfig
@@ -46,6 +49,9 @@ def measure(size: str, agent: str, batch: int, warmup: int, steps: int) -> dict:
         for seed in range(batch)
     ]
     trainers = batch_of_trainers(configs, [None] * batch)
+    if all_options:
+        for trainer in trainers:
+            trainer.agent.options.discover_all()
     take_steps_together(trainers, warmup)
     clock = time.perf_counter()
     take_steps_together(trainers, steps)
@@ -96,6 +102,9 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=500)
     parser.add_argument("--cpu", type=int, default=0, help="the core every measurement is pinned to")
     parser.add_argument("--from-runs", metavar="SWEEP_DIR", help="continue a finished sweep's runs (late in a run)")
+    parser.add_argument(
+        "--all-options", action="store_true", help="every option discovered from the start: the memory of a late run"
+    )
     parser.add_argument("--one", nargs=3, metavar=("SIZE", "AGENT", "B"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one is not None:  # a child: one measurement, printed as JSON
@@ -103,7 +112,7 @@ def main() -> int:
         if args.from_runs:
             print(json.dumps(measure_late(args.from_runs, size, agent, int(batch), args.steps)))
         else:
-            print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps)))
+            print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps, args.all_options)))
         return 0
     clock = time.perf_counter()
     if args.from_runs:
@@ -118,6 +127,7 @@ def main() -> int:
                 child = [sys.executable, __file__, "--one", size, agent, str(batch)]
                 child += ["--warmup", str(args.warmup), "--steps", str(args.steps)]
                 child += ["--from-runs", args.from_runs] if args.from_runs else []
+                child += ["--all-options"] if args.all_options else []
                 out = subprocess.run(
                     ["taskset", "-c", str(args.cpu), *child], capture_output=True, text=True, check=False
                 )
