@@ -92,6 +92,12 @@ class PlanningConfig:
         "2 ended household 10x10 seed 14's trap (three slips at a doorway hid a room for 15k steps) but cost the "
         "other seeds 0.04-0.08 nats of KL at 20k (25 seeds): walking to them allocates worse than the greedy plan",
     )
+    stall_fewest: bool = field_range(
+        False,
+        help="while cells never visited remain and every pair where it has been is tried, the frontier plan of a "
+        "stuck explorer walks to the nearest of the least-tried pairs there (a pair whose few tries all slipped may "
+        "be the one way into a room; once every cell is visited, planning.stall_below decides)",
+    )
 
 
 @dataclass

@@ -935,12 +935,19 @@ class Population:
 
     def frontier_levels(self) -> np.ndarray:
         """Per member, the most tries of a pair its frontier plan walks to: 0 (untried pairs) while it knows
-        one where it has been, else ``planning.stall_below`` (the little-tried ones): ``[B]``."""
-        below = self.config.planning.stall_below
-        if not below:
+        one where it has been, else ``planning.stall_below`` (the little-tried ones), or with
+        ``planning.stall_fewest`` while a cell was never visited, the fewest tries of a pair where it has been
+        (a pair whose tries all slipped may be the way to it; the model cannot tell which): ``[B]``."""
+        p = self.config.planning
+        if not p.stall_below and not p.stall_fewest:
             return np.zeros(len(self.members), dtype=np.int64)
-        untried = ((self.tries == 0).any(2) & (self.visits > 0)).any(1)
-        return np.where(untried, 0, below)
+        visited = self.visits > 0
+        untried = ((self.tries == 0).any(2) & visited).any(1)
+        level = np.full(len(self.members), p.stall_below, dtype=np.int64)
+        if p.stall_fewest:
+            fewest = np.where(visited[..., None], self.tries, np.iinfo(np.int64).max).min((1, 2))
+            level = np.where((~visited).any(1), fewest, level)
+        return np.where(untried, 0, level)
 
     def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
