@@ -466,15 +466,60 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa):
         assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
 
 
-def walking_distance(world: World, target: int) -> np.ndarray:
-    """Fewest moves from every cell to ``target`` in a world without slip (breadth first)."""
+def walking_distance(world: World, target: int, move: np.ndarray | None = None) -> np.ndarray:
+    """Fewest moves from every cell to ``target`` in a world without slip (breadth first), or by the moves
+    ``move`` (``[n_cells, 4]`` next cells; those of the world if None)."""
+    move = world.move if move is None else move
     distance = np.full(world.n_cells, -1)
     distance[target], d = 0, 0
     while (distance < 0).any():
-        ring = [c for c in np.flatnonzero(distance < 0) if (distance[world.move[c]] == d).any()]
+        ring = [c for c in np.flatnonzero(distance < 0) if (distance[move[c]] == d).any()]
+        if not ring:
+            break  # the rest cannot reach it
         d += 1
         distance[ring] = d
     return distance
+
+
+@pytest.mark.parametrize("every_cell_visited", [False, True])
+def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_pair(every_cell_visited):
+    """``planning.stall_fewest``: in a slip-free 2x2 house a corner cell was never visited (every move into it
+    slipped: recorded as staying put) and every other pair was tried three times but one, tried twice; the
+    frontier plan's V_f is γ^d to that pair's cell (d by hand over the recorded moves) and the stuck robot walks
+    there from the farthest cell. Once every cell is visited (its pairs tried three times too) ``stall_below``
+    (0: untried pairs only) decides: there is nowhere to walk, V_f stays 0."""
+    world = World.from_map("household_2x2", slip=0.0)
+    config = TrainConfig(agent="surprise_hel")
+    config.planning.stall_fewest = True
+    agent = ExplorationAgent(config, world)
+    target, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
+    hidden = next(c for c in range(world.n_cells) if c != target and (world.move[c] != c).sum() == 2)  # a corner
+    recorded = np.where(world.move == hidden, np.arange(world.n_cells)[:, None], world.move)
+    cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))
+    for times in range(3):
+        some = ((cells != target) | (actions != 0) | (times < 2)) & ((cells != hidden) | every_cell_visited)
+        population.count_seen(0, cells[some], actions[some], recorded[cells[some], actions[some]])
+        agent.tries[cells[some], actions[some]] += 1
+    agent.visits[:] = 3
+    agent.visits[hidden] = 3 if every_cell_visited else 0
+    into = (world.move == hidden) & (np.arange(world.n_cells) != hidden)[:, None]  # the moves that slipped
+    assert agent.tries[target, 0] == 2 and into.sum() == 2 and agent.tries[into].min() == 3
+    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    distance = walking_distance(world, target, recorded)
+    values = population.frontier.all_values().numpy()
+    if every_cell_visited:
+        np.testing.assert_array_equal(values, np.zeros(world.n_cells))
+        return
+    seen = np.arange(world.n_cells) != hidden  # (where the robot never was, every pair reads as one to walk to)
+    assert (distance[seen] >= 0).all()
+    np.testing.assert_allclose(values[seen], gamma ** distance[seen], rtol=1e-4)
+    cell = int(np.argmax(distance))
+    agent.last_first_try, agent.steps = 0, config.options.stall_steps
+    for _ in range(distance[cell]):
+        assert agent.stalled and not agent.explorer.stack
+        cell = int(world.move[cell, agent.act(cell)])
+        agent.steps += 1
+    assert cell == target
 
 
 @pytest.mark.parametrize("explorer", ["surprise_hel", "count"])
