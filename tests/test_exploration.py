@@ -481,6 +481,18 @@ def walking_distance(world: World, target: int, move: np.ndarray | None = None) 
     return distance
 
 
+def walk_while_stuck(agent: ExplorationAgent, world: World, start: int, moves: int) -> int:
+    """Where the robot is after ``moves`` decisions from ``start`` in a world without slip, stuck at each one
+    (``options.stall_steps`` steps since a pair was last tried for the first time)."""
+    agent.last_first_try, agent.steps = 0, agent.config.options.stall_steps
+    cell = start
+    for _ in range(moves):
+        assert agent.stalled and not agent.explorer.stack
+        cell = int(world.move[cell, agent.act(cell)])
+        agent.steps += 1
+    return cell
+
+
 @pytest.mark.parametrize("every_cell_visited", [False, True])
 def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_pair(every_cell_visited):
     """``planning.stall_fewest``: in a slip-free 2x2 house a corner cell was never visited (every move into it
@@ -513,13 +525,8 @@ def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_p
     seen = np.arange(world.n_cells) != hidden  # (where the robot never was, every pair reads as one to walk to)
     assert (distance[seen] >= 0).all()
     np.testing.assert_allclose(values[seen], gamma ** distance[seen], rtol=1e-4)
-    cell = int(np.argmax(distance))
-    agent.last_first_try, agent.steps = 0, config.options.stall_steps
-    for _ in range(distance[cell]):
-        assert agent.stalled and not agent.explorer.stack
-        cell = int(world.move[cell, agent.act(cell)])
-        agent.steps += 1
-    assert cell == target
+    start = int(np.argmax(distance))
+    assert walk_while_stuck(agent, world, start, distance[start]) == target
 
 
 @pytest.mark.parametrize("explorer", ["surprise_hel", "count"])
@@ -540,13 +547,8 @@ def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
     population.plan_frontier([0], [torch.arange(world.n_cells)])
     distance = walking_distance(world, target)
     np.testing.assert_allclose(population.frontier.all_values().numpy(), gamma**distance, rtol=1e-4)
-    cell = int(np.argmax(distance))
-    agent.last_first_try, agent.steps = 0, agent.config.options.stall_steps
-    for _ in range(distance[cell]):
-        assert agent.stalled and not agent.explorer.stack
-        cell = int(world.move[cell, agent.act(cell)])
-        agent.steps += 1
-    assert cell == target
+    start = int(np.argmax(distance))
+    assert walk_while_stuck(agent, world, start, distance[start]) == target
 
 
 @pytest.mark.parametrize("stall_below", [0, 2])
@@ -574,13 +576,8 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
     np.testing.assert_allclose(population.frontier.all_values().numpy(), expected, rtol=1e-4)
     if not stall_below:
         return
-    cell = int(np.argmax(distance))
-    agent.last_first_try, agent.steps = 0, config.options.stall_steps
-    for _ in range(distance[cell]):
-        assert agent.stalled and not agent.explorer.stack
-        cell = int(world.move[cell, agent.act(cell)])
-        agent.steps += 1
-    assert cell == target
+    start = int(np.argmax(distance))
+    assert walk_while_stuck(agent, world, start, distance[start]) == target
     untried = world.cell(3, 3)
     assert walking_distance(world, untried).max() > 0 and untried != target
     agent.tries[untried, 1] = 0
