@@ -96,7 +96,9 @@ class PlanningConfig:
         False,
         help="while cells never visited remain and every pair where it has been is tried, the frontier plan of a "
         "stuck explorer walks to the nearest of the least-tried pairs there (a pair whose few tries all slipped may "
-        "be the one way into a room; once every cell is visited, planning.stall_below decides)",
+        "be the one way into a room; once every cell is visited, planning.stall_below decides). Off: on 50 seeds "
+        "of household 10x10 it freed both trapped Surprise-HEL seeds (KL at 20k 1.64 -> 1.14, 1.59 -> 1.13) but "
+        "7 of the 8 other seeds where it fired ended about 0.04 nats worse (docs/results, session 15)",
     )
 
 
