@@ -417,17 +417,17 @@ class ExplorationAgent:
         areas = [self.population.area(cell) for cell in cells]
         near, starts = np.concatenate(areas), np.cumsum([0] + [len(area) for area in areas[:-1]])
 
-        def area_sums(per_cell: np.ndarray) -> np.ndarray:
-            return np.add.reduceat(per_cell[near], starts)
+        def area_sums(at_near: np.ndarray) -> np.ndarray:
+            """Each area's sum of per-cell values given at its cells (``near``, the areas one after another)."""
+            return np.add.reduceat(at_near, starts)
 
-        if measure == "untried":
-            untried = (self.tries[near] == 0).sum(1)  # at the areas' cells only, not the world's
-            return np.add.reduceat(untried, starts) / (N_ACTIONS * np.array([len(area) for area in areas]))
+        if measure == "untried":  # counted at the areas' cells only, not the world's
+            return area_sums((self.tries[near] == 0).sum(1)) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
-            return area_sums(self.state_rewards().double().numpy()) / np.array([len(area) for area in areas])
-        unvisited = self.visits == 0
-        count = area_sums(self.area_surprise_count + unvisited)
-        total = area_sums(self.area_surprise_sum + unvisited * self.unknown_surprise)
+            return area_sums(self.state_rewards().double().numpy()[near]) / np.array([len(area) for area in areas])
+        unvisited = self.visits[near] == 0
+        count = area_sums(self.area_surprise_count[near] + unvisited)
+        total = area_sums(self.area_surprise_sum[near] + unvisited * self.unknown_surprise)
         return np.where(count > 0, total / np.maximum(count, 1), self.unknown_surprise)
 
     def act(self, cell: int) -> int:

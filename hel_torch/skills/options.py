@@ -332,7 +332,9 @@ class Option:
             with torch.no_grad():
                 self.values.rows[self.local[self.goal], 0] = 1.0
         self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
-        self.route = np.full(self.size, -1, dtype=np.int64)  # none yet (the property's setter)
+        # The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
+        # through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act.
+        self.route = np.full(self.size, -1, dtype=np.int64)
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
         self.stats = OptionStats()
@@ -405,15 +407,9 @@ class Option:
         return route_rewards(torch.from_numpy(self.route_pairs), torch.from_numpy(self.cells), pairs)
 
     @property
-    def route(self) -> np.ndarray:
-        """The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
-        through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act."""
-        return self._route
-
-    @route.setter
-    def route(self, route: np.ndarray) -> None:
-        self._route = route
-        self.route_pairs = np.where(route >= 0, self.cells * N_ACTIONS + route, -1)  # the pair cell · 4 + a
+    def route_pairs(self) -> np.ndarray:
+        """The pair (global cell · 4 + a) :attr:`route` takes at each local cell, −1 where the option does not act."""
+        return np.where(self.route >= 0, self.cells * N_ACTIONS + self.route, -1)
 
     def model_row(self, local: int) -> tuple[np.ndarray, np.ndarray]:
         """U^o φ(s) and P^o φ(s) at one local cell, as the option uses them: two float32 ``[|L|]``
