@@ -245,6 +245,15 @@ class OptionsConfig:
         "cycle between cells it believes lead on, and the steps of the cycle are what refutes it (household 10x10 "
         "seed 46: 800 steps cut by options.max_steps; count_hel seed 93: one re-plan came too early, 400); 0: never",
     )
+    replan_again: float = field_range(
+        1.0,
+        ge=0.0,
+        help="after its first re-plan (options.replan_overrun) an execution still running re-plans again each time it "
+        "has run this many more times the steps its option's value expects (at least options.overrun_min): a re-plan "
+        "can mend one cycle of a policy planned on few samples and leave the next (household 10x10 random seed 39: "
+        "three cycles in one execution, cut by options.max_steps at 400 with its next re-plan due at 474); 0: each "
+        "time it has run twice as long (before session 16)",
+    )
 
 
 @dataclass

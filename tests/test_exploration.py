@@ -655,17 +655,20 @@ def test_an_execution_that_overruns_replans_its_option_and_goes_on(replan_overru
         assert agent.replans == 0 and steps == 120 and agent.capped_steps == 120 and door.stats.successes == 0
 
 
-def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps():
-    """A re-plan that leaves the cycle as it was (here one that changes nothing) comes again each time
-    the execution has run twice as long: with replan_overrun = 3, R = max(10, ⌈3 log V_o / log γ⌉)
-    by hand, re-plans at R, 2R, 4R, ... below the cap of 400."""
+@pytest.mark.parametrize("replan_again", [1.0, 0.0])
+def test_an_execution_that_still_overruns_replans_again(replan_again):
+    """A re-plan that leaves the cycle as it was (here one that changes nothing) comes again: with
+    replan_overrun = 3 the first at R = max(10, ⌈3 log V_o / log γ⌉) by hand, then with
+    ``options.replan_again`` = 1 after every E = max(10, ⌈log V_o / log γ⌉) more steps (R, R + E,
+    R + 2E, ...), with 0 each time the execution has run twice as long (R, 2R, 4R, ...), below the cap of 400."""
     world = World.from_map("household_2x2", slip=0.0)
     agent = learned_agent(world, "random")
-    agent.config.options.max_steps = 400
+    agent.config.options.max_steps, agent.config.options.replan_again = 400, replan_again
     door = agent.options.options["D1"]
     cell = next(int(c) for c in np.flatnonzero(door.initiation) if door.available(c) and (world.move[c] == c).any())
     door.policy[door.local[cell]] = int(np.flatnonzero(world.move[cell] == cell)[0])  # into the wall
-    first = max(10, math.ceil(3.0 * math.log(door.values.rows[door.local[cell], 0]) / math.log(0.99)))
+    log_steps = math.log(door.values.rows[door.local[cell], 0]) / math.log(0.99)
+    first, every = max(10, math.ceil(3.0 * log_steps)), max(10, math.ceil(log_steps))
     at_steps = []
     agent.replan = lambda options: at_steps.append(agent.explorer.stack[0].steps)
     agent.explorer.decide = lambda agent, cell: door
@@ -673,7 +676,10 @@ def test_an_execution_that_still_overruns_replans_again_at_twice_its_steps():
         agent.act(cell)
         agent.steps += 1
         agent.explorer.after_step(agent, cell)
-    expected = [first * 2**k for k in range(10) if first * 2**k < 400]
+    if replan_again:
+        expected = list(range(first, 400, every))
+    else:
+        expected = [first * 2**k for k in range(10) if first * 2**k < 400]
     assert at_steps == expected and len(expected) >= 3 and not agent.explorer.stack
 
 

@@ -83,15 +83,18 @@ class RandomExplorer:
             oc, gamma = agent.config.options, agent.config.planning.gamma
             limit = execution_limit(choice, cell, gamma, oc.overrun, oc.overrun_min)
             replan_at = execution_limit(choice, cell, gamma, oc.replan_overrun, oc.overrun_min)
-            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at))
+            replan_every = execution_limit(choice, cell, gamma, oc.replan_again, oc.overrun_min)
+            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at, replan_every=replan_every))
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
         if self.stack and self.stack[0].steps >= self.stack[0].replan_at:
-            # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and
-            # again each time it has run twice as long (a re-plan on the first few steps of a cycle can keep it).
-            self.stack[0].replan_at = 2 * self.stack[0].steps
+            # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and again
+            # after each options.replan_again x the steps it expects (a re-plan on the first steps of a cycle can keep
+            # it, or mend it and leave the next); without, each time it has run twice as long.
+            frame = self.stack[0]
+            frame.replan_at = frame.steps + frame.replan_every if frame.replan_every < math.inf else 2 * frame.steps
             agent.replan([frame.option for frame in self.stack])
             ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
@@ -106,11 +109,12 @@ class RandomExplorer:
         agent.capped_steps += capped
 
     def state_dict(self) -> dict:
-        return {"stack": [(f.option.name, f.steps, f.limit, f.replan_at) for f in self.stack]}
+        return {"stack": [(f.option.name, f.steps, f.limit, f.replan_at, f.replan_every) for f in self.stack]}
 
     def load_state_dict(self, state: dict, options: OptionSet) -> None:
         # (name, steps) entries come from checkpoints written before options.overrun: no limit of their own;
-        # (name, steps, limit) from before options.replan_overrun: no re-plan
+        # (name, steps, limit) from before options.replan_overrun: no re-plan; (..., replan_at) from before
+        # options.replan_again: re-plans at twice the steps
         self.stack = [Frame(options.options[name], *rest) for name, *rest in state["stack"]]
 
 

@@ -456,13 +456,15 @@ class Option:
 class Frame:
     """One running option on an execution stack and the primitive steps it has taken; the
     outermost frame also holds the execution's own cap (:func:`execution_limit`; the caller's
-    ``max_steps`` caps it too) and the step at which its options are re-planned (``replan_at``,
-    ``options.replan_overrun``; once)."""
+    ``max_steps`` caps it too), the step at which its options are next re-planned (``replan_at``,
+    ``options.replan_overrun``) and the steps between later re-plans (``replan_every``,
+    ``options.replan_again``; inf: twice the steps each time)."""
 
     option: Option
     steps: int = 0
     limit: float = math.inf
     replan_at: float = math.inf
+    replan_every: float = math.inf
 
 
 def execution_limit(option: Option, cell: int, gamma: float, overrun: float, fewest: int) -> float:
