@@ -77,6 +77,12 @@ class PlanningConfig:
         "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
+    decision_backup: bool = field_range(
+        False,
+        help="at each decision the value of the robot's cell is backed up, V(s) <- max over its choices of Q_int with "
+        "the rewards and tries of now (one real-time DP step between the plans every K steps): a pair the stale plan "
+        "valued (a wall bumped for its slips, a two-cell cycle) loses its pull as it is tried, not at the next plan",
+    )
     stall_frontier: bool = field_range(
         True,
         help="while the explorer is stuck (options.stall_steps steps without a pair tried for the first time) its "

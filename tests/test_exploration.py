@@ -466,6 +466,47 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa):
         assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
 
 
+@pytest.mark.parametrize("backup", [True, False])
+def test_a_decision_backs_up_the_value_of_the_robots_cell(house, backup):
+    """planning.decision_backup: a stale plan valued the robot's cell c above its neighbours (V(c) = 99,
+    every other cell 90), so bumping c's wall (which stays at c with P 0.8 in the true model) scores
+    best. With the backup each decision sets V(c) to the best Q_int(c, a) = r + γ [n/(n+κ) E_Q[V(s')]
+    + κ/(n+κ) V_opt] of that moment (the first one by hand); as the bumps are tried their pull falls,
+    and within 30 decisions the robot takes another move. Without it V(c) stays 99 and it bumps the
+    wall every time, until the next plan."""
+    config = TrainConfig(agent="surprise")
+    config.planning.decision_backup = backup
+    agent = ExplorationAgent(config, house)
+    with torch.no_grad():
+        agent.population.model.logits.rows.copy_(TransitionModel.exact(house).logits.rows)
+        agent.values.theta.rows.fill_(90.0)
+    cell = next(c for c in range(house.n_cells) if (house.move[c] == c).sum() == 1)
+    bump = int(np.flatnonzero(house.move[cell] == cell)[0])
+    agent.tries[:] = 5
+    set_r_int(agent, [cell], 0.2)
+    with torch.no_grad():
+        agent.values.theta.rows[cell] = 99.0
+    gamma, kappa, v_opt = config.planning.gamma, config.planning.trust_visits, 1.0 / (1.0 - config.planning.gamma)
+    v = np.full(house.n_cells, 90.0)
+    v[cell] = 99.0
+    trust = 5 / (5 + kappa)
+    by_hand = 0.2 + gamma * (trust * house.transition_matrix()[cell] @ v + (1 - trust) * v_opt)  # [4]
+    assert int(np.argmax(by_hand)) == bump
+    choices = []
+    for _ in range(30):
+        action = int(agent.population.act(np.array([cell]))[0])
+        if not choices:
+            first = float(agent.values(torch.tensor([cell]))[0])
+            assert first == pytest.approx(by_hand.max() if backup else 99.0, rel=1e-5)
+        choices.append(action)
+        agent.tries[cell, action] += 1
+    if backup:
+        assert choices[0] == bump and set(choices) != {bump}
+        assert float(agent.values(torch.tensor([cell]))[0]) < first
+    else:
+        assert choices == [bump] * 30
+
+
 def walking_distance(world: World, target: int, move: np.ndarray | None = None) -> np.ndarray:
     """Fewest moves from every cell to ``target`` in a world without slip (breadth first), or by the moves
     ``move`` (``[n_cells, 4]`` next cells; those of the world if None)."""

@@ -674,6 +674,16 @@ class Population:
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
+        if self.config.planning.decision_backup:
+            # Real-time DP: V(s) <- max over the choices at the robot's cell, of the rewards and tries of now.
+            best = q.max(1).values
+            for row, member in enumerate(members):
+                if member._now.get("options"):
+                    best[row] = max(float(best[row]), max(member._now["options"].values()))
+            cells_now = torch.from_numpy(at)
+            self.values.theta.sgd_step(
+                cells_now, (self.values(cells_now) - best)[:, None], self.config.planning.lr, distinct=True
+            )
         if self.config.planning.stall_frontier:
             stuck = [row for row, member in enumerate(members) if member.stalled]
             if stuck:
