@@ -78,10 +78,13 @@ class PlanningConfig:
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
     decision_backup: bool = field_range(
-        False,
+        True,
         help="at each decision the value of the robot's cell is backed up, V(s) <- max over its choices of Q_int with "
-        "the rewards and tries of now (one real-time DP step between the plans every K steps): a pair the stale plan "
-        "valued (a wall bumped for its slips, a two-cell cycle) loses its pull as it is tried, not at the next plan",
+        "the rewards and tries of now (real-time DP: one backup where the robot is, between the plans every K steps), "
+        "so a pair the stale plan valued (a wall bumped for its slips, a two-cell cycle) loses its pull as it is "
+        "tried, not at the next plan. Household 10x10, 100 seeds: Surprise-HEL's KL at 20k -0.022 [-0.039, -0.007] "
+        "paired, count and flat surprise level, the most-tried pair of a Surprise-HEL run 47 -> 20 tries; false: "
+        "before session 16",
     )
     stall_frontier: bool = field_range(
         True,
