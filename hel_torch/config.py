@@ -260,8 +260,8 @@ class OptionsConfig:
         help="after its first re-plan (options.replan_overrun) an execution still running re-plans again each time it "
         "has run this many more times the steps its option's value expects (at least options.overrun_min): a re-plan "
         "can mend one cycle of a policy planned on few samples and leave the next (household 10x10 random seed 39: "
-        "three cycles in one execution, cut by options.max_steps at 400 with its next re-plan due at 474); 0: each "
-        "time it has run twice as long (before session 16)",
+        "re-planned at 237 steps, it cycled on until options.max_steps cut it at 400, its next re-plan due at 474); "
+        "0: each time it has run twice as long (before session 16)",
     )
 
 

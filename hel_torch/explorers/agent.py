@@ -93,8 +93,8 @@ class RandomExplorer:
             # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and again
             # after each options.replan_again x the steps it expects (a re-plan on the first steps of a cycle can keep
             # it, or mend it and leave the next); without, each time it has run twice as long.
-            frame = self.stack[0]
-            frame.replan_at = frame.steps + frame.replan_every if frame.replan_every < math.inf else 2 * frame.steps
+            outer = self.stack[0]
+            outer.replan_at = outer.steps + outer.replan_every if outer.replan_every < math.inf else 2 * outer.steps
             agent.replan([frame.option for frame in self.stack])
             ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')
@@ -664,7 +664,8 @@ class Population:
     def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
         """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
         for all of them at once: Q_int over primitives and options, and Q_f where the member is stuck
-        (planning.stall_frontier)."""
+        (planning.stall_frontier). With ``planning.decision_backup`` each member's V at its cell is first
+        set to the best of those Q_int (the decision reads the Q computed before that backup)."""
         n = self.world.n_cells
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
