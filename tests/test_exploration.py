@@ -701,7 +701,8 @@ def test_an_execution_that_still_overruns_replans_again(replan_again):
     """A re-plan that leaves the cycle as it was (here one that changes nothing) comes again: with
     replan_overrun = 3 the first at R = max(10, ⌈3 log V_o / log γ⌉) by hand, then with
     ``options.replan_again`` = 1 after every E = max(10, ⌈log V_o / log γ⌉) more steps (R, R + E,
-    R + 2E, ...), with 0 each time the execution has run twice as long (R, 2R, 4R, ...), below the cap of 400."""
+    R + 2E, ...), with 0 each time the execution has run twice as long (R, 2R, 4R, ...), below the cap of 400.
+    Halfway the explorer is restored from its state_dict (a checkpoint): the schedule goes on unchanged."""
     world = World.from_map("household_2x2", slip=0.0)
     agent = learned_agent(world, "random")
     agent.config.options.max_steps, agent.config.options.replan_again = 400, replan_again
@@ -713,7 +714,11 @@ def test_an_execution_that_still_overruns_replans_again(replan_again):
     at_steps = []
     agent.replan = lambda options: at_steps.append(agent.explorer.stack[0].steps)
     agent.explorer.decide = lambda agent, cell: door
-    for _ in range(400):
+    for step in range(400):
+        if step == 200:
+            restored = EXPLORERS["random"]()
+            restored.load_state_dict(agent.explorer.state_dict(), agent.options)
+            agent.explorer = restored
         agent.act(cell)
         agent.steps += 1
         agent.explorer.after_step(agent, cell)

@@ -41,6 +41,7 @@ from hel_torch.skills.options import (
     OptionSet,
     end_terminated,
     execution_limit,
+    expected_steps,
     next_primitive,
     pop_terminated,
     route_rewards,
@@ -80,11 +81,16 @@ class RandomExplorer:
             choice = self.decide(agent, cell)
             if isinstance(choice, int):
                 return choice
-            oc, gamma = agent.config.options, agent.config.planning.gamma
-            limit = execution_limit(choice, cell, gamma, oc.overrun, oc.overrun_min)
-            replan_at = execution_limit(choice, cell, gamma, oc.replan_overrun, oc.overrun_min)
-            replan_every = execution_limit(choice, cell, gamma, oc.replan_again, oc.overrun_min)
-            self.stack.append(Frame(choice, limit=limit, replan_at=replan_at, replan_every=replan_every))
+            oc = agent.config.options
+            expected = expected_steps(choice, cell, agent.config.planning.gamma)
+            self.stack.append(
+                Frame(
+                    choice,
+                    limit=execution_limit(expected, oc.overrun, oc.overrun_min),
+                    replan_at=execution_limit(expected, oc.replan_overrun, oc.overrun_min),
+                    replan_every=execution_limit(expected, oc.replan_again, oc.overrun_min),
+                )
+            )
         return next_primitive(self.stack, cell, agent.options.options)
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
@@ -656,6 +662,8 @@ class Population:
         deciding = [b for b, m in enumerate(self.members) if m.explorer.plans and not m.explorer.stack]
         if deciding:
             self._prepare_decisions(deciding, cells)
+            if self.config.planning.decision_backup:
+                self._back_up_decision_cells(deciding, cells)
         actions = np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
         for b in deciding:
             self.members[b]._now = {}
@@ -664,8 +672,7 @@ class Population:
     def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
         """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
         for all of them at once: Q_int over primitives and options, and Q_f where the member is stuck
-        (planning.stall_frontier). With ``planning.decision_backup`` each member's V at its cell is first
-        set to the best of those Q_int (the decision reads the Q computed before that backup)."""
+        (planning.stall_frontier)."""
         n = self.world.n_cells
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
@@ -675,22 +682,26 @@ class Population:
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
-        if self.config.planning.decision_backup:
-            # Real-time DP: V(s) <- max over the choices at the robot's cell, of the rewards and tries of now.
-            best = q.max(1).values
-            for row, member in enumerate(members):
-                if member._now.get("options"):
-                    best[row] = max(float(best[row]), max(member._now["options"].values()))
-            cells_now = torch.from_numpy(at)
-            self.values.theta.sgd_step(
-                cells_now, (self.values(cells_now) - best)[:, None], self.config.planning.lr, distinct=True
-            )
         if self.config.planning.stall_frontier:
             stuck = [row for row, member in enumerate(members) if member.stalled]
             if stuck:
                 frontier = self.frontier_q(torch.from_numpy(at[stuck]))
                 for row, q_f in zip(stuck, frontier):
                     members[row]._now["frontier"] = q_f
+
+    def _back_up_decision_cells(self, deciding: list[int], cells: np.ndarray) -> None:
+        """``planning.decision_backup`` (real-time DP between the plans): V(s) of each deciding member's
+        cell becomes the best of the Q_int its decision reads there (:meth:`_prepare_decisions`: of the
+        rewards and tries of now, primitives and the options it weighs), so a pair the last plan valued
+        loses its pull as it is tried. The decision itself reads the Q computed before the backup."""
+        best = torch.tensor(
+            [
+                max(float(now["q"].max()), max(now.get("options", {}).values(), default=-math.inf))
+                for now in (self.members[b]._now for b in deciding)
+            ]
+        )
+        at = torch.from_numpy(cells[deciding] + np.array(deciding) * self.world.n_cells)
+        self.values.theta.sgd_step(at, (self.values(at) - best)[:, None], self.config.planning.lr, distinct=True)
 
     def pair_rewards(self) -> torch.Tensor:
         """r(s, a) of every member at every pair: ``[B, n_cells, 4]`` (one read of the population's table;

@@ -467,19 +467,24 @@ class Frame:
     replan_every: float = math.inf
 
 
-def execution_limit(option: Option, cell: int, gamma: float, overrun: float, fewest: int) -> float:
-    """The most steps an execution of ``option`` started at ``cell`` may take (``options.overrun``):
-    ``overrun`` times the steps its value expects, log V_o(cell) / log γ (V_o = E[γ^K] of reaching
-    the goal, so this is the K with γ^K = V_o, at most the mean K by Jensen), and at least ``fewest``.
-    An option that loops where its policy was planned on too few samples hands the decision back
-    after a few times its expected length instead of running to the safety cap; ``overrun`` = 0: no
-    limit of its own."""
+def expected_steps(option: Option, cell: int, gamma: float) -> float:
+    """The steps an execution of ``option`` started at ``cell`` expects to take, log V_o(cell) / log γ
+    (V_o = E[γ^K] of reaching the goal, so this is the K with γ^K = V_o, at most the mean K by Jensen);
+    inf where V_o = 0 (no way known)."""
+    value = float(option.value_table()[option.local[cell]])
+    return math.log(min(value, 1.0)) / math.log(gamma) if value > 0.0 else math.inf
+
+
+def execution_limit(expected: float, overrun: float, fewest: int) -> float:
+    """``overrun`` times an execution's :func:`expected_steps`, and at least ``fewest`` (``fewest`` where
+    none is known); ``overrun`` = 0: inf. The cap of ``options.overrun`` (an option that loops where its
+    policy was planned on too few samples hands the decision back after a few times its expected
+    length instead of running to the safety cap) and the steps of ``options.replan_overrun`` and
+    ``options.replan_again``."""
     if overrun <= 0:
         return math.inf
-    value = float(option.value_table()[option.local[cell]])
-    if value <= 0.0:
+    if expected == math.inf:
         return float(fewest)
-    expected = math.log(min(value, 1.0)) / math.log(gamma)
     return float(max(fewest, math.ceil(overrun * expected)))
 
 
