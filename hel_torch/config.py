@@ -311,9 +311,9 @@ class RunConfig:
     checkpoint_every: int = field_range(5_000, ge=1, help="C: write a checkpoint every C steps")
     keep_checkpoint: bool = field_range(
         True,
-        help="keep checkpoint.pt once the run has ended (hel-check-options and hel-plan read it); false deletes "
-        "it after final_metrics.json is written (a household 20x20 checkpoint is about 375 MB: 100 seeds of a sweep "
-        "would not fit on most disks)",
+        help="keep checkpoint.pt once the run has ended (hel-check-options and hel-plan read it: written after "
+        "final_metrics.json); false writes none at the end and deletes the last one (a household 20x20 checkpoint "
+        "is about 390 MB: 100 seeds of a sweep would not fit on most disks)",
     )
     out_dir: str = "runs"
     threads: int = field_range(1, ge=1, help="torch intra-op threads")

@@ -14,8 +14,10 @@ from pathlib import Path
 import pytest
 from filelock import FileLock
 
-from hel_torch.configtools import ConfigError, load_config
-from hel_torch.envs import ENV_IDS
+from hel_torch.config import TrainConfig
+from hel_torch.configtools import ConfigError, from_dict, load_config
+from hel_torch.envs import ENV_IDS, World
+from hel_torch.experiments import preflight
 from hel_torch.experiments.sweep import (
     EXPLORER_NAMES,
     SweepConfig,
@@ -229,6 +231,39 @@ def test_a_sweep_reached_by_another_path_or_moved_resumes(tmp_path, monkeypatch)
     (tmp_path / "sweep").rename(tmp_path / "moved")
     (run,) = plan_runs(tiny_sweep(tmp_path / "moved"))
     assert status(run) == "done"
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_sweep_whose_checkpoints_cannot_fit_on_the_disk_is_refused_before_any_run(tmp_path, monkeypatch, keep):
+    """Four runs of one explorer in batches of two on one worker: two checkpoints are written at once (each beside
+    the run's last one until it replaces it), and with run.keep_checkpoint all four stay. The disk offers a little
+    less than that (shutil.disk_usage patched): the sweep refuses in one line, saying what would fit, and leaves
+    no run directory; a little more, and it runs."""
+    config = tiny_sweep(
+        tmp_path, "sweep.seeds=4", "sweep.batch=2", "sweep.workers=1", f"train.run.keep_checkpoint={keep}"
+    )
+    (run, *_) = plan_runs(config)
+    train = from_dict(TrainConfig, run.config)
+    each = preflight.checkpoint_bytes(train, World.from_map(ENV_IDS[run.domain][1], slip=train.env.slip))
+    need = (4 + 2) * each if keep else 2 * 2 * each
+    real = shutil.disk_usage
+
+    def free(space):
+        monkeypatch.setattr(preflight.shutil, "disk_usage", lambda path: real(path)._replace(free=int(space)))
+
+    free(need - 1)
+    with pytest.raises(ConfigError) as refused:
+        run_sweep(config, progress=False)
+    message = str(refused.value)
+    assert message.startswith(
+        "the checkpoints of the 4 runs left (2 at once" if keep else "the checkpoints of the 4 runs left (2 at once)"
+    )
+    assert "\n" not in message and f"on {tmp_path}" in message and "lower sweep.batch or sweep.workers" in message
+    assert ("train.run.keep_checkpoint=false" in message) == keep
+    assert not (tmp_path / TINY_RUN.parts[0]).exists()
+    free(need + 1)
+    assert run_sweep(config, progress=False) == {}
+    assert len(list(tmp_path.glob("*/*/*/final_metrics.json"))) == 4
 
 
 def test_a_map_edited_in_place_is_another_experiment(tmp_path):

@@ -431,6 +431,30 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_tmp(tmp_path):
     assert not (run / "checkpoint.pt").exists() and not (run / "final_metrics.json").exists()
 
 
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_disk_too_full_for_the_final_checkpoint_costs_no_result(tmp_path, keep):
+    """The disk fills up before the end of a run whose first checkpoint is its last step (/dev/full takes the
+    checkpoint's temporary file). Without run.keep_checkpoint no final checkpoint is written (it would be deleted at
+    once), so the run ends as usual; with it the final metrics are written first, and the checkpoint that cannot be
+    written is one line after them."""
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full on this system")
+    overrides = [f"run.out_dir={tmp_path}", "run.progress=false", "run.total_steps=400", "run.checkpoint_every=400"]
+    trainer = start_run(load_config(TrainConfig, SMOKE, [*overrides, f"run.keep_checkpoint={keep}"]))
+    run = trainer.run_dir
+    (run / "checkpoint.pt.tmp").symlink_to("/dev/full")
+    out = hel_train("--resume", run, check=False)
+    assert json.loads((run / "final_metrics.json").read_text())["step"] == 400
+    assert not (run / "checkpoint.pt").exists() and "Traceback" not in out.stderr
+    if keep:
+        assert out.returncode == 2
+        assert out.stderr.strip().splitlines()[-1] == (
+            f"hel-train: cannot write {run / 'checkpoint.pt'}: {os.strerror(errno.ENOSPC)}"
+        )
+    else:
+        assert out.returncode == 0, out.stderr
+
+
 def in_tmpfs(mount_options: str, mount_point: Path, command: str) -> str:
     """``command`` run with a fresh tmpfs at ``mount_point`` (a mount namespace of its own: no root needed where
     user namespaces are allowed); returns its output. Skips the test where tmpfs cannot be mounted."""

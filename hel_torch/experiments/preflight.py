@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +48,7 @@ class Part:
     bytes: float
     fits: Callable[[float], str]  # bytes this part may take -> the setting that would keep it within them
     per_process: bool = False  # one for all the runs of a batch (the evaluation, shared), not one per run
+    saved: float | None = None  # bytes of it in a checkpoint, if not all of it (None: all)
 
 
 def run_parts(config: TrainConfig, world: World) -> list[Part]:
@@ -80,19 +82,23 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
     features = f"{n:,} cells, model.features={config.model.features}"
     eval_per_unit = n * N_ACTIONS * EVAL_SAMPLE_BYTES
     parts = [
-        Part(f"transition model ({features})", model_bytes(n), map_fits),
-        Part(f"planning ({features}, run.total_steps={config.run.total_steps:,})", planning_bytes(n), map_fits),
-        Part(f"evaluation pass ({n:,} cells)", eval_pass_bytes(n), map_fits, per_process=True),
+        Part(f"transition model ({features})", model_bytes(n), map_fits, saved=model_bytes(n) / model_copies),
+        Part(
+            f"planning ({features}, run.total_steps={config.run.total_steps:,})", planning_bytes(n), map_fits, saved=0
+        ),
+        Part(f"evaluation pass ({n:,} cells)", eval_pass_bytes(n), map_fits, per_process=True, saved=0),
         Part(
             f"evaluation set (eval.samples_per_pair={config.eval.samples_per_pair:,})",
             config.eval.samples_per_pair * eval_per_unit,
             lambda budget: f"eval.samples_per_pair at most {int(budget // eval_per_unit):,}",
             per_process=True,
+            saved=0,
         ),
         Part(
             f"replay (replay.capacity={config.replay.capacity:,})",
             config.replay.capacity * 3 * INT64,
             lambda budget: f"replay.capacity at most {int(budget // (3 * INT64)):,}",
+            saved=min(config.replay.capacity, config.run.total_steps) * 3 * INT64,  # the transitions it holds
         ),
         Part(
             f"per-pair tables ({n:,} cells)",
@@ -140,6 +146,29 @@ def check_fits(config: TrainConfig, world: World, copies: int = 1, who: str = "t
         f"{who} would need about {_size(need)} of memory{times}{batch}, more than the {_size(available)} available; "
         f"most of it is the {biggest.what}: {_size(size(biggest))}; what fits: {biggest.fits(max(budget, 0.0))}"
     )
+
+
+def checkpoint_bytes(config: TrainConfig, world: World) -> float:
+    """About the size of a checkpoint.pt of a run of ``config`` on ``world`` once it has discovered its options: what
+    of :func:`run_parts` it saves (the model's weights, the transitions replayed, the per-pair tables, the option
+    models). Against real Surprise-HEL checkpoints of session 16: 27.8 MB for 27.2 (household 10x10, 20k steps), 412
+    for 388 (20x20, 40k), 29.8 for 29.2 (DeadEnds, 20k)."""
+    return sum(part.bytes if part.saved is None else part.saved for part in run_parts(config, world))
+
+
+def check_disk(need: float, where: Path, what: str, fix: str) -> None:
+    """Refuse (ConfigError, one line, ending with ``fix``) to start ``what``, which would need ``need`` bytes on the
+    file system of ``where`` (or its nearest existing parent), with less free there; does nothing where the free
+    space cannot be read."""
+    where = Path(where).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:
+        return
+    if need > free:
+        raise ConfigError(f"{what} would need about {_size(need)} on {where}, but {_size(free)} is free: {fix}")
 
 
 def available_memory() -> int | None:

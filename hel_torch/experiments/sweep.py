@@ -405,6 +405,7 @@ def _run_locked(config: SweepConfig, out: Path, progress: bool) -> dict[str, str
     runs = plan_runs(config)
     states = [status(run) for run in runs]
     todo = [run for run, state in zip(runs, states) if state != "done"]
+    check_checkpoint_space(config, todo, out)
     try:
         atomic_write_text(out / SWEEP_FILE, yaml.safe_dump(to_dict(config), sort_keys=False))
     except RunFileError as err:
@@ -425,6 +426,35 @@ def _run_locked(config: SweepConfig, out: Path, progress: bool) -> dict[str, str
     finally:
         bar.close()
     return failures
+
+
+def check_checkpoint_space(config: SweepConfig, todo: list[RunSpec], out: Path) -> None:
+    """Refuse (ConfigError, one line) to start runs whose checkpoints cannot fit on the disk of ``out``: each run of
+    a batch writes its checkpoint beside its last one until the new one replaces it, the batches of all workers at
+    once, and with ``run.keep_checkpoint`` every finished run keeps its own. Without this check a full disk stopped
+    a household 20x20 batch of 10 at its checkpoint, and the batch had to start over (session 16)."""
+    from hel_torch.experiments.preflight import check_disk, checkpoint_bytes
+
+    if not todo:
+        return
+    sizes: dict[tuple[str, str], float] = {}
+    for run in todo:
+        if (run.domain, run.explorer) not in sizes:
+            train = from_dict(TrainConfig, run.config)
+            world = World.from_map(train.env.map_file or ENV_IDS[run.domain][1], slip=train.env.slip)
+            sizes[run.domain, run.explorer] = checkpoint_bytes(train, world)
+    each = [sizes[run.domain, run.explorer] for run in todo]
+    at_once = min(len(todo), config.sweep.workers * config.sweep.batch)
+    keep = config.train.run.keep_checkpoint
+    need = sum(each) + at_once * max(each) if keep else 2 * at_once * max(each)
+    kept = ", each kept once its run ends" if keep else ""
+    check_disk(
+        need,
+        out,
+        f"the checkpoints of the {len(todo)} runs left ({at_once} at once{kept})",
+        "free space there, lower sweep.batch or sweep.workers"
+        + (", or set train.run.keep_checkpoint=false" if keep else ""),
+    )
 
 
 def check_sweep(config: SweepConfig) -> None:

@@ -423,7 +423,7 @@ def train_together(
             clock, clock_step = time.perf_counter(), step
             for t in trainers if on_eval is not None else []:
                 on_eval(t, step)
-        if step % cfg.checkpoint_every == 0 or step == cfg.total_steps:
+        if step % cfg.checkpoint_every == 0 and step < cfg.total_steps:
             for t, writer in zip(trainers, writers):
                 writer.flush()  # what the checkpoint has seen logged is on disk before it is
                 t.checkpoint()
@@ -433,9 +433,14 @@ def train_together(
         writer.close()
         metrics = {**(t.last_metrics or t.metrics()), "step": t.step}
         atomic_write_text(t.run_dir / FINAL_METRICS, json.dumps(metrics, indent=2) + "\n")
-        if not t.config.run.keep_checkpoint:  # the run is finished: nothing will resume from it
-            (t.run_dir / CHECKPOINT).unlink(missing_ok=True)
         finals.append(metrics)
+    # The final checkpoints after every run's final metrics: a disk that fills up now costs no run its results.
+    # Without run.keep_checkpoint none is written (nothing will resume from a finished run) and the last is removed.
+    for t in trainers:
+        if t.config.run.keep_checkpoint:
+            t.checkpoint()
+        else:
+            (t.run_dir / CHECKPOINT).unlink(missing_ok=True)
     return finals
 
 
