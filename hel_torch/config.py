@@ -109,6 +109,19 @@ class PlanningConfig:
         "of household 10x10 it freed both trapped Surprise-HEL seeds (KL at 20k 1.64 -> 1.14, 1.59 -> 1.13) but "
         "7 of the 8 other seeds where it fired ended about 0.04 nats worse (docs/results, session 15)",
     )
+    stall_border: bool = field_range(
+        False,
+        help="the frontier plan's walk while cells never visited remain and every pair where it has been is tried "
+        "(planning.stall_fewest's), restricted to the cells next to one never visited on the grid (by the cells' "
+        "coordinates, as the areas of Alg. 2 line 4): the least-tried pairs there, the only ones that can lead to "
+        "it. It implies the walk, with or without stall_fewest",
+    )
+    stall_unreachable: bool = field_range(
+        False,
+        help="where the robot of a stuck explorer cannot reach any pair its frontier plan walks to by the moves it "
+        "has seen (the few tries of the way back all slipped), the plan walks to the least-tried pairs of the cells "
+        "that reach none, the robot's among them (one of them is the way out); false: the greedy plan decides there",
+    )
 
 
 @dataclass

@@ -535,39 +535,92 @@ def walk_while_stuck(agent: ExplorationAgent, world: World, start: int, moves: i
 
 
 @pytest.mark.parametrize("every_cell_visited", [False, True])
-def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_pair(every_cell_visited):
+@pytest.mark.parametrize("rule", ["stall_fewest", "stall_border"])
+def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_pair(rule, every_cell_visited):
     """``planning.stall_fewest``: in a slip-free 2x2 house a corner cell was never visited (every move into it
     slipped: recorded as staying put) and every other pair was tried three times but one, tried twice; the
     frontier plan's V_f is γ^d to that pair's cell (d by hand over the recorded moves) and the stuck robot walks
-    there from the farthest cell. Once every cell is visited (its pairs tried three times too) ``stall_below``
-    (0: untried pairs only) decides: there is nowhere to walk, V_f stays 0."""
+    there from the farthest cell. ``planning.stall_border`` looks only at the two cells next to the corner
+    (the pair tried twice is not there): V_f is 1 at both (their pairs, tried three times, are the least tried
+    there) and γ^d to the nearer elsewhere. Once every cell is visited (its pairs tried three times too)
+    ``stall_below`` (0: untried pairs only) decides: there is nowhere to walk, V_f stays 0."""
     world = World.from_map("household_2x2", slip=0.0)
     config = TrainConfig(agent="surprise_hel")
-    config.planning.stall_fewest = True
+    setattr(config.planning, rule, True)
     agent = ExplorationAgent(config, world)
-    target, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
-    hidden = next(c for c in range(world.n_cells) if c != target and (world.move[c] != c).sum() == 2)  # a corner
+    least, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
+    hidden = next(c for c in range(world.n_cells) if c != least and (world.move[c] != c).sum() == 2)  # a corner
     recorded = np.where(world.move == hidden, np.arange(world.n_cells)[:, None], world.move)
     cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))
     for times in range(3):
-        some = ((cells != target) | (actions != 0) | (times < 2)) & ((cells != hidden) | every_cell_visited)
+        some = ((cells != least) | (actions != 0) | (times < 2)) & ((cells != hidden) | every_cell_visited)
         population.count_seen(0, cells[some], actions[some], recorded[cells[some], actions[some]])
         agent.tries[cells[some], actions[some]] += 1
     agent.visits[:] = 3
     agent.visits[hidden] = 3 if every_cell_visited else 0
-    into = (world.move == hidden) & (np.arange(world.n_cells) != hidden)[:, None]  # the moves that slipped
-    assert agent.tries[target, 0] == 2 and into.sum() == 2 and agent.tries[into].min() == 3
+    into = (world.move == hidden) & (np.arange(world.n_cells)[:, None] != hidden)  # the moves that slipped
+    border = np.flatnonzero(into.any(1))  # the corner's two neighbours
+    assert agent.tries[least, 0] == 2 and len(border) == 2 and least not in border and agent.tries[into].min() == 3
     population.plan_frontier([0], [torch.arange(world.n_cells)])
-    distance = walking_distance(world, target, recorded)
     values = population.frontier.all_values().numpy()
     if every_cell_visited:
         np.testing.assert_array_equal(values, np.zeros(world.n_cells))
         return
+    targets = [least] if rule == "stall_fewest" else border
+    distance = np.min([walking_distance(world, target, recorded) for target in targets], axis=0)
     seen = np.arange(world.n_cells) != hidden  # (where the robot never was, every pair reads as one to walk to)
     assert (distance[seen] >= 0).all()
     np.testing.assert_allclose(values[seen], gamma ** distance[seen], rtol=1e-4)
     start = int(np.argmax(distance))
-    assert walk_while_stuck(agent, world, start, distance[start]) == target
+    assert walk_while_stuck(agent, world, start, distance[start]) in targets
+
+
+@pytest.mark.parametrize("unreachable", [False, True])
+def test_a_stalled_explorer_cut_off_from_its_targets_walks_to_the_least_tried_pairs_where_it_is(unreachable):
+    """``planning.stall_unreachable``: in a slip-free 2x2 house one pair of the top-left room is untried, and
+    both moves into that room from its doorways were tried once and recorded as staying put (slipped); every
+    other pair was tried three times. From the other rooms no recorded move leads to the untried pair: there
+    V_f stays 0 without the setting (the greedy plan decides). With it, the robot there walks to the least-tried
+    pairs of the cells that reach nothing, the two doorway moves: V_f is γ^d to the nearer doorway (by hand),
+    and the stuck robot walks there from the farthest cell."""
+    world = World.from_map("household_2x2", slip=0.0)
+    config = TrainConfig(agent="surprise_hel")
+    config.planning.stall_unreachable = unreachable
+    agent = ExplorationAgent(config, world)
+    population, gamma = agent.population, config.planning.gamma
+    room = world.cell_room[world.cell(1, 1)]
+    untried = world.cell(1, 1)
+    cut = [(c, a) for c in range(world.n_cells) for a in range(4)
+           if world.cell_room[c] != room and world.cell_room[world.move[c, a]] == room]  # fmt: skip
+    assert len(cut) == 2  # the moves in from its two doorways
+    recorded = world.move.copy()
+    for c, a in cut:
+        recorded[c, a] = c
+    cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))
+    once = np.zeros_like(cells, dtype=bool)
+    for c, a in cut:
+        once |= (cells == c) & (actions == a)
+    for times in range(3):
+        some = ((cells != untried) | (actions != 0)) & (~once | (times == 0))
+        population.count_seen(0, cells[some], actions[some], recorded[cells[some], actions[some]])
+        agent.tries[cells[some], actions[some]] += 1
+    agent.visits[:] = 3
+    outside = world.cell_room != room
+    outside[[c for c, _ in cut]] = True  # the doorways reach nothing either
+    start_from = np.flatnonzero(outside)
+    population.robot_cells[0] = start_from[-1]
+    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    values = population.frontier.all_values().numpy()
+    if not unreachable:
+        np.testing.assert_array_equal(values[outside], 0.0)
+        assert not population.frontier_fallback.any()
+        return
+    doors = sorted({c for c, _ in cut})
+    assert population.frontier_fallback[0].sum() == 2 and all(population.frontier_fallback[0][c, a] for c, a in cut)
+    distance = np.min([walking_distance(world, door, recorded) for door in doors], axis=0)
+    np.testing.assert_allclose(values[outside], gamma ** distance[outside], rtol=1e-4)
+    start = start_from[int(np.argmax(distance[outside]))]
+    assert walk_while_stuck(agent, world, start, distance[start]) in doors
 
 
 @pytest.mark.parametrize("explorer", ["surprise_hel", "count"])

@@ -317,6 +317,7 @@ class ExplorationAgent:
         self.intrinsic = population.member_reward(self, index)
         self.values = population.values.member(index, self.features)
         self.frontier = population.frontier.member(index, self.features)  # V_f (planning.stall_frontier)
+        self.frontier_fallback = population.frontier_fallback[index]
         self.rng = np.random.default_rng(config.seed + 2)
         self.visits = population.visits[index]
         self.tries = population.tries[index]  # how often each pair was taken
@@ -446,6 +447,7 @@ class ExplorationAgent:
     def start(self, cell: int) -> None:
         """The robot is at ``cell`` before the first step."""
         self.visits[cell] += 1
+        self.population.robot_cells[self.index] = cell
 
     # -- learning (through the population) -----------------------------------------------------
     def observe(self, cell: int, action: int, next_cell: int) -> float:
@@ -512,6 +514,7 @@ class ExplorationAgent:
             "intrinsic": None if self.intrinsic is None else _own(self.intrinsic.state_dict()),
             "values": _own(self.values.state_dict()),
             "frontier": _own(self.frontier.state_dict()),
+            "frontier_fallback": np.flatnonzero(self.frontier_fallback),
             "replay": self.replay.state_dict(),
             "rng": self.rng.bit_generator.state,
             "seen_next": {f"{s},{a}": dict(nxt) for (s, a), nxt in self.seen_next.items()},
@@ -536,6 +539,8 @@ class ExplorationAgent:
         self.values.load_state_dict(state["values"])
         if "frontier" in state:  # older checkpoints: V_f = 0 until the next plan
             self.frontier.load_state_dict(state["frontier"])
+        self.frontier_fallback[:] = False  # older checkpoints: none
+        self.frontier_fallback.reshape(-1)[state.get("frontier_fallback", [])] = True
         self.replay.load_state_dict(state["replay"])
         self.rng.bit_generator.state = state["rng"]
         seen = {tuple(map(int, key.split(","))): dict(v) for key, v in state["seen_next"].items()}
@@ -582,6 +587,10 @@ class Population:
         self.values = LinearValues(self.features, initial_value=optimistic, members=b)
         # V_f of the frontier plan (planning.stall_frontier): γ^(steps) to the nearest untried pair.
         self.frontier = LinearValues(self.features, initial_value=0.0, members=b)
+        # The pairs a stuck member's frontier plan walks to where it can reach none of its targets
+        # (planning.stall_unreachable), set at its plans; and where each robot was at the last step.
+        self.frontier_fallback = np.zeros((b, n, N_ACTIONS), dtype=bool)
+        self.robot_cells = np.zeros(b, dtype=np.int64)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
         self.replay = ReplayTable(config.replay.capacity, [c.seed + 1 for c in configs])  # every member's replay
@@ -594,6 +603,10 @@ class Population:
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
+        # Each cell's four neighbours on the grid, n where there is none (planning.stall_border).
+        rows, cols = (world.cell_rc[:, None, i] + 1 + np.array(d) for i, d in ((0, [-1, 1, 0, 0]), (1, [0, 0, -1, 1])))
+        grid = np.pad(world.rc_cell, 1, constant_values=-1)[rows, cols]
+        self._grid_neighbours = np.where(grid >= 0, grid, n)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -833,11 +846,13 @@ class Population:
             if first:
                 member.last_first_try = member.steps
                 member.frontier.theta.rows.zero_()  # no longer stuck: V_f is planned afresh at the next stall
+                member.frontier_fallback[:] = False
             if member.uses_options and subgoal:
                 member.options.discover(next_cell)
         # The members take the same steps, so they update their options together (Alg. 1 lines 14–16).
         if self.members[0].uses_options and self.members[0].steps % self.config.options.every == 0:
             self.update_options()
+        self.robot_cells[:] = next_cells
         for member, next_cell in zip(self.members, next_cells.tolist()):
             member.explorer.after_step(member, next_cell)
         if self.explorer_plans and self.members[0].steps % self.config.planning.every == 0:
@@ -937,12 +952,11 @@ class Population:
             self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member)
 
     def frontier_q(self, cells: torch.Tensor, dense: bool = True):
-        """Q_f(s, a) = 1 for a pair it walks to (untried; tried at most ``planning.stall_below`` times once
-        none is left, :meth:`frontier_levels`), else γ Σ_s' Q̂(s'|s, a) V_f(s') in the frequencies of
-        the member's experience (exact for what it saw; the learned model lags behind a pair just
-        tried many times, and a plan on it walks in circles), at global cells: ``[B, 4]``
-        (``dense=False``: as a function of V_f over all cells, for the sweeps). A pair into a cell
-        never visited is worth γ: every pair there is untried."""
+        """Q_f(s, a) = 1 for a pair it walks to (:meth:`frontier_targets`), else γ Σ_s' Q̂(s'|s, a) V_f(s')
+        in the frequencies of the member's experience (exact for what it saw; the learned model lags
+        behind a pair just tried many times, and a plan on it walks in circles), at global cells:
+        ``[B, 4]`` (``dense=False``: as a function of V_f over all cells, for the sweeps). A pair into
+        a cell never visited is worth γ: every pair there is untried."""
         n, gamma = self.world.n_cells, self.config.planning.gamma
         pairs = cells.numpy()[:, None] * N_ACTIONS + np.arange(N_ACTIONS)  # [B, 4] global pairs
         nexts, counts = self.seen_cells[pairs], self.seen_counts[pairs]  # [B, 4, K], −1 padded
@@ -950,7 +964,7 @@ class Population:
         offset = (cells.numpy() // n * n)[:, None, None]
         at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
         weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
-        targets = torch.from_numpy(total <= self.frontier_levels()[cells.numpy() // n][:, None])  # walked to
+        targets = torch.from_numpy(self.frontier_targets().reshape(-1, N_ACTIONS)[cells.numpy()])  # walked to
         unvisited = torch.from_numpy(self.visits.reshape(-1) == 0)
 
         def q(v_all: torch.Tensor) -> torch.Tensor:
@@ -959,36 +973,64 @@ class Population:
 
         return q if not dense else q(self.frontier.all_values())
 
-    def frontier_levels(self) -> np.ndarray:
-        """Per member, the most tries of a pair its frontier plan walks to: 0 (untried pairs) while it knows
-        one where it has been, else ``planning.stall_below`` (the little-tried ones), or with
-        ``planning.stall_fewest`` while a cell was never visited, the fewest tries of a pair where it has been
-        (a pair whose tries all slipped may be the way to it; the model cannot tell which): ``[B]``."""
+    def frontier_targets(self) -> np.ndarray:
+        """The pairs each member's frontier plan walks to, ``[B, n, 4]``, at cells where it has been: the untried
+        ones while it knows one; else those tried at most ``planning.stall_below`` times (the little-tried
+        ones), or with ``planning.stall_fewest`` while a cell was never visited, the least-tried pairs (a
+        pair whose few tries all slipped may be the way to it; the model cannot tell which) — with
+        ``planning.stall_border`` only those of cells next to one never visited on the grid (by the cells'
+        coordinates, which the areas of Alg. 2 line 4 use too): the only pairs that can lead there."""
         p = self.config.planning
-        if not p.stall_below and not p.stall_fewest:
-            return np.zeros(len(self.members), dtype=np.int64)
         visited = self.visits > 0
-        untried = ((self.tries == 0).any(2) & visited).any(1)
-        level = np.full(len(self.members), p.stall_below, dtype=np.int64)
-        if p.stall_fewest:
-            fewest = np.where(visited[..., None], self.tries, np.iinfo(np.int64).max).min((1, 2))
-            level = np.where((~visited).any(1), fewest, level)
-        return np.where(untried, 0, level)
+        untried = (self.tries == 0) & visited[..., None]
+        targets = (self.tries <= p.stall_below) & visited[..., None] if p.stall_below else untried.copy()
+        if p.stall_fewest or p.stall_border:
+            where = visited & self._next_to_unvisited() if p.stall_border else visited
+            fewest = np.where(where[..., None], self.tries, np.iinfo(np.int64).max).min((1, 2))
+            hidden = (~visited).any(1) & where.any(1)  # a cell never visited, and somewhere to look for it
+            targets[hidden] = ((self.tries <= fewest[:, None, None]) & where[..., None])[hidden]
+        knows_untried = untried.any((1, 2))
+        targets[knows_untried] = untried[knows_untried]
+        return targets | self.frontier_fallback
+
+    def _next_to_unvisited(self) -> np.ndarray:
+        """``[B, n]``: the cells with a grid neighbour (up, down, left or right) that the member never visited."""
+        unvisited = np.concatenate([self.visits == 0, np.zeros((len(self.members), 1), dtype=bool)], 1)
+        return unvisited[:, self._grid_neighbours].any(-1)
 
     def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
         replayed states until no value moves by more than 1e-4 (at most one sweep per state, the
-        longest way there can be): V_f(s) is the discounted chance of reaching an untried pair (or one
-        tried at most ``planning.stall_below`` times), so its greedy policy walks the known pairs to the nearest one."""
+        longest way there can be): V_f(s) is the discounted chance of reaching a pair of
+        :meth:`frontier_targets`, so its greedy policy walks the known pairs to the nearest one.
+
+        With ``planning.stall_unreachable``, a member whose robot can reach none of them by the moves it has
+        seen (V_f = 0 where it is: the one try of the way back slipped, say) walks instead to the least-tried
+        pairs of the cells that reach none, its robot's among them: the way out must be one of their pairs."""
+        self.frontier_fallback[stalled] = False
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
         # With no pair to walk to where a member has been, its V_f stays 0 and the greedy plan decides.
-        targets = (self.tries <= self.frontier_levels()[:, None, None]).any(2) & (self.visits > 0)
+        targets = self.frontier_targets().any(2)
         stalled = [b for b in stalled if targets[b].any()]
-        if not stalled:
+        self._sweep_frontier(stalled, per_member)
+        if not self.config.planning.stall_unreachable or not stalled:
             return
         n = self.world.n_cells
-        states = torch.cat([per_member[b] + b * n for b in stalled])
+        values = self.frontier.all_values().numpy().reshape(len(self.members), n)
+        cut_off = [b for b in stalled if values[b, self.robot_cells[b]] <= 0.0]
+        for b in cut_off:
+            region = (self.visits[b] > 0) & (values[b] <= 0.0)
+            fewest = self.tries[b][region].min()
+            self.frontier_fallback[b] = (self.tries[b] <= fewest) & region[:, None]
+        self._sweep_frontier(cut_off, per_member)
+
+    def _sweep_frontier(self, members: list[int], per_member: list[torch.Tensor]) -> None:
+        """Jacobi sweeps of V_f over the replayed states of ``members`` to its fixed point (1e-4)."""
+        if not members:
+            return
+        n = self.world.n_cells
+        states = torch.cat([per_member[b] + b * n for b in members])
         q = self.frontier_q(states, dense=False)
         for _ in range(max(1, len(states) // 10)):
             if float(self.frontier.sweep_errors(states, q, 1.0, 10).max()) <= 1e-4:
