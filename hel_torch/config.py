@@ -107,20 +107,25 @@ class PlanningConfig:
         "stuck explorer walks to the nearest of the least-tried pairs there (a pair whose few tries all slipped may "
         "be the one way into a room; once every cell is visited, planning.stall_below decides). Off: on 50 seeds "
         "of household 10x10 it freed both trapped Surprise-HEL seeds (KL at 20k 1.64 -> 1.14, 1.59 -> 1.13) but "
-        "7 of the 8 other seeds where it fired ended about 0.04 nats worse (docs/results, session 15)",
+        "7 of the 8 other seeds where it fired ended about 0.04 nats worse (docs/results, session 15); "
+        "planning.stall_border (on by default since session 17) keeps this walk to the cells next to one never visited",
     )
     stall_border: bool = field_range(
-        False,
+        True,
         help="the frontier plan's walk while cells never visited remain and every pair where it has been is tried "
         "(planning.stall_fewest's), restricted to the cells next to one never visited on the grid (by the cells' "
         "coordinates, as the areas of Alg. 2 line 4): the least-tried pairs there, the only ones that can lead to "
-        "it. It implies the walk, with or without stall_fewest",
+        "it (a doorway's one try slipped: the room behind stayed hidden for 11,500 steps on DeadEnds Surprise-HEL "
+        "seed 13). It implies the walk, with or without stall_fewest. Default since session 17 (with "
+        "stall_unreachable; DeadEnds, 20 seeds: Surprise-HEL's KL at 20k 1.425 -> 1.216, count's 1.293 -> 1.199, "
+        "every cell visited on every seed; household 10x10 level, docs/results); false: before",
     )
     stall_unreachable: bool = field_range(
-        False,
+        True,
         help="where the robot of a stuck explorer cannot reach any pair its frontier plan walks to by the moves it "
-        "has seen (the few tries of the way back all slipped), the plan walks to the least-tried pairs of the cells "
-        "that reach none, the robot's among them (one of them is the way out); false: the greedy plan decides there",
+        "has seen (the few tries of the way back all slipped: DeadEnds Surprise-HEL seed 15 stayed out of the room "
+        "it started in for 9,500 steps), the plan walks to the least-tried pairs of the cells that reach none, the "
+        "robot's among them (one of them is the way out); false: the greedy plan decides there (before session 17)",
     )
 
 

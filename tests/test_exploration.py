@@ -546,7 +546,7 @@ def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_p
     ``stall_below`` (0: untried pairs only) decides: there is nowhere to walk, V_f stays 0."""
     world = World.from_map("household_2x2", slip=0.0)
     config = TrainConfig(agent="surprise_hel")
-    setattr(config.planning, rule, True)
+    config.planning.stall_fewest, config.planning.stall_border = rule == "stall_fewest", rule == "stall_border"
     agent = ExplorationAgent(config, world)
     least, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
     hidden = next(c for c in range(world.n_cells) if c != least and (world.move[c] != c).sum() == 2)  # a corner
