@@ -458,3 +458,22 @@ def test_a_damaged_final_metrics_is_an_unfinished_run(sweep, tmp_path):
     with pytest.warns(analysis.UnfinishedRunsWarning, match="left out 1 unfinished run"):
         assert [run.seed for run in analysis.load_runs(tmp_path)] == [0]
     assert not analysis.load_run(damaged).finished
+
+
+def test_a_resumed_runs_repeated_steps_are_read_once_and_quietly(tmp_path, caplog):
+    """A run killed after its checkpoint at step 2 logged steps 3 and 4 again once resumed (purge_step=3, as
+    hel-train resumes): each step is read once, with the values written last, and TensorBoard's warning of the
+    purge (a line per resumed run in a report of hundreds) is not shown."""
+    first = SummaryWriter(str(tmp_path))
+    for step in range(5):
+        first.add_scalar("model/kl", float(step), step)
+    first.close()
+    resumed = SummaryWriter(str(tmp_path), purge_step=3)
+    for step in (3, 4):
+        resumed.add_scalar("model/kl", 10.0 + step, step)
+    resumed.close()
+    with caplog.at_level("WARNING"):
+        scalars, _ = analysis.read_scalars(tmp_path)
+    assert scalars["model/kl"].steps.tolist() == [0, 1, 2, 3, 4]
+    assert scalars["model/kl"].values.tolist() == [0.0, 1.0, 2.0, 13.0, 14.0]
+    assert not [record for record in caplog.records if "out of order" in record.getMessage()]

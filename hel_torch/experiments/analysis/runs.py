@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import logging
 import os
 import re
 import warnings
@@ -206,7 +207,15 @@ def read_scalars(run_dir: str | Path) -> tuple[dict[str, Series], tuple[str, ...
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     accumulator = EventAccumulator(str(run_dir), size_guidance=_SCALARS_IN_FULL)
-    accumulator.Reload()
+    # That purge is what a resumed run asks for, not news: TensorBoard's warning of it (a line per tag group, for
+    # every resumed run of a report) is kept quiet while these files are read.
+    tensorboard_log = logging.getLogger("tensorboard")
+    level = tensorboard_log.level
+    tensorboard_log.setLevel(logging.ERROR)
+    try:
+        accumulator.Reload()
+    finally:
+        tensorboard_log.setLevel(level)
     tags = accumulator.Tags()
     scalars = {}
     for tag in tags["scalars"]:
