@@ -979,7 +979,9 @@ class Population:
         ones), or with ``planning.stall_fewest`` while a cell was never visited, the least-tried pairs (a
         pair whose few tries all slipped may be the way to it; the model cannot tell which) — with
         ``planning.stall_border`` only those of cells next to one never visited on the grid (by the cells'
-        coordinates, which the areas of Alg. 2 line 4 use too): the only pairs that can lead there."""
+        coordinates, which the areas of Alg. 2 line 4 use too): the only pairs that can lead there. With
+        ``planning.stall_unreachable``, also the pairs its last frontier plan chose where its robot could reach
+        none of these (:meth:`plan_frontier`)."""
         p = self.config.planning
         visited = self.visits > 0
         untried = (self.tries == 0) & visited[..., None]
