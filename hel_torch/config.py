@@ -113,10 +113,12 @@ class PlanningConfig:
     stall_border: bool = field_range(
         True,
         help="the frontier plan's walk while cells never visited remain and every pair where it has been is tried "
-        "(planning.stall_fewest's), restricted to the cells next to one never visited on the grid (by the cells' "
-        "coordinates, as the areas of Alg. 2 line 4): the least-tried pairs there, the only ones that can lead to "
-        "it (a doorway's one try slipped: the room behind stayed hidden for 11,500 steps on DeadEnds Surprise-HEL "
-        "seed 13). It implies the walk, with or without stall_fewest. Default since session 17 (with "
+        "(planning.stall_fewest's), restricted to the cells next to one never visited on the grid: the least-tried "
+        "pairs there, the only ones that can lead to it. It reads the world's floor plan (which cells neighbour "
+        "which; walls are not cells, so these are where a move can lead), as the areas of Alg. 2 line 4 read its "
+        "rooms and doorways; count and the other planners get it too (a doorway's one try slipped: the room "
+        "behind stayed hidden for 11,500 steps on DeadEnds Surprise-HEL seed 13). It implies the walk, with or "
+        "without stall_fewest. Default since session 17 (with "
         "stall_unreachable; DeadEnds, 20 seeds: Surprise-HEL's KL at 20k 1.425 -> 1.216, count's 1.293 -> 1.199, "
         "every cell visited on every seed; household 10x10 level, docs/results); false: before",
     )

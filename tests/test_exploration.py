@@ -561,7 +561,7 @@ def test_a_stalled_explorer_with_a_cell_never_visited_walks_to_the_least_tried_p
     into = (world.move == hidden) & (np.arange(world.n_cells)[:, None] != hidden)  # the moves that slipped
     border = np.flatnonzero(into.any(1))  # the corner's two neighbours
     assert agent.tries[least, 0] == 2 and len(border) == 2 and least not in border and agent.tries[into].min() == 3
-    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([least]))
     values = population.frontier.all_values().numpy()
     if every_cell_visited:
         np.testing.assert_array_equal(values, np.zeros(world.n_cells))
@@ -608,8 +608,7 @@ def test_a_stalled_explorer_cut_off_from_its_targets_walks_to_the_least_tried_pa
     outside = world.cell_room != room
     outside[[c for c, _ in cut]] = True  # the doorways reach nothing either
     start_from = np.flatnonzero(outside)
-    population.robot_cells[0] = start_from[-1]
-    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([start_from[-1]]))
     values = population.frontier.all_values().numpy()
     if not unreachable:
         np.testing.assert_array_equal(values[outside], 0.0)
@@ -617,6 +616,10 @@ def test_a_stalled_explorer_cut_off_from_its_targets_walks_to_the_least_tried_pa
         return
     doors = sorted({c for c, _ in cut})
     assert population.frontier_fallback[0].sum() == 2 and all(population.frontier_fallback[0][c, a] for c, a in cut)
+    resumed = ExplorationAgent(config, world)  # the pairs chosen go into checkpoints: decisions between plans read them
+    resumed.load_state_dict(agent.state_dict())
+    np.testing.assert_array_equal(resumed.frontier_fallback, agent.frontier_fallback)
+    np.testing.assert_array_equal(resumed.frontier_q(start_from[0]).numpy(), agent.frontier_q(start_from[0]).numpy())
     distance = np.min([walking_distance(world, door, recorded) for door in doors], axis=0)
     np.testing.assert_allclose(values[outside], gamma ** distance[outside], rtol=1e-4)
     start = start_from[int(np.argmax(distance[outside]))]
@@ -638,7 +641,7 @@ def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
     population.count_seen(0, cells, actions, world.move[cells, actions])
     agent.tries[cells, actions] = 1
     agent.visits[:] = 1
-    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([target]))
     distance = walking_distance(world, target)
     np.testing.assert_allclose(population.frontier.all_values().numpy(), gamma**distance, rtol=1e-4)
     start = int(np.argmax(distance))
@@ -664,7 +667,7 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
         agent.tries[cells[some], actions[some]] += 1
     assert agent.tries[target, 0] == 2 and agent.tries.sum() == 3 * agent.tries.size - 1
     agent.visits[:] = 3
-    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([target]))
     distance = walking_distance(world, target)
     expected = gamma**distance if stall_below else np.zeros(world.n_cells)
     np.testing.assert_allclose(population.frontier.all_values().numpy(), expected, rtol=1e-4)
@@ -677,7 +680,7 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
     agent.tries[untried, 1] = 0
     pair = untried * N_ACTIONS + 1
     population.seen_cells[pair], population.seen_counts[pair] = -1, 0
-    population.plan_frontier([0], [torch.arange(world.n_cells)])
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([target]))
     np.testing.assert_allclose(
         population.frontier.all_values().numpy(), gamma ** walking_distance(world, untried), rtol=1e-4
     )

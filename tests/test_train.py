@@ -18,6 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config
+from hel_torch.envs import World
 from hel_torch.experiments import preflight
 from hel_torch.experiments.runfiles import RunFileError, atomic_write_text
 from hel_torch.experiments.train import Trainer, load_checkpoint, new_run_dir, start_run
@@ -82,6 +83,15 @@ def test_smoke_run_writes_events_config_checkpoint(smoke_run):
     assert accuracy[-1] > accuracy[0] and visited == sorted(visited) and visited[-1] > 40
     final = json.loads((smoke_run / "final_metrics.json").read_text())
     assert final["step"] == 600 and final["model/accuracy"] == pytest.approx(accuracy[-1], rel=1e-6)
+
+
+def test_the_checkpoint_size_a_sweep_plans_for_is_that_of_a_real_checkpoint(smoke_run):
+    """``preflight.checkpoint_bytes``, which hel-sweep checks the free disk against, from the run's own config: not
+    below the real checkpoint (a sweep that fits by the estimate fits), and not far above it."""
+    config = load_config(TrainConfig, smoke_run / "config.yaml")
+    estimate = preflight.checkpoint_bytes(config, World.from_map("fourrooms", slip=config.env.slip))
+    real = (smoke_run / "checkpoint.pt").stat().st_size
+    assert real <= estimate <= 1.5 * real, (real, estimate)
 
 
 def test_a_run_that_keeps_no_checkpoint_deletes_it_once_it_has_ended(tmp_path):

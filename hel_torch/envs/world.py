@@ -40,6 +40,7 @@ class World:
         start_cell: the start cell.
         subgoals: label name -> cell, in legend order (goals g1.. then doors D1.. on Household).
         doors: door name -> the two rooms it joins (smaller first).
+        neighbours: ``[n_cells, 4]`` the cell next to each one in each direction, -1 where a wall is.
         move: ``[n_cells, 4]`` the cell reached by moving in each direction (walls block).
     """
 
@@ -66,8 +67,8 @@ class World:
             self.doors[name] = tuple(sorted(rooms))
 
         target = self.cell_rc[:, None, :] + _DELTAS[None, :, :]  # [n, 4, 2]
-        target_cell = self.rc_cell[target[..., 0], target[..., 1]]
-        self.move = np.where(target_cell >= 0, target_cell, np.arange(self.n_cells)[:, None])
+        self.neighbours = self.rc_cell[target[..., 0], target[..., 1]]
+        self.move = np.where(self.neighbours >= 0, self.neighbours, np.arange(self.n_cells)[:, None])
         # Direction actually taken, by action, for each of the three outcomes of the slip rule.
         self._outcome_dirs = np.concatenate([np.arange(N_ACTIONS)[:, None], _PERPENDICULAR], axis=1)
         self._outcome_probs = np.array([1.0 - self.slip, self.slip / 2, self.slip / 2])

@@ -437,12 +437,14 @@ def check_checkpoint_space(config: SweepConfig, todo: list[RunSpec], out: Path) 
 
     if not todo:
         return
+    worlds: dict[str, World] = {}
     sizes: dict[tuple[str, str], float] = {}
     for run in todo:
         if (run.domain, run.explorer) not in sizes:
             train = from_dict(TrainConfig, run.config)
-            world = World.from_map(train.env.map_file or ENV_IDS[run.domain][1], slip=train.env.slip)
-            sizes[run.domain, run.explorer] = checkpoint_bytes(train, world)
+            if run.domain not in worlds:
+                worlds[run.domain] = World.from_map(train.env.map_file or ENV_IDS[run.domain][1], slip=train.env.slip)
+            sizes[run.domain, run.explorer] = checkpoint_bytes(train, worlds[run.domain])
     each = [sizes[run.domain, run.explorer] for run in todo]
     at_once = min(len(todo), config.sweep.workers * config.sweep.batch)
     keep = config.train.run.keep_checkpoint

@@ -447,7 +447,6 @@ class ExplorationAgent:
     def start(self, cell: int) -> None:
         """The robot is at ``cell`` before the first step."""
         self.visits[cell] += 1
-        self.population.robot_cells[self.index] = cell
 
     # -- learning (through the population) -----------------------------------------------------
     def observe(self, cell: int, action: int, next_cell: int) -> float:
@@ -455,11 +454,6 @@ class ExplorationAgent:
         under the model before it learned from it (SPEC item 2)."""
         self._alone("observe")
         return float(self.population.observe(np.array([cell]), np.array([action]), np.array([next_cell]))[0])
-
-    def plan(self) -> None:
-        """Re-plan the exploration values (a population of one: :meth:`Population.plan`)."""
-        self._alone("plan")
-        self.population.plan()
 
     def _alone(self, what: str) -> None:
         if len(self.population.members) != 1:
@@ -588,9 +582,8 @@ class Population:
         # V_f of the frontier plan (planning.stall_frontier): γ^(steps) to the nearest untried pair.
         self.frontier = LinearValues(self.features, initial_value=0.0, members=b)
         # The pairs a stuck member's frontier plan walks to where it can reach none of its targets
-        # (planning.stall_unreachable), set at its plans; and where each robot was at the last step.
+        # (planning.stall_unreachable), set at its plans.
         self.frontier_fallback = np.zeros((b, n, N_ACTIONS), dtype=bool)
-        self.robot_cells = np.zeros(b, dtype=np.int64)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
         self.replay = ReplayTable(config.replay.capacity, [c.seed + 1 for c in configs])  # every member's replay
@@ -603,10 +596,6 @@ class Population:
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
-        # Each cell's four neighbours on the grid, n where there is none (planning.stall_border).
-        rows, cols = (world.cell_rc[:, None, i] + 1 + np.array(d) for i, d in ((0, [-1, 1, 0, 0]), (1, [0, 0, -1, 1])))
-        grid = np.pad(world.rc_cell, 1, constant_values=-1)[rows, cols]
-        self._grid_neighbours = np.where(grid >= 0, grid, n)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -852,11 +841,10 @@ class Population:
         # The members take the same steps, so they update their options together (Alg. 1 lines 14–16).
         if self.members[0].uses_options and self.members[0].steps % self.config.options.every == 0:
             self.update_options()
-        self.robot_cells[:] = next_cells
         for member, next_cell in zip(self.members, next_cells.tolist()):
             member.explorer.after_step(member, next_cell)
         if self.explorer_plans and self.members[0].steps % self.config.planning.every == 0:
-            self.plan()
+            self.plan(next_cells)
         return surprise
 
     def update_options(self, members: list[int] | None = None, only: list[set[str]] | None = None) -> None:
@@ -923,11 +911,12 @@ class Population:
             self.seen_counts[pair, : len(nexts)] = list(nexts.values())
 
     @torch.no_grad()
-    def plan(self) -> None:
+    def plan(self, cells: np.ndarray) -> None:
         """Update every member's exploration policy by gradient value iteration over its replayed
         states, over primitives and (for explorers with options) the learned options available at
         each state: one Jacobi sweep over all members' states at once (Alg. 2 lines 11–18), every
-        member's options as one linear map of the values (:meth:`_option_map`)."""
+        member's options as one linear map of the values (:meth:`_option_map`). ``cells``: where each
+        member's robot is (the frontier plan's start, :meth:`plan_frontier`)."""
         p, n = self.config.planning, self.world.n_cells
         per_member = [member.replay.states() for member in self.members]
         states = torch.cat([s + b * n for b, s in enumerate(per_member)])  # global cells
@@ -949,7 +938,7 @@ class Population:
         for member, residual in zip(self.members, largest.tolist()):
             member.planning_residual = residual
         if p.stall_frontier:
-            self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member)
+            self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member, cells)
 
     def frontier_q(self, cells: torch.Tensor, dense: bool = True):
         """Q_f(s, a) = 1 for a pair it walks to (:meth:`frontier_targets`), else γ Σ_s' Q̂(s'|s, a) V_f(s')
@@ -985,7 +974,7 @@ class Population:
         p = self.config.planning
         visited = self.visits > 0
         untried = (self.tries == 0) & visited[..., None]
-        targets = (self.tries <= p.stall_below) & visited[..., None] if p.stall_below else untried.copy()
+        targets = (self.tries <= p.stall_below) & visited[..., None]  # untried ones with stall_below = 0
         if p.stall_fewest or p.stall_border:
             where = visited & self._next_to_unvisited() if p.stall_border else visited
             fewest = np.where(where[..., None], self.tries, np.iinfo(np.int64).max).min((1, 2))
@@ -997,18 +986,18 @@ class Population:
 
     def _next_to_unvisited(self) -> np.ndarray:
         """``[B, n]``: the cells with a grid neighbour (up, down, left or right) that the member never visited."""
-        unvisited = np.concatenate([self.visits == 0, np.zeros((len(self.members), 1), dtype=bool)], 1)
-        return unvisited[:, self._grid_neighbours].any(-1)
+        neighbours = self.world.neighbours
+        return ((self.visits[:, neighbours] == 0) & (neighbours >= 0)).any(-1)
 
-    def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor]) -> None:
+    def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor], cells: np.ndarray) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
         replayed states until no value moves by more than 1e-4 (at most one sweep per state, the
         longest way there can be): V_f(s) is the discounted chance of reaching a pair of
         :meth:`frontier_targets`, so its greedy policy walks the known pairs to the nearest one.
 
         With ``planning.stall_unreachable``, a member whose robot can reach none of them by the moves it has
-        seen (V_f = 0 where it is: the one try of the way back slipped, say) walks instead to the least-tried
-        pairs of the cells that reach none, its robot's among them: the way out must be one of their pairs."""
+        seen (V_f = 0 at its cell of ``cells``: the one try of the way back slipped, say) walks instead to the
+        least-tried pairs of the cells that reach none, its robot's among them: the way out must be one of them."""
         self.frontier_fallback[stalled] = False
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
@@ -1020,7 +1009,7 @@ class Population:
             return
         n = self.world.n_cells
         values = self.frontier.all_values().numpy().reshape(len(self.members), n)
-        cut_off = [b for b in stalled if values[b, self.robot_cells[b]] <= 0.0]
+        cut_off = [b for b in stalled if values[b, cells[b]] <= 0.0]
         for b in cut_off:
             region = (self.visits[b] > 0) & (values[b] <= 0.0)
             fewest = self.tries[b][region].min()
