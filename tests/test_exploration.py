@@ -60,6 +60,38 @@ def test_visits_rule_by_hand():
     assert float(table[1, 2]) == pytest.approx(last, rel=1e-3) and (table[[0, 2]] == 1).all()
 
 
+def test_root_rule_by_hand():
+    """The k-th visit keeps √(k / (k + 1)): from 1 with m = 0.5, √(1/2) (1 + 0.05 log 0.5) = 0.682601;
+    then m = 1: · √(2/3) = 0.557341; after K visits with m = 1 from then on, 0.682601 · √(2 / (K + 1))."""
+    reward = IntrinsicReward(OneHotFeatures(3), 4, root=True)
+    first, alpha = reward.update(1, 2, math.log(0.5), visits=1)
+    assert alpha == 0.05 and first == pytest.approx(0.682601, abs=1e-6)
+    second, _ = reward.update(1, 2, 0.0, visits=2)
+    assert second == pytest.approx(0.557341, abs=1e-6)
+    for k in range(3, 101):
+        last, _ = reward.update(1, 2, 0.0, visits=k)
+    assert last == pytest.approx(0.682601 * math.sqrt(2 / 101), rel=1e-4)
+    with pytest.raises(ValueError, match="visit count"):
+        reward.update(0, 0, 0.0)
+
+
+def test_root_rule_in_a_run_falls_as_one_over_root_visits(house):
+    """With α ≈ 0 (no surprise term) a run's r_int of every pair is initial / √(k + 1) after its k tries:
+    the population hands each update the pair's visits, this one included."""
+    config = TrainConfig(agent="surprise", seed=3)
+    config.intrinsic.rule, config.intrinsic.alpha = "root", 1e-12
+    agent = ExplorationAgent(config, house)
+    rng, cell = np.random.default_rng(0), house.start_cell
+    for _ in range(600):
+        action = int(rng.integers(4))
+        next_cell = house.step_cell(cell, action, rng)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+    expected = 1.0 / np.sqrt(agent.tries + 1.0)
+    assert (agent.tries > 3).sum() > 20
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5)
+
+
 def test_paper_rule_stops_falling_where_the_model_is_right():
     reward = IntrinsicReward(OneHotFeatures(3), 4)  # δ = 0: Eq. 10 to the letter
     first, _ = reward.update(0, 0, math.log(0.5))
@@ -74,6 +106,9 @@ def test_the_rule_is_chosen_by_config(house):
     assert ExplorationAgent(config, house).intrinsic.decay == config.intrinsic.decay > 0
     config.intrinsic.rule = "paper"
     assert ExplorationAgent(config, house).intrinsic.decay == 0.0
+    config.intrinsic.rule = "root"
+    agent = ExplorationAgent(config, house)
+    assert agent.intrinsic.root and agent.intrinsic.decay == 0.0
 
 
 # -- the area measures ----------------------------------------------------------------------------------

@@ -611,8 +611,9 @@ class Population:
             ic = self.config.intrinsic
             decay = ic.decay if ic.rule == "visits" else 0.0
             return IntrinsicReward(
-                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay, members=b
-            )
+                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay,
+                members=b, root=ic.rule == "root",
+            )  # fmt: skip
         if kind == "count":
             return CountBonus(b * n, N_ACTIONS, self.config.count.beta)
         return None
@@ -816,7 +817,8 @@ class Population:
         if isinstance(self.reward, IntrinsicReward):
             seen = torch.from_numpy(self.seen_cells[pairs])
             log_m = self.model.log_masses(torch.from_numpy(cells_g), torch.from_numpy(actions), seen)
-            self.reward.update_many(cells_g, actions, log_m.double().numpy())
+            visits = self.tries[np.arange(len(self.members)), cells, actions] + 1  # this visit included
+            self.reward.update_many(cells_g, actions, log_m.double().numpy(), visits)
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
         rows = np.arange(len(self.members))

@@ -29,7 +29,17 @@ the model knows the pair.
 
   with α still from Eq. 11. After n visits of a pair whose model is right (m = 1) r_int is
   (1 − δ)ⁿ: it keeps falling where the model is right, it falls faster where the model was
-  surprised (log m < 0), and never below ``floor``. δ = 0 is the paper's rule.
+  surprised (log m < 0), and never below ``floor``. δ = 0 is the paper's rule;
+* ``root``: the same step with the share the k-th visit removes set by the rate at which a
+  pair's model converges instead of a constant: the error of an estimate from k samples falls as
+  1/√k, so
+
+      r_int(s, a) ← √(k / (k + 1)) · [r_int(s, a) + α · log m(s, a)]      (Eqs. 10–11, root)
+
+  and after k visits of a pair whose model is right r_int is initial / √(k + 1): it falls as the
+  model's expected error does, not geometrically (after 10 visits 0.30 of ``initial``, against
+  0.5¹⁰ ≈ 0.001 with δ = 0.5), so a pair tried a few times still pays more than one tried often
+  once the first visits are over.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
@@ -74,6 +84,7 @@ class IntrinsicReward(nn.Module):
         floor: float = 1e-6,
         decay: float = 0.0,
         members: int = 1,
+        root: bool = False,
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -82,6 +93,7 @@ class IntrinsicReward(nn.Module):
         self.n_actions = n_actions
         self.initial, self.alpha, self.threshold, self.shrink, self.floor = initial, alpha, threshold, shrink, floor
         self.decay = decay  # δ of the ``visits`` rule; 0 is the paper's rule (module docstring)
+        self.root = root  # the ``root`` rule: the k-th visit keeps √(k / (k + 1)) of r_int instead of 1 − δ
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -89,7 +101,7 @@ class IntrinsicReward(nn.Module):
         if self.features is features:
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
-                              self.floor, self.decay)  # fmt: skip
+                              self.floor, self.decay, root=self.root)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -108,14 +120,21 @@ class IntrinsicReward(nn.Module):
             return (self.table.rows + self.table.linear.bias).clamp(self.floor, self.initial)
         return self(torch.arange(len(self.features.table)))  # compact: φ of every cell
 
-    def update(self, cell: int, action: int, log_m: float) -> tuple[float, float]:
-        """Apply the rule at (s, a) after a visit; returns (new r_int(s, a), α used)."""
-        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]))
+    def update(self, cell: int, action: int, log_m: float, visits: int | None = None) -> tuple[float, float]:
+        """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; the ``root``
+        rule needs it); returns (new r_int(s, a), α used)."""
+        k = None if visits is None else np.array([visits])
+        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k)
         return float(new[0]), float(alpha[0])
 
-    def update_many(self, cells: np.ndarray, actions: np.ndarray, log_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def update_many(
+        self, cells: np.ndarray, actions: np.ndarray, log_m: np.ndarray, visits: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
-        the α used, float64 arrays."""
+        the α used, float64 arrays. ``visits``: how often each pair has been visited, this visit
+        included (k ≥ 1; needed by the ``root`` rule only)."""
+        if self.root and visits is None:
+            raise ValueError("intrinsic.rule=root needs each pair's visit count")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
             rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
@@ -124,7 +143,8 @@ class IntrinsicReward(nn.Module):
             r = self(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].double().numpy()
         a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
         step = a * log_m  # Eq. 10
-        step -= self.decay * (r + step)  # the visits rule: (1 − δ)(r + α log m) − r in all
+        decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.root else self.decay
+        step -= decay * (r + step)  # the visits and root rules: (1 − δ)(r + α log m) − r in all
         if self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
             rows[cells, actions] += step.astype(np.float32)
         else:
