@@ -63,7 +63,7 @@ def test_visits_rule_by_hand():
 def test_root_rule_by_hand():
     """The k-th visit keeps √(k / (k + 1)): from 1 with m = 0.5, √(1/2) (1 + 0.05 log 0.5) = 0.682601;
     then m = 1: · √(2/3) = 0.557341; after K visits with m = 1 from then on, 0.682601 · √(2 / (K + 1))."""
-    reward = IntrinsicReward(OneHotFeatures(3), 4, root=True)
+    reward = IntrinsicReward(OneHotFeatures(3), 4, rule="root")
     first, alpha = reward.update(1, 2, math.log(0.5), visits=1)
     assert alpha == 0.05 and first == pytest.approx(0.682601, abs=1e-6)
     second, _ = reward.update(1, 2, 0.0, visits=2)
@@ -92,6 +92,45 @@ def test_root_rule_in_a_run_falls_as_one_over_root_visits(house):
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5)
 
 
+def test_expected_rule_by_hand():
+    """r_int = min(initial, k̂ / (2k)): one visit, one outcome: 1/2; two visits, one outcome: 1/4; a second outcome at
+    the third visit: 2/6; ten visits, three outcomes: 0.15 — and it rises again when a new outcome turns up late."""
+    reward = IntrinsicReward(OneHotFeatures(3), 4, rule="expected")
+    assert reward.update(0, 1, visits=1, outcomes=1) == (0.5, 0.0)
+    assert reward.update(0, 1, visits=2, outcomes=1)[0] == pytest.approx(0.25)
+    assert reward.update(0, 1, visits=3, outcomes=2)[0] == pytest.approx(1 / 3)
+    assert reward.update(0, 1, visits=10, outcomes=3)[0] == pytest.approx(0.15)
+    risen, _ = reward.update(0, 1, visits=11, outcomes=4)
+    assert risen == pytest.approx(4 / 22) and risen > 0.15
+    assert reward.update(2, 3, visits=1, outcomes=4)[0] == 1.0  # never above initial
+    assert float(reward(torch.tensor([0]))[0, 1]) == pytest.approx(4 / 22)
+    assert float(reward(torch.tensor([1])).min()) == 1
+    with pytest.raises(ValueError, match="distinct next states"):
+        reward.update(0, 0, visits=1)
+
+
+def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):
+    """In a run every pair's r_int is (distinct next states) / (2 · tries), both counted here from the replay."""
+    config = TrainConfig(agent="surprise", seed=5)
+    config.intrinsic.rule = "expected"
+    agent = ExplorationAgent(config, house)
+    rng, cell = np.random.default_rng(1), house.start_cell
+    for _ in range(800):
+        action = int(rng.integers(4))
+        next_cell = house.step_cell(cell, action, rng)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+    cells, actions, next_cells = agent.replay.transitions()
+    tries = np.zeros((house.n_cells, 4))
+    np.add.at(tries, (cells, actions), 1)
+    distinct = np.zeros((house.n_cells, 4))
+    pairs = np.unique(np.stack([cells, actions, next_cells]), axis=1)
+    np.add.at(distinct, (pairs[0], pairs[1]), 1)
+    expected = np.where(tries > 0, np.minimum(1.0, distinct / np.maximum(2 * tries, 1)), 1.0)
+    assert (distinct >= 2).sum() > 50
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-6)
+
+
 def test_paper_rule_stops_falling_where_the_model_is_right():
     reward = IntrinsicReward(OneHotFeatures(3), 4)  # δ = 0: Eq. 10 to the letter
     first, _ = reward.update(0, 0, math.log(0.5))
@@ -108,7 +147,9 @@ def test_the_rule_is_chosen_by_config(house):
     assert ExplorationAgent(config, house).intrinsic.decay == 0.0
     config.intrinsic.rule = "root"
     agent = ExplorationAgent(config, house)
-    assert agent.intrinsic.root and agent.intrinsic.decay == 0.0
+    assert agent.intrinsic.rule == "root" and agent.intrinsic.decay == 0.0
+    config.intrinsic.rule = "expected"
+    assert ExplorationAgent(config, house).intrinsic.rule == "expected"
 
 
 # -- the area measures ----------------------------------------------------------------------------------

@@ -609,10 +609,9 @@ class Population:
         n = self.world.n_cells
         if kind == "surprise":
             ic = self.config.intrinsic
-            decay = ic.decay if ic.rule == "visits" else 0.0
             return IntrinsicReward(
-                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, decay,
-                members=b, root=ic.rule == "root",
+                self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, ic.decay,
+                members=b, rule=ic.rule,
             )  # fmt: skip
         if kind == "count":
             return CountBonus(b * n, N_ACTIONS, self.config.count.beta)
@@ -815,10 +814,13 @@ class Population:
         pairs = cells_g * N_ACTIONS + actions
         self._see(pairs, next_cells)
         if isinstance(self.reward, IntrinsicReward):
-            seen = torch.from_numpy(self.seen_cells[pairs])
-            log_m = self.model.log_masses(torch.from_numpy(cells_g), torch.from_numpy(actions), seen)
+            seen = self.seen_cells[pairs]
+            log_m = np.zeros(len(pairs))
+            if self.reward.needs_masses:
+                at = torch.from_numpy(cells_g), torch.from_numpy(actions)
+                log_m = self.model.log_masses(*at, torch.from_numpy(seen)).double().numpy()
             visits = self.tries[np.arange(len(self.members)), cells, actions] + 1  # this visit included
-            self.reward.update_many(cells_g, actions, log_m.double().numpy(), visits)
+            self.reward.update_many(cells_g, actions, log_m, visits, (seen >= 0).sum(1))
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
         rows = np.arange(len(self.members))

@@ -39,7 +39,18 @@ the model knows the pair.
   and after k visits of a pair whose model is right r_int is initial / √(k + 1): it falls as the
   model's expected error does, not geometrically (after 10 visits 0.30 of ``initial``, against
   0.5¹⁰ ≈ 0.001 with δ = 0.5), so a pair tried a few times still pays more than one tried often
-  once the first visits are over.
+  once the first visits are over;
+* ``expected``: Eq. 6 itself, estimated from the pair's own experience instead of approximated
+  by Eqs. 9–11. Eq. 6's r_int is the surprise KL(Q‖P) of the pair; what its k visits leave of
+  it is the error of the best model the data allow, whose expectation for a maximum-likelihood
+  estimate over K outcomes is (K − 1) / (2k) (2k·KL → χ² with K − 1 degrees of freedom). With K
+  estimated by the distinct next states seen, k̂, plus one for an outcome not seen yet:
+
+      r_int(s, a) = min(initial, k̂(s, a) / (2 k(s, a)))      (Eq. 6, expected)
+
+  It falls as 1/k where the outcomes agree and stays higher where they differ (a slippery pair
+  needs more samples for the same error); it is not monotone: an outcome seen for the first time
+  after many visits raises it (the pair was less known than it looked). log m is not used.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
@@ -54,6 +65,8 @@ import torch
 from torch import nn
 
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
+
+RULES = ("paper", "visits", "root", "expected")  # intrinsic.rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -84,7 +97,7 @@ class IntrinsicReward(nn.Module):
         floor: float = 1e-6,
         decay: float = 0.0,
         members: int = 1,
-        root: bool = False,
+        rule: str = "visits",
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -92,8 +105,10 @@ class IntrinsicReward(nn.Module):
         self.features = features if members == 1 else OneHotFeatures(members * features.dim)
         self.n_actions = n_actions
         self.initial, self.alpha, self.threshold, self.shrink, self.floor = initial, alpha, threshold, shrink, floor
-        self.decay = decay  # δ of the ``visits`` rule; 0 is the paper's rule (module docstring)
-        self.root = root  # the ``root`` rule: the k-th visit keeps √(k / (k + 1)) of r_int instead of 1 − δ
+        if rule not in RULES:
+            raise ValueError(f"intrinsic.rule must be one of {', '.join(RULES)}, got {rule!r}")
+        self.rule = rule  # module docstring; ``paper`` is ``visits`` with δ = 0
+        self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -101,7 +116,7 @@ class IntrinsicReward(nn.Module):
         if self.features is features:
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
-                              self.floor, self.decay, root=self.root)  # fmt: skip
+                              self.floor, self.decay, rule=self.rule)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -120,31 +135,51 @@ class IntrinsicReward(nn.Module):
             return (self.table.rows + self.table.linear.bias).clamp(self.floor, self.initial)
         return self(torch.arange(len(self.features.table)))  # compact: φ of every cell
 
-    def update(self, cell: int, action: int, log_m: float, visits: int | None = None) -> tuple[float, float]:
-        """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; the ``root``
-        rule needs it); returns (new r_int(s, a), α used)."""
+    @property
+    def needs_masses(self) -> bool:
+        """Whether the rule reads Eq. 10's log m (every rule but ``expected``)."""
+        return self.rule != "expected"
+
+    def update(
+        self, cell: int, action: int, log_m: float = 0.0, visits: int | None = None, outcomes: int | None = None
+    ) -> tuple[float, float]:
+        """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; ``outcomes``: the
+        distinct next states seen from it, this one's included); returns (new r_int(s, a), α used)."""
         k = None if visits is None else np.array([visits])
-        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k)
+        seen = None if outcomes is None else np.array([outcomes])
+        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen)
         return float(new[0]), float(alpha[0])
 
     def update_many(
-        self, cells: np.ndarray, actions: np.ndarray, log_m: np.ndarray, visits: np.ndarray | None = None
+        self,
+        cells: np.ndarray,
+        actions: np.ndarray,
+        log_m: np.ndarray,
+        visits: np.ndarray | None = None,
+        outcomes: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
-        the α used, float64 arrays. ``visits``: how often each pair has been visited, this visit
-        included (k ≥ 1; needed by the ``root`` rule only)."""
-        if self.root and visits is None:
-            raise ValueError("intrinsic.rule=root needs each pair's visit count")
+        the α used (0 for ``expected``), float64 arrays. ``visits``: how often each pair has been
+        visited, this visit included (k ≥ 1; the ``root`` and ``expected`` rules); ``outcomes``: the
+        distinct next states seen from each, this visit's included (``expected``)."""
+        if self.rule in ("root", "expected") and visits is None:
+            raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
+        if self.rule == "expected" and outcomes is None:
+            raise ValueError("intrinsic.rule=expected needs each pair's count of distinct next states")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
             rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
             r = np.clip(rows[cells, actions] + bias[actions], self.floor, self.initial).astype(np.float64)
         else:
             r = self(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].double().numpy()
-        a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
-        step = a * log_m  # Eq. 10
-        decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.root else self.decay
-        step -= decay * (r + step)  # the visits and root rules: (1 − δ)(r + α log m) − r in all
+        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k)
+            a = np.zeros(len(r))
+            step = np.clip(outcomes / (2.0 * visits), self.floor, self.initial) - r
+        else:
+            a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
+            step = a * log_m  # Eq. 10
+            decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
+            step -= decay * (r + step)  # the visits and root rules: (1 − δ)(r + α log m) − r in all
         if self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
             rows[cells, actions] += step.astype(np.float32)
         else:
@@ -152,4 +187,6 @@ class IntrinsicReward(nn.Module):
                 if change:
                     phi = self.features.encode(torch.tensor([cell]))[0]
                     self.table.rows[:, action] += change * phi / phi.dot(phi)
+        if self.rule == "expected":
+            return r + step, a
         return np.minimum(r, np.maximum(r + step, self.floor)), a
