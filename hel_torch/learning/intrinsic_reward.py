@@ -172,21 +172,23 @@ class IntrinsicReward(nn.Module):
             r = np.clip(rows[cells, actions] + bias[actions], self.floor, self.initial).astype(np.float64)
         else:
             r = self(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].double().numpy()
-        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k)
+        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k), set
             a = np.zeros(len(r))
-            step = np.clip(outcomes / (2.0 * visits), self.floor, self.initial) - r
-        else:
+            new = np.clip(outcomes / (2.0 * visits), self.floor, self.initial)
+            step = new - r
+        else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m) − r in all
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
-            step = a * log_m  # Eq. 10
+            step = a * log_m
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
-            step -= decay * (r + step)  # the visits and root rules: (1 − δ)(r + α log m) − r in all
-        if self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
+            step -= decay * (r + step)
+            new = np.minimum(r, np.maximum(r + step, self.floor))
+        if self.features.one_hot and self.rule == "expected":  # φ(s) = e_s: the table holds the estimate
+            rows[cells, actions] = (new - bias[actions]).astype(np.float32)
+        elif self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
             rows[cells, actions] += step.astype(np.float32)
         else:
             for cell, action, change in zip(cells.tolist(), actions.tolist(), step.tolist()):
                 if change:
                     phi = self.features.encode(torch.tensor([cell]))[0]
                     self.table.rows[:, action] += change * phi / phi.dot(phi)
-        if self.rule == "expected":
-            return r + step, a
-        return np.minimum(r, np.maximum(r + step, self.floor)), a
+        return new, a
