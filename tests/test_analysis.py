@@ -451,6 +451,20 @@ def test_a_setting_the_explorer_never_reads_makes_no_other_group(sweep, tmp_path
     }
 
 
+def test_bookkeeping_settings_make_no_other_group(sweep, tmp_path):
+    """Where a run kept its files (its checkpoints, the progress bar, the pictures) says nothing of its science:
+    seeds that differ only there are one experiment."""
+    runs_dir = tmp_path / "runs"
+    for seed in SEEDS:
+        copy_run(sweep, "FourRooms-v0", "surprise_hel", seed, runs_dir)
+    path = runs_dir / f"seed_{SEEDS[1]}" / "config.yaml"
+    config = yaml.safe_load(path.read_text())
+    config["run"].update(keep_checkpoint=not config["run"]["keep_checkpoint"], checkpoint_every=123, progress=True)
+    config["eval"]["images"] = not config["eval"]["images"]
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    assert analysis.group_sizes(analysis.load_runs(runs_dir)) == {("FourRooms-v0", "surprise_hel"): len(SEEDS)}
+
+
 def test_a_damaged_final_metrics_is_an_unfinished_run(sweep, tmp_path):
     copy_run(sweep, "FourRooms-v0", "random", 0, tmp_path)
     damaged = copy_run(sweep, "FourRooms-v0", "random", 1, tmp_path)

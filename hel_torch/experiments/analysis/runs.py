@@ -86,6 +86,7 @@ _BOOKKEEPING_KEYS = (
     "run.progress",
     "run.threads",
     "run.checkpoint_every",
+    "run.keep_checkpoint",
     "eval.images",
     "eval.image_every",
 )
