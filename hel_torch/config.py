@@ -48,12 +48,13 @@ class IntrinsicConfig:
     shrink: float = field_range(0.5, gt=0.0, lt=1.0, help="largest fraction of r_int one update may remove")
     floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read")
     rule: Literal["paper", "visits", "root", "expected"] = field_range(
-        "visits",
-        help="paper: Eq. 10 with Eq. 11's alpha (r_int stops falling once m -> 1); visits: also "
-        "r_int <- (1 - decay) r_int at every visit, so it keeps falling where the model is right; root: the k-th "
-        "visit keeps sqrt(k/(k+1)) of r_int instead, so r_int falls as 1/sqrt(visits); expected: Eq. 6 estimated "
-        "from the pair's experience, the expected KL(Q||P) a model learned from its k visits keeps, "
-        "(distinct next states seen) / (2k)",
+        "expected",
+        help="expected (session 18): Eq. 6 estimated from the pair's experience, the expected KL(Q||P) a model "
+        "learned from its k visits keeps, (distinct next states seen) / (2k) (household 10x10, 100 seeds paired "
+        "against visits: 0.07-0.10 nats lower from 7k to 12k steps, level from 16k); paper: Eq. 10 with Eq. 11's "
+        "alpha (r_int stops falling once m -> 1); visits (sessions 4-17): also r_int <- (1 - decay) r_int at every "
+        "visit, so it keeps falling where the model is right; root: the k-th visit keeps sqrt(k/(k+1)) of r_int "
+        "instead, so r_int falls as 1/sqrt(visits)",
     )
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"

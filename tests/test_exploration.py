@@ -141,15 +141,15 @@ def test_paper_rule_stops_falling_where_the_model_is_right():
 
 def test_the_rule_is_chosen_by_config(house):
     config = TrainConfig(agent="surprise")
-    assert config.intrinsic.rule == "visits"
+    assert config.intrinsic.rule == "expected"
+    assert ExplorationAgent(config, house).intrinsic.rule == "expected"
+    config.intrinsic.rule = "visits"
     assert ExplorationAgent(config, house).intrinsic.decay == config.intrinsic.decay > 0
     config.intrinsic.rule = "paper"
     assert ExplorationAgent(config, house).intrinsic.decay == 0.0
     config.intrinsic.rule = "root"
     agent = ExplorationAgent(config, house)
     assert agent.intrinsic.rule == "root" and agent.intrinsic.decay == 0.0
-    config.intrinsic.rule = "expected"
-    assert ExplorationAgent(config, house).intrinsic.rule == "expected"
 
 
 # -- the area measures ----------------------------------------------------------------------------------
