@@ -75,18 +75,23 @@ def test_root_rule_by_hand():
         reward.update(0, 0, 0.0)
 
 
+def walk_at_random(agent: ExplorationAgent, world: World, steps: int, seed: int) -> None:
+    """``steps`` uniform moves from the start cell, each one learned from."""
+    rng, cell = np.random.default_rng(seed), world.start_cell
+    for _ in range(steps):
+        action = int(rng.integers(4))
+        next_cell = world.step_cell(cell, action, rng)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+
+
 def test_root_rule_in_a_run_falls_as_one_over_root_visits(house):
     """With α ≈ 0 (no surprise term) a run's r_int of every pair is initial / √(k + 1) after its k tries:
     the population hands each update the pair's visits, this one included."""
     config = TrainConfig(agent="surprise", seed=3)
     config.intrinsic.rule, config.intrinsic.alpha = "root", 1e-12
     agent = ExplorationAgent(config, house)
-    rng, cell = np.random.default_rng(0), house.start_cell
-    for _ in range(600):
-        action = int(rng.integers(4))
-        next_cell = house.step_cell(cell, action, rng)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
+    walk_at_random(agent, house, 600, seed=0)
     expected = 1.0 / np.sqrt(agent.tries + 1.0)
     assert (agent.tries > 3).sum() > 20
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5)
@@ -114,12 +119,7 @@ def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):
     config = TrainConfig(agent="surprise", seed=5)
     config.intrinsic.rule = "expected"
     agent = ExplorationAgent(config, house)
-    rng, cell = np.random.default_rng(1), house.start_cell
-    for _ in range(800):
-        action = int(rng.integers(4))
-        next_cell = house.step_cell(cell, action, rng)
-        agent.observe(cell, action, next_cell)
-        cell = next_cell
+    walk_at_random(agent, house, 800, seed=1)
     cells, actions, next_cells = agent.replay.transitions()
     tries = np.zeros((house.n_cells, 4))
     np.add.at(tries, (cells, actions), 1)
