@@ -178,6 +178,22 @@ def test_intrinsic_update_applies_the_rule(fourrooms):
 
 
 @pytest.mark.parametrize("features", ["onehot", "compact"])
+def test_expected_rule_reads_back_its_estimate(fourrooms, features):
+    """intrinsic.rule=expected with either features: right after its update a pair reads k̂ / (2k) (compact
+    features share weights, so other pairs move too, but the updated one lands on its value)."""
+    phi = OneHotFeatures(fourrooms.n_cells) if features == "onehot" else CompactFeatures(fourrooms)
+    reward = IntrinsicReward(phi, 4, rule="expected")
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        cell, action = int(rng.integers(fourrooms.n_cells)), int(rng.integers(4))
+        visits, outcomes = int(rng.integers(1, 40)), int(rng.integers(1, 5))
+        new, _ = reward.update(cell, action, visits=visits, outcomes=outcomes)
+        assert new == pytest.approx(min(1.0, outcomes / (2 * visits)))
+        read = float(reward(torch.tensor([cell]))[0, action])
+        assert read == pytest.approx(max(new, reward.floor), abs=1e-5)
+
+
+@pytest.mark.parametrize("features", ["onehot", "compact"])
 def test_intrinsic_reward_monotone_and_in_unit_interval(fourrooms, features):
     phi = OneHotFeatures(fourrooms.n_cells) if features == "onehot" else CompactFeatures(fourrooms)
     reward = IntrinsicReward(phi, 4)

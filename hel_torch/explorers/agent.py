@@ -803,7 +803,8 @@ class Population:
         """Every member learns from its real transition (s_b, a_b, s'_b); returns each one's surprise
         −log P(s'|s, a) under its model before it learned from it (SPEC item 2): ``[B]``."""
         n, batch = self.world.n_cells, self.config.model.batch_size
-        offset = np.arange(len(self.members)) * n
+        rows = np.arange(len(self.members))
+        offset = rows * n
         self.replay.add(cells, actions, next_cells)
         # Alg. 1 line 4 learns "with current experience": the new transition plus replayed ones.
         drawn = self.replay.sample_with_newest(batch)  # [3, B, batch]
@@ -819,11 +820,10 @@ class Population:
             if self.reward.needs_masses:
                 at = torch.from_numpy(cells_g), torch.from_numpy(actions)
                 log_m = self.model.log_masses(*at, torch.from_numpy(seen)).double().numpy()
-            visits = self.tries[np.arange(len(self.members)), cells, actions] + 1  # this visit included
+            visits = self.tries[rows, cells, actions] + 1  # this visit included
             self.reward.update_many(cells_g, actions, log_m, visits, (seen >= 0).sum(1))
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
-        rows = np.arange(len(self.members))
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
         first_try = self.tries[rows, cells, actions] == 1

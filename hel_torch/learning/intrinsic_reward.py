@@ -1,6 +1,8 @@
-"""The surprise-based intrinsic reward r_int(s, a) (paper §4.1, Eqs. 9–11; SPEC item 3).
+"""The surprise-based intrinsic reward r_int(s, a) (paper §4.1, Eqs. 6, 9–11; SPEC item 3).
 
-r_int starts at ``initial`` (1) for every pair. After each visit of (s, a) it becomes
+r_int starts at ``initial`` (1) for every pair and changes at each visit of (s, a), by one of the
+readings below (``intrinsic.rule``; the default, ``expected``, is Eq. 6 estimated from the pair's
+experience, the last one). The paper's Eqs. 9–11: after each visit of (s, a) r_int becomes
 
     r_int(s, a) + α · log m(s, a),      m(s, a) = Σ_{s' seen from (s, a)} P(s'|s, a)      (Eq. 10)
 
@@ -15,7 +17,7 @@ the model knows the pair.
 * otherwise: α = min(``alpha``, ``shrink · r_int / (−log m)``), so one step removes at most the
   fraction ``shrink`` (0.5) of what is left: r_int stays in (0, previous r_int].
 
-``rule`` says which reading applies (``intrinsic.rule``):
+The readings (``intrinsic.rule``):
 
 * ``paper``: Eq. 10 with Eq. 11's α, as above, to the letter. Its fixed point is wrong for
   exploration: once m(s, a) → 1 the step vanishes, so a known pair keeps what is left of r_int
@@ -170,24 +172,26 @@ class IntrinsicReward(nn.Module):
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
             rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
             r = np.clip(rows[cells, actions] + bias[actions], self.floor, self.initial).astype(np.float64)
-        else:
-            r = self(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].double().numpy()
-        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k), set
+        else:  # compact: other cells' updates can leave the linear map outside [floor, initial] here
+            raw = self.table(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].detach()
+            r = raw.clamp(self.floor, self.initial).double().numpy()  # what the pair reads (forward)
+            raw = raw.double().numpy()
+        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k)
             a = np.zeros(len(r))
             new = np.clip(outcomes / (2.0 * visits), self.floor, self.initial)
-            step = new - r
-        else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m) − r in all
+        else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
-            step = a * log_m
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
-            step -= decay * (r + step)
+            step = (1.0 - decay) * (r + a * log_m) - r
             new = np.minimum(r, np.maximum(r + step, self.floor))
         if self.features.one_hot and self.rule == "expected":  # φ(s) = e_s: the table holds the estimate
             rows[cells, actions] = (new - bias[actions]).astype(np.float32)
-        elif self.features.one_hot:  # φ(s) = e_s: the tabular rule (distinct pairs)
+        elif self.features.one_hot:
+            # φ(s) = e_s: stepped, not set (distinct pairs). The table stores r_int − bias in float32: a value set
+            # to floor − 1 reads back 1.3% above the floor, while a step past it reads exactly the floor (clamped).
             rows[cells, actions] += step.astype(np.float32)
-        else:
-            for cell, action, change in zip(cells.tolist(), actions.tolist(), step.tolist()):
+        else:  # along φ(s), scaled so that the map at (s, a) itself moves to the new value
+            for cell, action, change in zip(cells.tolist(), actions.tolist(), (new - raw).tolist()):
                 if change:
                     phi = self.features.encode(torch.tensor([cell]))[0]
                     self.table.rows[:, action] += change * phi / phi.dot(phi)
