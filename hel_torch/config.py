@@ -81,6 +81,13 @@ class PlanningConfig:
         "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
+    doubt_value: Literal["initial", "reward"] = field_range(
+        "initial",
+        help="what the plan gives the share κ/(n + κ) of a pair's next state it doubts: initial: V_opt = "
+        "initial/(1-γ), the value of θ_int^0 (any pair's doubt outweighs rewards <= 1 by up to 100x late in a run); "
+        "reward: the pair's own r_int forever, r_int(s, a)/(1-γ) (the same V_opt for an untried pair; a pair the "
+        "model knows doubts in proportion to what r_int says it still has to learn)",
+    )
     decision_backup: bool = field_range(
         True,
         help="at each decision the value of the robot's cell is backed up, V(s) <- max over its choices of Q_int with "
