@@ -285,6 +285,13 @@ class OptionsConfig:
         "cycle between cells it believes lead on, and the steps of the cycle are what refutes it (household 10x10 "
         "seed 46: 800 steps cut by options.max_steps; count_hel seed 93: one re-plan came too early, 400); 0: never",
     )
+    replan_inner: bool = field_range(
+        False,
+        help="an inner option called by a running one (call-and-return) counts its own steps against its own "
+        "expected length for options.replan_overrun and replan_again, as the outermost does (20x20 random seed 7: "
+        "inner D6 cycled between two cells to options.max_steps while its caller's next re-plan was 30 steps "
+        "away); false: only the outermost execution's steps re-plan (before session 19)",
+    )
     replan_again: float = field_range(
         1.0,
         ge=0.0,

@@ -861,6 +861,49 @@ def test_an_execution_that_still_overruns_replans_again(replan_again):
     assert at_steps == expected and len(expected) >= 3 and not agent.explorer.stack
 
 
+@pytest.mark.parametrize("replan_inner", [True, False])
+def test_an_inner_option_that_overruns_its_own_length_replans(replan_inner):
+    """g2 calls D1 at x, and D1's policy cycles between x and a neighbour y. With
+    ``options.replan_inner`` the inner frame counts its own steps: re-plans come at D1's schedule
+    R_i, R_i + E_i, ... (R = ⌈3 log V_o(x) / log γ⌉, E = ⌈log V_o(x) / log γ⌉, by hand, with
+    options.overrun_min = 1) as well as at g2's; without, at g2's alone. The re-plan here changes
+    nothing, so the cycle runs to the cap of 400 either way."""
+    world = World.from_map("household_2x2", slip=0.0)
+    agent = learned_agent(world, "random")
+    oc = agent.config.options
+    oc.max_steps, oc.overrun_min, oc.replan_inner = 400, 1, replan_inner
+    outer, door = agent.options.options["g2"], agent.options.options["D1"]
+    x, action, y = next(
+        (int(c), a, int(world.move[c, a]))
+        for c in np.flatnonzero(door.initiation)
+        for a in range(4)
+        if outer.available(int(c))
+        and outer.choice(int(c)) == N_ACTIONS + outer.inner.index("D1")
+        and door.available(int(c))
+        and world.move[c, a] != c
+        and door.available(int(world.move[c, a]))
+        and not door.terminates(int(world.move[c, a]))
+    )
+    door.policy[door.local[x]], door.policy[door.local[y]] = action, int(np.flatnonzero(world.move[y] == x)[0])
+
+    def schedule(option):
+        steps = math.log(float(option.values.rows[option.local[x], 0])) / math.log(0.99)
+        first, every = math.ceil(3.0 * steps), math.ceil(steps)
+        return set(range(first, 400, every))
+
+    assert min(schedule(door)) < min(schedule(outer))  # the inner option overruns its own length first
+    at_steps = []
+    agent.replan = lambda options: at_steps.append(agent.explorer.stack[0].steps)
+    agent.explorer.decide = lambda agent, cell: outer
+    cell = x
+    for _ in range(400):
+        cell = world.step_cell(cell, agent.act(cell), np.random.default_rng(0))
+        agent.steps += 1
+        agent.explorer.after_step(agent, cell)
+    expected = schedule(outer) | (schedule(door) if replan_inner else set())
+    assert at_steps == sorted(expected) and not agent.explorer.stack and agent.capped_steps == 400
+
+
 def test_a_stuck_greedy_plan_lets_the_override_measure_an_area_again(house):
     """g2's area was measured by a trip and still has untried pairs. While pairs are being tried
     for the first time the override leaves it to the greedy plan; after ``options.stall_steps``

@@ -81,26 +81,36 @@ class RandomExplorer:
             choice = self.decide(agent, cell)
             if isinstance(choice, int):
                 return choice
-            oc = agent.config.options
-            expected = expected_steps(choice, cell, agent.config.planning.gamma)
-            self.stack.append(
-                Frame(
-                    choice,
-                    limit=execution_limit(expected, oc.overrun, oc.overrun_min),
-                    replan_at=execution_limit(expected, oc.replan_overrun, oc.overrun_min),
-                    replan_every=execution_limit(expected, oc.replan_again, oc.overrun_min),
-                )
-            )
-        return next_primitive(self.stack, cell, agent.options.options)
+            self.stack.append(self.frame(agent, choice, cell, outermost=True))
+        return next_primitive(self.stack, cell, agent.options.options, lambda option, at: self.frame(agent, option, at))
+
+    @staticmethod
+    def frame(agent: ExplorationAgent, option: Option, cell: int, outermost: bool = False) -> Frame:
+        """A frame for ``option`` started at ``cell``: the execution's own cap (``options.overrun``) if it is
+        the outermost, and the steps at which it re-plans (``options.replan_overrun``, ``replan_again``),
+        all in units of the steps its value expects from ``cell``; an inner one without
+        ``options.replan_inner`` runs on its caller's re-plans alone."""
+        oc = agent.config.options
+        if not (outermost or oc.replan_inner):
+            return Frame(option)
+        expected = expected_steps(option, cell, agent.config.planning.gamma)
+        return Frame(
+            option,
+            limit=execution_limit(expected, oc.overrun, oc.overrun_min) if outermost else math.inf,
+            replan_at=execution_limit(expected, oc.replan_overrun, oc.overrun_min),
+            replan_every=execution_limit(expected, oc.replan_again, oc.overrun_min),
+        )
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
         ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
-        if self.stack and self.stack[0].steps >= self.stack[0].replan_at:
+        overran = [frame for frame in self.stack if frame.steps >= frame.replan_at]
+        if overran:
             # Far longer than its value expects: re-plan what runs on the replay of the steps it took, and again
             # after each options.replan_again x the steps it expects (a re-plan on the first steps of a cycle can keep
-            # it, or mend it and leave the next); without, each time it has run twice as long.
-            outer = self.stack[0]
-            outer.replan_at = outer.steps + outer.replan_every if outer.replan_every < math.inf else 2 * outer.steps
+            # it, or mend it and leave the next); without, each time it has run twice as long. Each frame counts
+            # its own steps: an inner option that cycles overruns its own length long before its caller's.
+            for frame in overran:
+                frame.replan_at = frame.steps + frame.replan_every if frame.replan_every < math.inf else 2 * frame.steps
             agent.replan([frame.option for frame in self.stack])
             ended += end_terminated(self.stack, next_cell)
         capped = 0  # the steps of the outermost execution the cap stopped (it holds the inner ones')

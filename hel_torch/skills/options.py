@@ -488,15 +488,21 @@ def execution_limit(expected: float, overrun: float, fewest: int) -> float:
     return float(max(fewest, math.ceil(overrun * expected)))
 
 
-def next_primitive(stack: list[Frame], cell: int, options: dict[str, Option]) -> int:
+def next_primitive(
+    stack: list[Frame],
+    cell: int,
+    options: dict[str, Option],
+    frame: Callable[[Option, int], Frame] = lambda option, cell: Frame(option),
+) -> int:
     """The primitive the running options take at ``cell``: the innermost option's choice, after
-    pushing any inner option it calls (call-and-return). ``stack`` must not be empty."""
+    pushing any inner option it calls (call-and-return) as ``frame(option, cell)`` says (by default
+    with no re-plan of its own). ``stack`` must not be empty."""
     while True:
         top = stack[-1].option
         choice = top.choice(cell)
         if choice < N_ACTIONS:
             return choice
-        stack.append(Frame(options[top.inner[choice - N_ACTIONS]]))
+        stack.append(frame(options[top.inner[choice - N_ACTIONS]], cell))
 
 
 def pop_terminated(stack: list[Frame], cell: int, max_steps: int) -> list[Frame]:
