@@ -519,27 +519,32 @@ def test_override_never_sends_the_robot_back_to_an_area_it_has_measured(house):
 
 
 # -- the exploration plan's doubt of little-tried pairs (planning.trust_visits) -------------------------
+@pytest.mark.parametrize("doubt_value", ["initial", "reward"])
 @pytest.mark.parametrize("kappa", [0.0, 1.0, 3.0])
-def test_plan_doubts_a_pair_by_its_tries(house, kappa):
+def test_plan_doubts_a_pair_by_its_tries(house, kappa, doubt_value):
     """Q_int(s, a) = r + γ [n/(n+κ) E_P[V(s')] + κ/(n+κ) V_opt] by hand: a cell whose four pairs were
-    tried 0, 1, 2 and 5 times; V is 3 everywhere, so E_P[V] = 3 whatever the model says; V_opt =
-    initial/(1 − γ) = 100 at the defaults. κ = 0 is the model alone: r + 3γ for every pair."""
+    tried 0, 1, 2 and 5 times, with r_int 1 (untried), 0.5, 0.5, 0.2; V is 3 everywhere, so E_P[V] = 3
+    whatever the model says; V_opt = initial/(1 − γ) = 100 at the defaults, or with
+    ``planning.doubt_value=reward`` the pair's own r_int/(1 − γ) (the same for the untried pair).
+    κ = 0 is the model alone: r + 3γ for every pair."""
     config = TrainConfig(agent="surprise")
-    config.planning.trust_visits = kappa
+    config.planning.trust_visits, config.planning.doubt_value = kappa, doubt_value
     agent = ExplorationAgent(config, house)
     cell = house.cell(2, 2)
     agent.tries[cell] = [0, 1, 2, 5]
-    set_r_int(agent, [cell], 0.5)
+    r = np.array([1.0, 0.5, 0.5, 0.2])
     with torch.no_grad():
+        agent.intrinsic.table.rows[cell] = torch.tensor(r, dtype=torch.float32) - agent.intrinsic.table.linear.bias
         agent.values.theta.rows.fill_(3.0)
-    gamma, v_opt = config.planning.gamma, 1.0 / (1.0 - config.planning.gamma)
+    gamma = config.planning.gamma
+    v_opt = (1.0 if doubt_value == "initial" else r) / (1.0 - gamma)
     n = np.array([0.0, 1.0, 2.0, 5.0])
     trust = n / (n + kappa) if kappa else np.ones(4)
-    expected = 0.5 + gamma * (trust * 3.0 + (1.0 - trust) * v_opt)
+    expected = r + gamma * (trust * 3.0 + (1.0 - trust) * v_opt)
     got = agent.q_values(torch.tensor([cell]))[0].numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-5)
     if kappa:
-        assert got[0] == pytest.approx(0.5 + gamma * v_opt) and (np.diff(got) < 0).all()  # untried first
+        assert got[0] == pytest.approx(1.0 / (1.0 - gamma)) and (np.diff(got) < 0).all()  # untried first
 
 
 @pytest.mark.parametrize("backup", [True, False])
