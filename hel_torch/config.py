@@ -286,11 +286,13 @@ class OptionsConfig:
         "seed 46: 800 steps cut by options.max_steps; count_hel seed 93: one re-plan came too early, 400); 0: never",
     )
     replan_inner: bool = field_range(
-        False,
+        True,
         help="an inner option called by a running one (call-and-return) counts its own steps against its own "
         "expected length for options.replan_overrun and replan_again, as the outermost does (20x20 random seed 7: "
         "inner D6 cycled between two cells to options.max_steps while its caller's next re-plan was 30 steps "
-        "away); false: only the outermost execution's steps re-plan (before session 19)",
+        "away; with it, no capped step). Household 10x10, 25 seeds: Surprise-HEL's KL level (-0.001 [-0.005, "
+        "+0.005] at 20k, 12 seeds changed), random's -0.086 [-0.212, +0.035]; false: only the outermost "
+        "execution's steps re-plan (before session 19)",
     )
     replan_again: float = field_range(
         1.0,
