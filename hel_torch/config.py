@@ -12,7 +12,7 @@ from typing import Literal, get_args
 
 from hel_torch.configtools import field_range
 
-# The explorers (hel_torch.explorers.agent.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
+# The explorers (hel_torch.explorers.explorer.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
 Explorer = Literal["surprise_hel", "surprise_options", "surprise", "count_hel", "ex2", "count", "random", "oracle"]
 EXPLORER_NAMES = list(get_args(Explorer))
 

@@ -12,8 +12,8 @@ from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.envs.world import World
 from hel_torch.experiments.train import Trainer
-from hel_torch.explorers.agent import EXPLORERS, GreedyExplorer, HierarchicalExplorer, RandomExplorer
 from hel_torch.explorers.bonuses import CountBonus, Ex2Bonus
+from hel_torch.explorers.explorer import EXPLORERS, GreedyExplorer, HierarchicalExplorer, RandomExplorer
 from hel_torch.learning.features import CompactFeatures, OneHotFeatures
 from hel_torch.learning.replay import ReplayBuffer
 

@@ -12,8 +12,9 @@ from hel_torch.config import TrainConfig
 from hel_torch.envs import World
 from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.option_check import check_option, live_states
-from hel_torch.explorers.agent import EXPLORERS, ExplorationAgent, HierarchicalExplorer
+from hel_torch.explorers.agent import ExplorationAgent
 from hel_torch.explorers.bonuses import CountBonus
+from hel_torch.explorers.explorer import EXPLORERS, HierarchicalExplorer
 from hel_torch.learning.features import OneHotFeatures
 from hel_torch.learning.intrinsic_reward import IntrinsicReward
 from hel_torch.learning.transition_model import TransitionModel

@@ -69,5 +69,5 @@ def test_the_import_reader_sees_top_level_and_lazy_imports():
     """Else every rule above would hold vacuously: the agent's imports at the top of the module and
     preflight's inside a function are both found."""
     assert "hel_torch.skills.options" in imports_of(PACKAGE / "explorers" / "agent.py")
-    assert "hel_torch.explorers.agent" in imports_of(PACKAGE / "experiments" / "preflight.py")  # lazy
+    assert "hel_torch.explorers.explorer" in imports_of(PACKAGE / "experiments" / "preflight.py")  # lazy
     assert "hel_torch.experiments" in imports_of(PACKAGE / "experiments" / "report.py")  # from a package import

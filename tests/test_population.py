@@ -18,7 +18,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.experiments.sweep import SweepConfig, batches, execute, plan_runs
 from hel_torch.experiments.train import Trainer, batch_of_trainers, take_steps_together
-from hel_torch.explorers.agent import Population
+from hel_torch.explorers.population import Population
 from hel_torch.skills.options import update_together
 
 ROOT = Path(__file__).resolve().parents[1]

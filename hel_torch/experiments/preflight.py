@@ -53,7 +53,7 @@ class Part:
 
 def run_parts(config: TrainConfig, world: World) -> list[Part]:
     """The large allocations of a run of ``config`` on ``world``, at their peak over the run."""
-    from hel_torch.explorers.agent import EXPLORERS
+    from hel_torch.explorers.explorer import EXPLORERS
     from hel_torch.skills.options import initiation_set
 
     n = world.n_cells

@@ -14,7 +14,7 @@ its directory (``sweep.lock``): a second ``hel-sweep`` on it is refused instead 
 runs at once.
 
 Batches (``sweep.batch`` = B > 1, the batched engine): up to B runs of one explorer on one domain
-step together as one :class:`~hel_torch.explorers.agent.Population`, one task in one process, each
+step together as one :class:`~hel_torch.explorers.population.Population`, one task in one process, each
 still writing its own run directory; their numbers are those of the runs on their own (bitwise:
 tests/test_population.py). A killed batch resumes from its members' checkpoints; members whose last
 checkpoints are of different steps go on as separate batches.

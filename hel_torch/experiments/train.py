@@ -55,7 +55,8 @@ from hel_torch.experiments.runfiles import (
     read_map_digest,
     write_checked,
 )
-from hel_torch.explorers.agent import ExplorationAgent, Population
+from hel_torch.explorers.agent import ExplorationAgent
+from hel_torch.explorers.population import Population
 from hel_torch.learning.evaluation import ModelEvaluator
 
 EVENTS_GLOB = "events.out.tfevents.*"
@@ -323,7 +324,7 @@ class Trainer:
 
 def batch_of_trainers(configs: list[TrainConfig], run_dirs: list[Path | None]) -> list[Trainer]:
     """The runs of ``configs`` (which differ in ``seed`` and ``run.*`` only) as members of one
-    :class:`~hel_torch.explorers.agent.Population`: each with its own env, run directory and files,
+    :class:`~hel_torch.explorers.population.Population`: each with its own env, run directory and files,
     all learning in one batched computation per step (:func:`train_together`)."""
     envs = [make_env(config) for config in configs]
     world = envs[0].unwrapped.world

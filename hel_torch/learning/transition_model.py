@@ -13,7 +13,7 @@ is its values on the support plus a uniform remainder. :meth:`next_values` uses 
 E_P[V(s')] exactly in O(|support|) per pair instead of O(n_cells), which is what makes planning
 over every replayed state cheap.
 
-**Members** (the population engine, :class:`~hel_torch.explorers.agent.Population`): with one-hot
+**Members** (the population engine, :class:`~hel_torch.explorers.population.Population`): with one-hot
 features, ``members`` = B models of B runs are one table whose rows are indexed by *global*
 cells, g = b · n_cells + s for cell s of member b; next cells stay each member's own. Every method
 takes global cells (for one member they are the cells themselves), so one call learns or reads

@@ -23,7 +23,7 @@ from hel_torch.envs import world_name
 from hel_torch.experiments.runfiles import CONFIG as CONFIG_FILE
 from hel_torch.experiments.runfiles import FINAL_METRICS as FINAL_METRICS_FILE
 from hel_torch.experiments.runfiles import read_final_metrics, read_map_digest
-from hel_torch.explorers.agent import EXPLORERS
+from hel_torch.explorers.explorer import EXPLORERS
 
 EVENTS_GLOB = "events.out.tfevents.*"
 
