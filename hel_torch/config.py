@@ -86,7 +86,8 @@ class PlanningConfig:
         help="what the plan gives the share κ/(n + κ) of a pair's next state it doubts: initial: V_opt = "
         "initial/(1-γ), the value of θ_int^0 (any pair's doubt outweighs rewards <= 1 by up to 100x late in a run); "
         "reward: the pair's own r_int forever, r_int(s, a)/(1-γ) (the same V_opt for an untried pair; a pair the "
-        "model knows doubts in proportion to what r_int says it still has to learn)",
+        "model knows doubts in proportion to what r_int says it still has to learn; household 10x10, 25 seeds paired: "
+        "Surprise-HEL's KL +0.65 at 10k and +0.10 at 20k, count's -0.16 at 10k and +0.019 at 20k, so not the default)",
     )
     decision_backup: bool = field_range(
         True,
