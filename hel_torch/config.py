@@ -207,6 +207,15 @@ class OptionsConfig:
         "replay's own frequencies; a doubt compounds along a route: with 1 the options of a 50k-step run took a "
         "median 11 percent more steps than the optimal ones, against 2.7 with 0)",
     )
+    hope_visits: float = field_range(
+        0.0,
+        ge=0.0,
+        help="κ_h: with options.untried_hope, a primitive tried n times at a state of I^o also hopes, with the weight "
+        "κ_h/(n + κ_h): its value is Q + κ_h/(n + κ_h) max(0, hope - Q), Q its backup in the replayed frequencies "
+        "(household 10x10 Surprise-HEL seed 4: doorway D7's one try of the direct move slipped, and its policy cycled "
+        "between two cells hoping for a slip for 90 steps, re-plans included: they add data on the cycle, never on "
+        "the direct move); 0: only untried pairs hope (before session 19)",
+    )
     untried_hope: float = field_range(
         0.9,
         ge=0.0,

@@ -144,6 +144,7 @@ class Hope:
 
     untried: torch.Tensor  # [S, 4] bool: n(s, a) = 0
     seen: torch.Tensor  # [S, K] local cells seen one step from s, -1 padding
+    weight: torch.Tensor | None = None  # [S, 4] κ_h/(n + κ_h) with options.hope_visits κ_h > 0; None: untried only
 
 
 def _acting_transitions(option: Option, counts: Counts) -> Counts:
@@ -158,25 +159,29 @@ def _acting_transitions(option: Option, counts: Counts) -> Counts:
     return row[keep], a[keep], local_next[keep], n[keep]
 
 
-def _hope(option: Option, tries: np.ndarray, counts: Counts) -> Hope:
+def _hope(option: Option, tries: np.ndarray, counts: Counts, hope_visits: float = 0.0) -> Hope:
     """The option's :class:`Hope` from the agent's ``tries`` and the replay's distinct transitions
-    (cells outside L^o are not counted: the option ends there with value 0)."""
+    (cells outside L^o are not counted: the option ends there with value 0); with ``hope_visits``
+    κ_h > 0 each pair also hopes with the weight κ_h/(n + κ_h) of its n tries."""
     row, _, local_next, _ = _acting_transitions(option, counts)
     r, nxt = np.divmod(np.unique(row * option.size + local_next), option.size)  # distinct, by row
     width = max(int(np.bincount(r, minlength=1).max()), 1)
     seen = np.full((len(option.states), width), -1, dtype=np.int64)
     seen[r, np.arange(len(r)) - np.searchsorted(r, r)] = nxt
-    untried = tries[option.cells[option.states.numpy()]] == 0
-    return Hope(torch.from_numpy(untried), torch.from_numpy(seen))
+    n = tries[option.cells[option.states.numpy()]]
+    weight = torch.from_numpy(hope_visits / (n + hope_visits)).float() if hope_visits > 0 else None
+    return Hope(torch.from_numpy(n == 0), torch.from_numpy(seen), weight)
 
 
-def _stack_hopes(hopes: list[Hope | None]) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """The hopes of a group's options stacked: ``[M, S, 4]`` untried, ``[M, S, K]`` seen cells; None when off."""
+def _stack_hopes(hopes: list[Hope | None]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None:
+    """The hopes of a group's options stacked: ``[M, S, 4]`` untried, ``[M, S, K]`` seen cells, ``[M, S, 4]``
+    weights (None: untried only); None when off."""
     if not hopes or hopes[0] is None:
         return None
     k = max(h.seen.shape[1] for h in hopes)
     seen = torch.stack([nn.functional.pad(h.seen, (0, k - h.seen.shape[1]), value=-1) for h in hopes])
-    return torch.stack([h.untried for h in hopes]), seen
+    weight = None if hopes[0].weight is None else torch.stack([h.weight for h in hopes])
+    return torch.stack([h.untried for h in hopes]), seen, weight
 
 
 def _stack(choices: list[Successors]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -572,6 +577,7 @@ class OptionSet:
         call_within: float = OptionsConfig.call_within,
         features: str = "onehot",
         untried_hope: float = OptionsConfig.untried_hope,
+        hope_visits: float = OptionsConfig.hope_visits,
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
@@ -591,6 +597,7 @@ class OptionSet:
         self.features = features  # φ of the options' local cells (model.features)
         self.call_within = call_within
         self.untried_hope = untried_hope
+        self.hope_visits = hope_visits
         self.options: dict[str, Option] = {}
         self._available: dict[int, list[Option]] = {}  # cell -> options that may start there, until they change
         self._rows: dict[int, OptionRows] = {}  # cell -> what a decision there reads of them, until they change
@@ -603,7 +610,7 @@ class OptionSet:
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
-            features, c.untried_hope,
+            features, c.untried_hope, c.hope_visits,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -710,7 +717,7 @@ class OptionSet:
         planned = primitives if tries is None else self._doubted(option, primitives, tries)
         hope = None
         if self.untried_hope > 0 and tries is not None and counts is not None:
-            hope = _hope(option, tries, counts)
+            hope = _hope(option, tries, counts, self.hope_visits)
         return planned + inner, primitives + inner, usable, hope
 
     def _doubted(self, option: Option, primitives: list[Successors], tries: np.ndarray) -> list[Successors]:
@@ -779,7 +786,9 @@ class OptionSet:
 
         With ``untried_hope`` h > 0, a primitive never taken at an acting state s is worth at least
         h·γ·max V_o(s') over the cells s' seen one step from s (:class:`Hope`): a floor on what the
-        model says of it (an untrained one-hot pair: almost nothing; a model that knows it, more)."""
+        model says of it (an untrained one-hot pair: almost nothing; a model that knows it, more).
+        With ``hope_visits`` κ_h > 0 a primitive tried n times is worth Q + κ_h/(n + κ_h)·max(0, hope − Q)
+        (Q its backup in the replayed frequencies): one slipped try does not make a move worthless."""
         states = group.states
         entries, available = _choice_entries(choices, group.size)
         hoped, worth = _stack_hopes(hopes), self.untried_hope * self.gamma
@@ -788,11 +797,14 @@ class OptionSet:
             values = group.value_table()
             q = _choice_values(values, entries, available)  # [M, S, C]
             if hoped is not None:
-                untried, seen = hoped
+                untried, seen, weight = hoped
                 seen_values = values.gather(1, seen.clamp(min=0).flatten(1)).view(seen.shape)
                 best_seen = seen_values.masked_fill(seen < 0, 0.0).amax(2)  # [M, S]; V_o >= 0
                 hoped_q = torch.maximum(q[..., :N_ACTIONS], (worth * best_seen)[..., None])
-                q[..., :N_ACTIONS] = torch.where(untried, hoped_q, q[..., :N_ACTIONS])
+                if weight is None:
+                    q[..., :N_ACTIONS] = torch.where(untried, hoped_q, q[..., :N_ACTIONS])
+                else:  # a pair tried n times hopes with the weight κ_h/(n + κ_h) (1 untried: the floor above)
+                    q[..., :N_ACTIONS] += weight * (hoped_q - q[..., :N_ACTIONS])
             delta = q.max(2).values - values[:, states]
             largest = delta.abs().amax(1)
             done = going & ((largest <= self.value_tolerance) | (sweep == self.iterations))
