@@ -337,6 +337,45 @@ def test_an_untried_move_is_hoped_to_lead_where_the_state_was_seen_to_lead(hope)
     assert p_goal == pytest.approx(gamma / 4 if not hope else 0.0, abs=0.02)
 
 
+@pytest.mark.parametrize("kappa", [0.0, 1.0])
+def test_a_move_tried_once_keeps_part_of_the_hope(kappa):
+    """options.hope_visits κ_h by hand, on the room of the test above (G at (4, 6), γ = 0.99, h = 0.9):
+    at a = (3, 6), right above G, every move was tried: down, the direct move, once, and it slipped to
+    d = (3, 5); up once, to c = (2, 6); right once, to e = (3, 7); left 4 times, 3 to d and once, a slip,
+    into G. Nothing was tried at c, d, e (V ≈ 0 there). With κ_h = 0 no pair is untried, so nothing
+    hopes: V(a) = γ(¾V(d) + ¼) ≈ γ/4 and the policy waits for left's slip. With κ_h = 1 a move tried n
+    times is worth Q + 1/(n + 1)·max(0, hγ − Q) (G was seen from a): each of the three tried once
+    ≈ ½hγ, left γ/4 + ⅕(hγ − γ/4); so V(a) ≈ ½hγ and the policy tries a move it has tried once."""
+    from hel_torch.envs import parse_map
+
+    rows = ["S" + "." * 11] + ["." * 12] * 2 + ["." * 5 + "1" + "." * 6] + ["." * 12] * 4
+    text = "\n".join(["#" * 14, *(f"#{row}#" for row in rows), "#" * 14]) + "\n\n1 goal g1\n"
+    world = World(parse_map(text, name="open.txt"))
+    gamma, hope = 0.99, 0.9
+    goal, a = world.subgoals["g1"], world.cell(3, 6)
+    c, d, e = world.cell(2, 6), world.cell(3, 5), world.cell(3, 7)
+    assert world.move[a, 1] == goal and world.move[a, 2] == d
+    cells = np.array([a] * 7)
+    actions = np.array([1, 0, 3, 2, 2, 2, 2])
+    next_cells = np.array([d, c, e, d, d, d, goal])
+    tries = np.zeros((world.n_cells, 4), dtype=np.int64)
+    np.add.at(tries, (cells, actions), 1)
+    config = OptionsConfig(radius=2, iterations=500, model_iterations=2000, value_tolerance=1e-9,
+                           model_tolerance=1e-9, untried_hope=hope, hope_visits=kappa)  # fmt: skip
+    options = OptionSet.from_config(world, config, gamma)
+    options.discover(goal)
+    option = options.options["g1"]
+    model = TransitionModel(OneHotFeatures(world.n_cells), world.n_cells, 4, lr=1.0)  # untrained: uniform
+    options.update(model, tries=tries, transitions=(cells, actions, next_cells))
+    value = option.value_table()[option.local[a]].item()
+    if kappa:
+        assert value == pytest.approx(hope * gamma / 2, abs=0.02)
+        assert option.policy[option.local[a]] in (0, 1, 3)  # one of the moves tried once
+    else:
+        assert value == pytest.approx(gamma / 4, abs=0.02)
+        assert option.policy[option.local[a]] == 2  # waits for left's slip
+
+
 def test_the_hope_never_lowers_what_the_model_knows():
     """The hope is a floor, not a replacement: on household 2x2 with the exact model, no pair tried and
     an empty replay (nothing seen from anywhere, so every hope is 0), every option's values and policy
