@@ -214,7 +214,9 @@ class OptionsConfig:
         "κ_h/(n + κ_h): its value is Q + κ_h/(n + κ_h) max(0, hope - Q), Q its backup in the replayed frequencies "
         "(household 10x10 Surprise-HEL seed 4: doorway D7's one try of the direct move slipped, and its policy cycled "
         "between two cells hoping for a slip for 90 steps, re-plans included: they add data on the cycle, never on "
-        "the direct move); 0: only untried pairs hope (before session 19)",
+        "the direct move); 0: only untried pairs hope (the default). κ_h = 1 on household 10x10, 25 seeds paired: "
+        "Surprise-HEL's KL level (-0.028 [-0.058, -0.004] at 3k, +0.000 [-0.007, +0.008] at 20k), random's -0.078 "
+        "[-0.154, -0.017] at 20k: not adopted on that evidence",
     )
     untried_hope: float = field_range(
         0.9,
