@@ -33,15 +33,15 @@ def make_agent(world: World, explorer: str = "surprise_hel", **options) -> Explo
     return ExplorationAgent(config, world)
 
 
-def set_r_int(agent: ExplorationAgent, cells, value: float) -> None:
-    """Make the exploration reward read ``value`` at ``cells``: r_int's one-hot table holds offsets
-    from its bias; the count bonus β/√n needs n = (β/value)² visits."""
+def set_r_int(agent: ExplorationAgent, cells, value: float | np.ndarray) -> None:
+    """Make the exploration reward read ``value`` at ``cells`` (one value, or one per action): r_int's
+    one-hot table holds offsets from its bias; the count bonus β/√n needs n = (β/value)² visits."""
     reward = agent.intrinsic
     if isinstance(reward, CountBonus):
         reward.counts[cells] = round((reward.beta / value) ** 2)
         return
     with torch.no_grad():
-        reward.table.rows[cells] = value - reward.table.linear.bias
+        reward.table.rows[cells] = torch.as_tensor(value, dtype=torch.float32) - reward.table.linear.bias
 
 
 # -- r_int: the two readings of Eqs. 9–11 by hand -------------------------------------------------------
@@ -534,8 +534,8 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa, doubt_value):
     cell = house.cell(2, 2)
     agent.tries[cell] = [0, 1, 2, 5]
     r = np.array([1.0, 0.5, 0.5, 0.2])
+    set_r_int(agent, [cell], r)
     with torch.no_grad():
-        agent.intrinsic.table.rows[cell] = torch.tensor(r, dtype=torch.float32) - agent.intrinsic.table.linear.bias
         agent.values.theta.rows.fill_(3.0)
     gamma = config.planning.gamma
     v_opt = (1.0 if doubt_value == "initial" else r) / (1.0 - gamma)

@@ -461,9 +461,10 @@ class Option:
 class Frame:
     """One running option on an execution stack and the primitive steps it has taken; the
     outermost frame also holds the execution's own cap (:func:`execution_limit`; the caller's
-    ``max_steps`` caps it too), the step at which its options are next re-planned (``replan_at``,
+    ``max_steps`` caps it too). Each frame (the outermost only, without ``options.replan_inner``)
+    holds the step at which the options of the stack are next re-planned (``replan_at``,
     ``options.replan_overrun``) and the steps between later re-plans (``replan_every``,
-    ``options.replan_again``; inf: twice the steps each time)."""
+    ``options.replan_again``; inf: twice the steps each time), counted in its own steps."""
 
     option: Option
     steps: int = 0
