@@ -47,14 +47,20 @@ class IntrinsicConfig:
     threshold: float = field_range(0.1, gt=0.0, lt=1.0, help="r_int below which α shrinks (Eq. 11)")
     shrink: float = field_range(0.5, gt=0.0, lt=1.0, help="largest fraction of r_int one update may remove")
     floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read")
-    rule: Literal["paper", "visits", "root", "expected"] = field_range(
+    rule: Literal["paper", "visits", "root", "expected", "unseen"] = field_range(
         "expected",
         help="expected (session 18): Eq. 6 estimated from the pair's experience, the expected KL(Q||P) a model "
         "learned from its k visits keeps, (distinct next states seen) / (2k) (household 10x10, 100 seeds paired "
         "against visits: 0.07-0.10 nats lower from 7k to 12k steps, level from 16k); paper: Eq. 10 with Eq. 11's "
         "alpha (r_int stops falling once m -> 1); visits (sessions 4-17): also r_int <- (1 - decay) r_int at every "
         "visit, so it keeps falling where the model is right; root: the k-th visit keeps sqrt(k/(k+1)) of r_int "
-        "instead, so r_int falls as 1/sqrt(visits)",
+        "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
+        "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support)",
+    )
+    support: Literal["pooled", "pair"] = field_range(
+        "pooled",
+        help="K of rule=unseen, the next states a pair can have: pooled, the most distinct next states any pair of "
+        "the run has shown; pair, one more than the pair itself has shown",
     )
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"

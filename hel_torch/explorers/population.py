@@ -66,6 +66,8 @@ class Population:
         # The distinct next states seen from each global pair (g·A + a), −1 padded, and how often each.
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
+        # The most distinct next states any pair of each member has shown: K of intrinsic.rule=unseen (pooled).
+        self.most_outcomes = np.ones(b, dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
         if members is None:
@@ -83,7 +85,7 @@ class Population:
             ic = self.config.intrinsic
             return IntrinsicReward(
                 self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, ic.decay,
-                members=b, rule=ic.rule,
+                members=b, rule=ic.rule, support=ic.support,
             )  # fmt: skip
         if kind == "count":
             return CountBonus(b * n, N_ACTIONS, self.config.count.beta)
@@ -293,7 +295,13 @@ class Population:
                 at = torch.from_numpy(cells_g), torch.from_numpy(actions)
                 log_m = self.model.log_masses(*at, torch.from_numpy(seen)).double().numpy()
             visits = self.tries[rows, cells, actions] + 1  # this visit included
-            self.reward.update_many(cells_g, actions, log_m, visits, (seen >= 0).sum(1))
+            outcomes = (seen >= 0).sum(1)
+            grew = np.flatnonzero(outcomes > self.most_outcomes)
+            self.most_outcomes[grew] = outcomes[grew]
+            self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes)
+            if self.reward.rule == "unseen" and self.reward.support == "pooled":
+                for b in grew.tolist():  # K grew: every pair of the member is worth less
+                    self._reset_unseen(b, cells[b], actions[b])
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
         self.visits[rows, next_cells] += 1
@@ -332,6 +340,17 @@ class Population:
             [m.options for m in chosen], [m.model for m in chosen], [m.tries for m in chosen],
             [m.replay.transitions() for m in chosen], only,
         )  # fmt: skip
+
+    def _reset_unseen(self, index: int, cell: int, action: int) -> None:
+        """r_int of every pair member ``index`` has tried but (``cell``, ``action``), set anew after its K of
+        ``intrinsic.rule=unseen`` grew (its tries do not count this step's yet)."""
+        n = self.world.n_cells
+        tried = self.tries[index] > 0
+        tried[cell, action] = False
+        s, a = np.nonzero(tried)
+        outcomes = (self.seen_cells[(index * n + s) * N_ACTIONS + a] >= 0).sum(1)
+        support = np.full(len(s), self.most_outcomes[index])
+        self.reward.update_many(index * n + s, a, np.zeros(len(s)), self.tries[index][s, a], outcomes, support)
 
     def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Count s' as seen from each (distinct) global pair."""
@@ -385,6 +404,7 @@ class Population:
             pair = rows.start + s * N_ACTIONS + a
             self.seen_cells[pair, : len(nexts)] = list(nexts)
             self.seen_counts[pair, : len(nexts)] = list(nexts.values())
+        self.most_outcomes[index] = max(1, max(map(len, seen.values()), default=0))
 
     @torch.no_grad()
     def plan(self, cells: np.ndarray) -> None:

@@ -52,7 +52,20 @@ The readings (``intrinsic.rule``):
 
   It falls as 1/k where the outcomes agree and stays higher where they differ (a slippery pair
   needs more samples for the same error); it is not monotone: an outcome seen for the first time
-  after many visits raises it (the pair was less known than it looked). log m is not used.
+  after many visits raises it (the pair was less known than it looked). log m is not used;
+* ``unseen``: Eq. 6 where the surprise of a pair comes from: late in a run almost all of the
+  KL(Q‖P) left sits on next states the pair has never shown, where the model has next to no mass
+  (household 10x10, Surprise-HEL at 20k steps: 94% of it on the 81% of pairs with such an outcome;
+  a pair tried 5 times that showed one next state carries 1.69 nats, two 0.93, three 0.41). So
+  r_int is the chance that the next visit shows one, under a uniform Dirichlet prior over the K
+  next states a pair can have (Laplace's rule): with k̂ of them seen in k visits,
+
+      r_int(s, a) = min(initial, (K − k̂(s, a)) / (k(s, a) + K))      (Eq. 6, unseen)
+
+  K (``intrinsic.support``): ``pooled``, the most distinct next states any pair of the run has
+  shown so far (the world's slip is the same everywhere; when it grows, every pair's r_int is
+  set again), or ``pair``, k̂ + 1 as ``expected`` estimates it (r_int = 1/(k + k̂ + 1)). Unlike
+  ``expected``, a pair that has shown more next states is worth less: it has fewer left to show.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
@@ -68,7 +81,7 @@ from torch import nn
 
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
-RULES = ("paper", "visits", "root", "expected")  # intrinsic.rule (module docstring)
+RULES = ("paper", "visits", "root", "expected", "unseen")  # intrinsic.rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -100,6 +113,7 @@ class IntrinsicReward(nn.Module):
         decay: float = 0.0,
         members: int = 1,
         rule: str = "visits",
+        support: str = "pooled",
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -110,6 +124,9 @@ class IntrinsicReward(nn.Module):
         if rule not in RULES:
             raise ValueError(f"intrinsic.rule must be one of {', '.join(RULES)}, got {rule!r}")
         self.rule = rule  # module docstring; ``paper`` is ``visits`` with δ = 0
+        if support not in ("pooled", "pair"):
+            raise ValueError(f"intrinsic.support must be pooled or pair, got {support!r}")
+        self.support = support  # K of the ``unseen`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
@@ -118,7 +135,7 @@ class IntrinsicReward(nn.Module):
         if self.features is features:
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
-                              self.floor, self.decay, rule=self.rule)  # fmt: skip
+                              self.floor, self.decay, rule=self.rule, support=self.support)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -139,17 +156,30 @@ class IntrinsicReward(nn.Module):
 
     @property
     def needs_masses(self) -> bool:
-        """Whether the rule reads Eq. 10's log m (every rule but ``expected``)."""
-        return self.rule != "expected"
+        """Whether the rule reads Eq. 10's log m (every rule but ``expected`` and ``unseen``)."""
+        return self.rule not in ("expected", "unseen")
+
+    @property
+    def sets_values(self) -> bool:
+        """Whether the rule sets r_int from the pair's counts (``expected``, ``unseen``) instead of stepping it."""
+        return self.rule in ("expected", "unseen")
 
     def update(
-        self, cell: int, action: int, log_m: float = 0.0, visits: int | None = None, outcomes: int | None = None
+        self,
+        cell: int,
+        action: int,
+        log_m: float = 0.0,
+        visits: int | None = None,
+        outcomes: int | None = None,
+        support: int | None = None,
     ) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; ``outcomes``: the
-        distinct next states seen from it, this one's included); returns (new r_int(s, a), α used)."""
+        distinct next states seen from it, this one's included; ``support``: K of ``unseen`` with
+        ``support=pooled``); returns (new r_int(s, a), α used)."""
         k = None if visits is None else np.array([visits])
         seen = None if outcomes is None else np.array([outcomes])
-        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen)
+        pooled = None if support is None else np.array([support])
+        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen, pooled)
         return float(new[0]), float(alpha[0])
 
     def update_many(
@@ -159,15 +189,19 @@ class IntrinsicReward(nn.Module):
         log_m: np.ndarray,
         visits: np.ndarray | None = None,
         outcomes: np.ndarray | None = None,
+        support: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
-        the α used (0 for ``expected``), float64 arrays. ``visits``: how often each pair has been
-        visited, this visit included (k ≥ 1; the ``root`` and ``expected`` rules); ``outcomes``: the
-        distinct next states seen from each, this visit's included (``expected``)."""
-        if self.rule in ("root", "expected") and visits is None:
+        the α used (0 for ``expected`` and ``unseen``), float64 arrays. ``visits``: how often each pair
+        has been visited, this visit included (k ≥ 1; the ``root``, ``expected`` and ``unseen`` rules);
+        ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
+        ``unseen``); ``support``: K of each pair's run (``unseen`` with ``support=pooled``)."""
+        if self.rule in ("root", "expected", "unseen") and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
-        if self.rule == "expected" and outcomes is None:
-            raise ValueError("intrinsic.rule=expected needs each pair's count of distinct next states")
+        if self.sets_values and outcomes is None:
+            raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
+        if self.rule == "unseen" and self.support == "pooled" and support is None:
+            raise ValueError("intrinsic.rule=unseen with support=pooled needs the most distinct next states of a pair")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
             rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
@@ -179,12 +213,16 @@ class IntrinsicReward(nn.Module):
         if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k)
             a = np.zeros(len(r))
             new = np.clip(outcomes / (2.0 * visits), self.floor, self.initial)
+        elif self.rule == "unseen":  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
+            a = np.zeros(len(r))
+            k_support = outcomes + 1 if self.support == "pair" else np.maximum(support, outcomes)
+            new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
             step = (1.0 - decay) * (r + a * log_m) - r
             new = np.minimum(r, np.maximum(r + step, self.floor))
-        if self.features.one_hot and self.rule == "expected":  # φ(s) = e_s: the table holds the estimate
+        if self.features.one_hot and self.sets_values:  # φ(s) = e_s: the table holds the estimate
             rows[cells, actions] = (new - bias[actions]).astype(np.float32)
         elif self.features.one_hot:
             # φ(s) = e_s: stepped, not set (distinct pairs). The table stores r_int − bias in float32: a value set
