@@ -132,6 +132,47 @@ def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-6)
 
 
+def test_unseen_rule_by_hand():
+    """r_int = min(initial, (K − k̂) / (k + K)): with K = 3 (pooled) one visit, one outcome: 2/4; five visits, one
+    outcome: 2/8, two: 1/8; every outcome seen: the floor. With K = k̂ + 1 (pair): 1/(k + k̂ + 1)."""
+    pooled = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pooled")
+    assert pooled.update(0, 1, visits=1, outcomes=1, support=3) == (0.5, 0.0)
+    assert pooled.update(0, 1, visits=5, outcomes=1, support=3)[0] == pytest.approx(0.25)
+    assert pooled.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(0.125)
+    assert pooled.update(0, 1, visits=6, outcomes=3, support=3)[0] == pytest.approx(pooled.floor)
+    assert pooled.update(1, 0, visits=2, outcomes=4, support=3)[0] == pytest.approx(pooled.floor)  # K is at least k̂
+    assert float(pooled(torch.tensor([0]))[0, 1]) == pytest.approx(pooled.floor, rel=0.02)  # float32 storage
+    with pytest.raises(ValueError, match="most distinct next states"):
+        pooled.update(0, 0, visits=1, outcomes=1)
+    pair = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pair")
+    assert pair.update(0, 1, visits=1, outcomes=1)[0] == pytest.approx(1 / 3)
+    assert pair.update(0, 1, visits=5, outcomes=2)[0] == pytest.approx(1 / 8)
+    assert pair.update(2, 2, visits=9, outcomes=3)[0] == pytest.approx(1 / 13)
+    with pytest.raises(ValueError, match="support must be pooled or pair"):
+        IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
+
+
+@pytest.mark.parametrize("support", ["pooled", "pair"])
+def test_unseen_rule_in_a_run_is_the_chance_of_a_new_next_state(house, support):
+    """In a run every tried pair's r_int is (K − k̂)/(k + K), k and k̂ counted here from the replay, K the most
+    distinct next states of any pair (pooled: set again at every pair when it grows) or k̂ + 1."""
+    config = TrainConfig(agent="surprise", seed=5)
+    config.intrinsic.rule, config.intrinsic.support = "unseen", support
+    agent = ExplorationAgent(config, house)
+    walk_at_random(agent, house, 800, seed=1)
+    cells, actions, next_cells = agent.replay.transitions()
+    tries = np.zeros((house.n_cells, 4))
+    np.add.at(tries, (cells, actions), 1)
+    distinct = np.zeros((house.n_cells, 4))
+    pairs = np.unique(np.stack([cells, actions, next_cells]), axis=1)
+    np.add.at(distinct, (pairs[0], pairs[1]), 1)
+    k_support = distinct.max() if support == "pooled" else distinct + 1
+    assert distinct.max() >= 3 and (distinct == 1).sum() > 20
+    unseen = np.maximum((k_support - distinct) / np.maximum(tries + k_support, 1), config.intrinsic.floor)
+    expected = np.where(tries > 0, np.minimum(1.0, unseen), 1.0)
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
+
+
 def test_paper_rule_stops_falling_where_the_model_is_right():
     reward = IntrinsicReward(OneHotFeatures(3), 4)  # δ = 0: Eq. 10 to the letter
     first, _ = reward.update(0, 0, math.log(0.5))
