@@ -57,10 +57,10 @@ class IntrinsicConfig:
         "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
         "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support)",
     )
-    support: Literal["pooled", "pair"] = field_range(
-        "pooled",
-        help="K of rule=unseen, the next states a pair can have: pooled, the most distinct next states any pair of "
-        "the run has shown; pair, one more than the pair itself has shown",
+    support: Literal["pair", "pooled"] = field_range(
+        "pair",
+        help="K of rules expected and unseen, the next states a pair can have: pair, one more than the pair itself "
+        "has shown; pooled, the most distinct next states any pair of the run has shown",
     )
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"

@@ -113,6 +113,10 @@ def test_expected_rule_by_hand():
     assert float(reward(torch.tensor([1])).min()) == 1
     with pytest.raises(ValueError, match="distinct next states"):
         reward.update(0, 0, visits=1)
+    pooled = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled")  # (K − 1) / (2k), K = 3
+    assert pooled.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(0.25)
+    assert pooled.update(0, 2, visits=4, outcomes=3, support=3)[0] == pytest.approx(0.25)
+    assert pooled.update(1, 2, visits=1, outcomes=2, support=3)[0] == 1.0
 
 
 def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):
@@ -148,16 +152,17 @@ def test_unseen_rule_by_hand():
     assert pair.update(0, 1, visits=1, outcomes=1)[0] == pytest.approx(1 / 3)
     assert pair.update(0, 1, visits=5, outcomes=2)[0] == pytest.approx(1 / 8)
     assert pair.update(2, 2, visits=9, outcomes=3)[0] == pytest.approx(1 / 13)
-    with pytest.raises(ValueError, match="support must be pooled or pair"):
+    with pytest.raises(ValueError, match="support must be pair or pooled"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
 
 
-@pytest.mark.parametrize("support", ["pooled", "pair"])
-def test_unseen_rule_in_a_run_is_the_chance_of_a_new_next_state(house, support):
-    """In a run every tried pair's r_int is (K − k̂)/(k + K), k and k̂ counted here from the replay, K the most
-    distinct next states of any pair (pooled: set again at every pair when it grows) or k̂ + 1."""
+@pytest.mark.parametrize(("rule", "support"), [("unseen", "pooled"), ("unseen", "pair"), ("expected", "pooled")])
+def test_rules_by_counts_in_a_run(house, rule, support):
+    """In a run every tried pair's r_int is (K − k̂)/(k + K) (unseen) or (K − 1)/(2k) (expected), k and k̂ counted
+    here from the replay, K the most distinct next states of any pair (pooled: set again at every pair when it
+    grows) or k̂ + 1."""
     config = TrainConfig(agent="surprise", seed=5)
-    config.intrinsic.rule, config.intrinsic.support = "unseen", support
+    config.intrinsic.rule, config.intrinsic.support = rule, support
     agent = ExplorationAgent(config, house)
     walk_at_random(agent, house, 800, seed=1)
     cells, actions, next_cells = agent.replay.transitions()
@@ -168,8 +173,11 @@ def test_unseen_rule_in_a_run_is_the_chance_of_a_new_next_state(house, support):
     np.add.at(distinct, (pairs[0], pairs[1]), 1)
     k_support = distinct.max() if support == "pooled" else distinct + 1
     assert distinct.max() >= 3 and (distinct == 1).sum() > 20
-    unseen = np.maximum((k_support - distinct) / np.maximum(tries + k_support, 1), config.intrinsic.floor)
-    expected = np.where(tries > 0, np.minimum(1.0, unseen), 1.0)
+    if rule == "unseen":
+        value = (k_support - distinct) / np.maximum(tries + k_support, 1)
+    else:
+        value = (k_support - 1) / np.maximum(2 * tries, 1)
+    expected = np.where(tries > 0, np.clip(value, config.intrinsic.floor, 1.0), 1.0)
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
 
 

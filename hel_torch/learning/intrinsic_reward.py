@@ -50,6 +50,9 @@ The readings (``intrinsic.rule``):
 
       r_int(s, a) = min(initial, k̂(s, a) / (2 k(s, a)))      (Eq. 6, expected)
 
+  (with ``intrinsic.support=pooled``, K is instead the most distinct next states any pair of the
+  run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere)
+
   It falls as 1/k where the outcomes agree and stays higher where they differ (a slippery pair
   needs more samples for the same error); it is not monotone: an outcome seen for the first time
   after many visits raises it (the pair was less known than it looked). log m is not used;
@@ -62,9 +65,9 @@ The readings (``intrinsic.rule``):
 
       r_int(s, a) = min(initial, (K − k̂(s, a)) / (k(s, a) + K))      (Eq. 6, unseen)
 
-  K (``intrinsic.support``): ``pooled``, the most distinct next states any pair of the run has
-  shown so far (the world's slip is the same everywhere; when it grows, every pair's r_int is
-  set again), or ``pair``, k̂ + 1 as ``expected`` estimates it (r_int = 1/(k + k̂ + 1)). Unlike
+  K (``intrinsic.support``): ``pair``, k̂ + 1 as ``expected`` estimates it (r_int = 1/(k + k̂ + 1)),
+  or ``pooled``, the most distinct next states any pair of the run has shown so far (the world's
+  slip is the same everywhere; when it grows, every pair's r_int is set again). Unlike
   ``expected``, a pair that has shown more next states is worth less: it has fewer left to show.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
@@ -113,7 +116,7 @@ class IntrinsicReward(nn.Module):
         decay: float = 0.0,
         members: int = 1,
         rule: str = "visits",
-        support: str = "pooled",
+        support: str = "pair",
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -124,8 +127,8 @@ class IntrinsicReward(nn.Module):
         if rule not in RULES:
             raise ValueError(f"intrinsic.rule must be one of {', '.join(RULES)}, got {rule!r}")
         self.rule = rule  # module docstring; ``paper`` is ``visits`` with δ = 0
-        if support not in ("pooled", "pair"):
-            raise ValueError(f"intrinsic.support must be pooled or pair, got {support!r}")
+        if support not in ("pair", "pooled"):
+            raise ValueError(f"intrinsic.support must be pair or pooled, got {support!r}")
         self.support = support  # K of the ``unseen`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
@@ -158,6 +161,11 @@ class IntrinsicReward(nn.Module):
     def needs_masses(self) -> bool:
         """Whether the rule reads Eq. 10's log m (every rule but ``expected`` and ``unseen``)."""
         return self.rule not in ("expected", "unseen")
+
+    @property
+    def pools_support(self) -> bool:
+        """Whether the rule reads K pooled over the run (``intrinsic.support=pooled``): set anew when K grows."""
+        return self.sets_values and self.support == "pooled"
 
     @property
     def sets_values(self) -> bool:
@@ -200,7 +208,7 @@ class IntrinsicReward(nn.Module):
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
-        if self.rule == "unseen" and self.support == "pooled" and support is None:
+        if self.pools_support and support is None:
             raise ValueError("intrinsic.rule=unseen with support=pooled needs the most distinct next states of a pair")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
@@ -210,13 +218,13 @@ class IntrinsicReward(nn.Module):
             raw = self.table(torch.from_numpy(cells))[torch.arange(len(cells)), torch.from_numpy(actions)].detach()
             r = raw.clamp(self.floor, self.initial).double().numpy()  # what the pair reads (forward)
             raw = raw.double().numpy()
-        if self.rule == "expected":  # Eq. 6 from the pair's experience: k̂ / (2k)
-            a = np.zeros(len(r))
-            new = np.clip(outcomes / (2.0 * visits), self.floor, self.initial)
-        elif self.rule == "unseen":  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
+        if self.sets_values:
             a = np.zeros(len(r))
             k_support = outcomes + 1 if self.support == "pair" else np.maximum(support, outcomes)
-            new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
+            if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
+                new = np.clip((k_support - 1) / (2.0 * visits), self.floor, self.initial)
+            else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
+                new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
