@@ -117,6 +117,9 @@ def test_expected_rule_by_hand():
     assert pooled.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(0.25)
     assert pooled.update(0, 2, visits=4, outcomes=3, support=3)[0] == pytest.approx(0.25)
     assert pooled.update(1, 2, visits=1, outcomes=2, support=3)[0] == 1.0
+    laplace = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", prior_counts=1.0)
+    assert laplace.update(0, 1, visits=1, outcomes=1, support=3)[0] == pytest.approx(2 / 8)  # (K − 1) / (2(k + αK))
+    assert laplace.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(2 / 16)
 
 
 def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):

@@ -85,7 +85,7 @@ class Population:
             ic = self.config.intrinsic
             return IntrinsicReward(
                 self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, ic.decay,
-                members=b, rule=ic.rule, support=ic.support,
+                members=b, rule=ic.rule, support=ic.support, prior_counts=ic.prior_counts,
             )  # fmt: skip
         if kind == "count":
             return CountBonus(b * n, N_ACTIONS, self.config.count.beta)

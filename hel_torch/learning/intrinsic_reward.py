@@ -51,7 +51,10 @@ The readings (``intrinsic.rule``):
       r_int(s, a) = min(initial, k̂(s, a) / (2 k(s, a)))      (Eq. 6, expected)
 
   (with ``intrinsic.support=pooled``, K is instead the most distinct next states any pair of the
-  run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere)
+  run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere;
+  with ``intrinsic.prior_counts`` α > 0 the estimate is the posterior mean under a Dirichlet(α)
+  prior over the K next states, whose expected KL is about (K − 1) / (2(k + αK)): lower after a
+  few visits than the asymptotic form, whose first visit reads (K − 1)/2, as much as an untried pair)
 
   It falls as 1/k where the outcomes agree and stays higher where they differ (a slippery pair
   needs more samples for the same error); it is not monotone: an outcome seen for the first time
@@ -117,6 +120,7 @@ class IntrinsicReward(nn.Module):
         members: int = 1,
         rule: str = "visits",
         support: str = "pair",
+        prior_counts: float = 0.0,
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -129,7 +133,8 @@ class IntrinsicReward(nn.Module):
         self.rule = rule  # module docstring; ``paper`` is ``visits`` with δ = 0
         if support not in ("pair", "pooled"):
             raise ValueError(f"intrinsic.support must be pair or pooled, got {support!r}")
-        self.support = support  # K of the ``unseen`` rule
+        self.support = support  # K of the ``expected`` and ``unseen`` rules
+        self.prior_counts = prior_counts  # α of the ``expected`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
@@ -138,7 +143,8 @@ class IntrinsicReward(nn.Module):
         if self.features is features:
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
-                              self.floor, self.decay, rule=self.rule, support=self.support)  # fmt: skip
+                              self.floor, self.decay, rule=self.rule, support=self.support,
+                              prior_counts=self.prior_counts)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -222,7 +228,8 @@ class IntrinsicReward(nn.Module):
             a = np.zeros(len(r))
             k_support = outcomes + 1 if self.support == "pair" else np.maximum(support, outcomes)
             if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
-                new = np.clip((k_support - 1) / (2.0 * visits), self.floor, self.initial)
+                estimate = visits if self.prior_counts == 0 else visits + self.prior_counts * k_support
+                new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, self.initial)
             else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
                 new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
