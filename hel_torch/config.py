@@ -62,6 +62,12 @@ class IntrinsicConfig:
         help="K of rules expected and unseen, the next states a pair can have: pair, one more than the pair itself "
         "has shown; pooled, the most distinct next states any pair of the run has shown",
     )
+    prior_counts: float = field_range(
+        0.0,
+        ge=0.0,
+        help="α of rule=expected: r_int is the expected KL of the estimate with α pseudo-counts on each of K next "
+        "states, (K - 1) / (2 (visits + α K)); 0: the maximum-likelihood estimate, (K - 1) / (2 visits)",
+    )
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"
     )
