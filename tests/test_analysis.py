@@ -22,6 +22,7 @@ from hel_torch.configtools import load_config
 from hel_torch.experiments import analysis
 from hel_torch.experiments import plan as plan_module
 from hel_torch.experiments.report import main as hel_report
+from hel_torch.experiments.report import platforms_note
 from hel_torch.experiments.sweep import SweepConfig, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -491,3 +492,17 @@ def test_a_resumed_runs_repeated_steps_are_read_once_and_quietly(tmp_path, caplo
     assert scalars["model/kl"].steps.tolist() == [0, 1, 2, 3, 4]
     assert scalars["model/kl"].values.tolist() == [0.0, 1.0, 2.0, 13.0, 14.0]
     assert not [record for record in caplog.records if "out of order" in record.getMessage()]
+
+
+def test_a_report_notes_runs_from_more_than_one_platform(tmp_path):
+    dirs = []
+    for name, capability in [("a", "AVX2"), ("b", "AVX2"), ("c", "AVX512"), ("d", None)]:
+        (tmp_path / name).mkdir()
+        if capability is not None:
+            (tmp_path / name / "platform.json").write_text(f'{{"cpu_capability": "{capability}", "torch": "2.13.0"}}')
+        dirs.append(tmp_path / name)
+    assert platforms_note(dirs[:2]) is None
+    assert platforms_note(dirs) == (
+        "the runs started on 3 platforms (AVX2 kernels, torch 2.13.0 ×2, AVX512 kernels, torch 2.13.0 ×1, "
+        "not recorded ×1): a seed gives the same bits on one platform only"
+    )

@@ -21,7 +21,15 @@ from hel_torch.configtools import ConfigError, load_config
 from hel_torch.envs import World
 from hel_torch.experiments import preflight
 from hel_torch.experiments.runfiles import RunFileError, atomic_write_text
-from hel_torch.experiments.train import Trainer, load_checkpoint, new_run_dir, start_run
+from hel_torch.experiments.train import (
+    Trainer,
+    load_checkpoint,
+    new_run_dir,
+    platform_changes,
+    run_platform,
+    start_run,
+    warn_if_platform_changed,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -147,6 +155,44 @@ def test_surprise_hel_logs_options(tmp_path):
     assert names <= {"H1", "H2", "H3", "H4"} and len(names) == counts[-1]
     assert any(f"options/{n}/policy" in image_tags for n in names)
     assert any(f"options/{n}/success_rate" in scalar_tags for n in names)
+
+
+def test_a_run_records_its_platform(smoke_run):
+    """platform.json: the library versions and the CPU kernels torch dispatches to, which a run's bits depend on."""
+    import torch
+
+    recorded = json.loads((smoke_run / "platform.json").read_text())
+    assert recorded == run_platform()
+    assert recorded["torch"] == torch.__version__ and recorded["numpy"] == np.__version__
+    assert recorded["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert platform_changes(smoke_run) is None
+
+
+def test_a_run_resumed_on_another_platform_says_so(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    assert platform_changes(run_dir) is None  # a run from before the record: nothing to compare
+    other = {**run_platform(), "cpu_capability": "AVX512", "numpy": "1.26.4"}
+    (run_dir / "platform.json").write_text(json.dumps(other))
+    change = platform_changes(run_dir)
+    now = run_platform()
+    assert change == f"numpy 1.26.4 → {now['numpy']}, cpu_capability AVX512 → {now['cpu_capability']}"
+    warn_if_platform_changed([run_dir, run_dir], "hel-sweep")
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"hel-sweep: warning: {run_dir} (and 1 more runs) resumes on another platform")
+    assert change in line and "bit-identical" in line
+
+
+def test_resume_warns_when_the_platform_changed(tmp_path):
+    args = ["--config", SMOKE, "run.total_steps=1000", "run.checkpoint_every=500", "run.progress=false"]
+    hel_train(*args, f"run.out_dir={tmp_path}")
+    run_dir = only_run(tmp_path)
+    (run_dir / "final_metrics.json").unlink()  # as if killed after its last checkpoint
+    recorded = json.loads((run_dir / "platform.json").read_text())
+    (run_dir / "platform.json").write_text(json.dumps({**recorded, "cpu_capability": "AVX512"}))
+    out = hel_train("--resume", run_dir)
+    assert "hel-train: warning:" in out.stderr and "cpu_capability AVX512 →" in out.stderr
+    assert (run_dir / "final_metrics.json").exists()
 
 
 def test_same_seed_same_scalars(smoke_run, tmp_path):

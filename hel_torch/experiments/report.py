@@ -32,9 +32,11 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from collections import Counter
 from pathlib import Path
 
 from hel_torch.experiments import analysis, comparison
+from hel_torch.experiments.runfiles import read_platform
 
 FIGURE4 = "figure4.png"
 EXTRA = "extra_metrics.png"
@@ -48,6 +50,21 @@ TABLE1_CSV = "table1.csv"
 
 def _note(message: object) -> None:
     print(f"hel-report: note: {message}", file=sys.stderr)
+
+
+def platforms_note(run_dirs: list[Path]) -> str | None:
+    """A note when the runs of a report started on more than one platform (``platform.json``): the same seed gives
+    the same bits on one platform only, so such runs are not reruns of each other (None otherwise)."""
+    seen = Counter(
+        "not recorded"
+        if (p := read_platform(d)) is None
+        else f"{p.get('cpu_capability')} kernels, torch {p.get('torch')}"
+        for d in run_dirs
+    )
+    if len(seen) < 2:
+        return None
+    kinds = ", ".join(f"{kind} ×{count}" for kind, count in seen.most_common())
+    return f"the runs started on {len(seen)} platforms ({kinds}): a seed gives the same bits on one platform only"
 
 
 def _row_file(metric: str) -> str:
@@ -189,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
             for (domain, explorer), count in analysis.group_sizes(runs).items()
         )
         print(f"hel-report: {len(runs)} runs: {groups}", file=sys.stderr)
+        if (note := platforms_note([run.path for run in runs])) is not None:
+            _note(note)
         written = write_report(
             runs, out, confidence=args.confidence, n_resamples=args.resamples, seed=args.seed, dpi=args.dpi
         )

@@ -1,13 +1,15 @@
 """The files that mark a run's progress, written so that none is ever half-written and read so that a damaged
 one is never taken for a valid one.
 
-A run directory holds ``config.yaml`` (the resolved config: the directory is a run), ``map.sha256`` (the content
-of the map it explores), ``checkpoint.pt`` (where a killed run resumes) and ``final_metrics.json`` (the run is
-done); a sweep directory holds ``sweep.yaml``. Each is written by :func:`atomic_write`: to ``<name>.tmp``,
-fsynced, then renamed over the old file, so that a kill, a full disk or a read-only directory leaves the old file
-or the new one, never a part of one, and no ``.tmp`` behind. A checkpoint carries the sha256 of its payload in
-its first line (:func:`write_checked`), so a truncated or corrupted one is refused instead of resuming a run from
-wrong numbers. This module imports neither torch nor the environments: the analysis reads these files too.
+A run directory holds ``config.yaml`` (the resolved config: the directory is a run), ``map.sha256`` (the content of
+the map it explores), ``platform.json`` (what its numbers depend on besides config and code: the library versions
+and the CPU kernels torch dispatches to, :func:`hel_torch.experiments.train.run_platform`), ``checkpoint.pt``
+(where a killed run resumes) and ``final_metrics.json`` (the run is done); a sweep directory holds ``sweep.yaml``.
+Each is written by :func:`atomic_write`: to ``<name>.tmp``, fsynced, then renamed over the old file, so that a
+kill, a full disk or a read-only directory leaves the old file or the new one, never a part of one, and no ``.tmp``
+behind. A checkpoint carries the sha256 of its payload in its first line (:func:`write_checked`), so a truncated or
+corrupted one is refused instead of resuming a run from wrong numbers. This module imports neither torch nor the
+environments: the analysis reads these files too.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ CONFIG = "config.yaml"
 CHECKPOINT = "checkpoint.pt"
 FINAL_METRICS = "final_metrics.json"
 MAP_DIGEST = "map.sha256"
+PLATFORM = "platform.json"
 
 _CHECKED_HEADER = b"hel_torch checksum sha256="
 _DIGEST_LENGTH = 64
@@ -118,3 +121,13 @@ def read_map_digest(run_dir: str | Path) -> str | None:
     except (OSError, UnicodeDecodeError):
         return None
     return digest or None
+
+
+def read_platform(run_dir: str | Path) -> dict | None:
+    """The platform a run started on (``platform.json``); None for runs from before it was recorded, or a damaged
+    file."""
+    try:
+        platform = json.loads(Path(run_dir, PLATFORM).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return platform if isinstance(platform, dict) else None

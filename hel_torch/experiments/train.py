@@ -5,7 +5,8 @@
 
 Writes ``runs/<world>__<agent>__<seed>__<time>/`` (the world: the env id without its namespace,
 or the map file's stem): TensorBoard events, ``config.yaml`` (the resolved config), ``map.sha256``
-(the map's content), ``checkpoint.pt`` (every ``run.checkpoint_every`` steps, with its checksum) and,
+(the map's content), ``platform.json`` (library versions and CPU kernels, :func:`run_platform`),
+``checkpoint.pt`` (every ``run.checkpoint_every`` steps, with its checksum) and,
 when the run ends, ``final_metrics.json``; every one of them atomically (:mod:`hel_torch.experiments.runfiles`).
 A bad config, override or map, a damaged checkpoint or an output directory that is full or not
 writable is one line on stderr and exit code 2, and so are an env id that is not a hel_torch world, a
@@ -20,6 +21,7 @@ import argparse
 import io
 import json
 import math
+import platform
 import shutil
 import sys
 import threading
@@ -47,12 +49,14 @@ from hel_torch.experiments.runfiles import (
     CONFIG,
     FINAL_METRICS,
     MAP_DIGEST,
+    PLATFORM,
     RunFileError,
     atomic_write_text,
     file_digest,
     read_checked,
     read_final_metrics,
     read_map_digest,
+    read_platform,
     write_checked,
 )
 from hel_torch.explorers.agent import ExplorationAgent
@@ -87,11 +91,62 @@ def map_digest(env_id: str, map_file: str | None) -> str | None:
         raise MapError(f"{path}: cannot read map file ({err.strerror or err})") from None
 
 
+def run_platform() -> dict[str, str]:
+    """What a run's numbers depend on besides its config and the code: a run is the same to the bit on the same
+    platform only. The CPU kernels matter most: torch picks them by the instruction set it finds (``cpu_capability``;
+    ``ATEN_CPU_CAPABILITY`` sets it), and their float sums differ, so two machines part after some thousand steps
+    (the default run, household 10x10, 50k steps: KL 0.6026 with AVX2 kernels, 0.5965 with the default ones, on
+    one machine)."""
+    cpu = ""
+    try:
+        cpu = next(
+            (line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+             if line.startswith("model name")),
+            "",
+        )  # fmt: skip
+    except OSError:
+        pass
+    return {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "gymnasium": gym.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpu": cpu or platform.processor() or platform.machine(),
+    }
+
+
+def platform_changes(run_dir: Path) -> str | None:
+    """What differs between the platform ``run_dir`` started on and this one (``a → b, ...``); None if nothing
+    does, or the run has no record of it."""
+    recorded, now = read_platform(run_dir), run_platform()
+    if recorded is None:
+        return None
+    changed = [f"{key} {recorded.get(key)} → {value}" for key, value in now.items() if recorded.get(key) != value]
+    return ", ".join(changed) or None
+
+
+def warn_if_platform_changed(run_dirs: list[Path], program: str = "hel-train") -> None:
+    """One line on stderr when runs resume from a checkpoint on another platform than they started on: the run goes
+    on, but its steps from the checkpoint on are not the bit-identical continuation of the ones before."""
+    changed = [(run_dir, change) for run_dir in run_dirs if (change := platform_changes(run_dir)) is not None]
+    if changed:
+        first, change = changed[0]
+        more = f" (and {len(changed) - 1} more runs)" if len(changed) > 1 else ""
+        print(
+            f"{program}: warning: {first}{more} resumes on another platform than it started on ({change}); "
+            "it goes on, but not as the bit-identical continuation of its first steps",
+            file=sys.stderr,
+        )
+
+
 def write_run_files(run_dir: Path, config: TrainConfig) -> None:
-    """``map.sha256`` then ``config.yaml``, the file that makes ``run_dir`` a run (so it comes last)."""
+    """``map.sha256`` and ``platform.json``, then ``config.yaml``, the file that makes ``run_dir`` a run (so it
+    comes last)."""
     digest = map_digest(config.env.id, config.env.map_file)
     if digest is not None:
         atomic_write_text(run_dir / MAP_DIGEST, digest + "\n")
+    atomic_write_text(run_dir / PLATFORM, json.dumps(run_platform(), indent=1) + "\n")
     atomic_write_text(run_dir / CONFIG, yaml.safe_dump(to_dict(config), sort_keys=False))
 
 
@@ -476,6 +531,7 @@ def resume_run(run_dir: Path, config: TrainConfig | None = None) -> Trainer:
     checkpoint = run_dir / CHECKPOINT
     if checkpoint.exists():
         trainer.load_state_dict(load_checkpoint(checkpoint))
+        warn_if_platform_changed([run_dir])
     return trainer
 
 
@@ -503,6 +559,7 @@ def open_runs(configs: list[TrainConfig], run_dirs: list[Path]) -> list[list[Tra
             run_dir.mkdir(parents=True, exist_ok=True)
             write_run_files(run_dir, config)
             states.append(None)
+    warn_if_platform_changed([d for d, state in zip(run_dirs, states) if state is not None], "hel-sweep")
     by_step: dict[int, list[int]] = {}
     for i, state in enumerate(states):
         by_step.setdefault(0 if state is None else int(state["agent"]["steps"]), []).append(i)
