@@ -57,10 +57,10 @@ class IntrinsicConfig:
         "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
         "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support)",
     )
-    support: Literal["pair", "pooled"] = field_range(
+    support: Literal["pair", "pooled", "capped"] = field_range(
         "pair",
         help="K of rules expected and unseen, the next states a pair can have: pair, one more than the pair itself "
-        "has shown; pooled, the most distinct next states any pair of the run has shown",
+        "has shown; pooled, the most distinct next states any pair of the run has shown; capped: the smaller of both",
     )
     prior_counts: float = field_range(
         0.0,

@@ -117,6 +117,10 @@ def test_expected_rule_by_hand():
     assert pooled.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(0.25)
     assert pooled.update(0, 2, visits=4, outcomes=3, support=3)[0] == pytest.approx(0.25)
     assert pooled.update(1, 2, visits=1, outcomes=2, support=3)[0] == 1.0
+    capped = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped")  # K = min(k̂ + 1, 3)
+    assert capped.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(1 / 8)
+    assert capped.update(0, 2, visits=4, outcomes=2, support=3)[0] == pytest.approx(2 / 8)
+    assert capped.update(0, 3, visits=4, outcomes=3, support=3)[0] == pytest.approx(2 / 8)  # not 3/8: none left
     laplace = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", prior_counts=1.0)
     assert laplace.update(0, 1, visits=1, outcomes=1, support=3)[0] == pytest.approx(2 / 8)  # (K − 1) / (2(k + αK))
     assert laplace.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(2 / 16)
@@ -155,11 +159,13 @@ def test_unseen_rule_by_hand():
     assert pair.update(0, 1, visits=1, outcomes=1)[0] == pytest.approx(1 / 3)
     assert pair.update(0, 1, visits=5, outcomes=2)[0] == pytest.approx(1 / 8)
     assert pair.update(2, 2, visits=9, outcomes=3)[0] == pytest.approx(1 / 13)
-    with pytest.raises(ValueError, match="support must be pair or pooled"):
+    with pytest.raises(ValueError, match="support must be pair, pooled or capped"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
 
 
-@pytest.mark.parametrize(("rule", "support"), [("unseen", "pooled"), ("unseen", "pair"), ("expected", "pooled")])
+@pytest.mark.parametrize(
+    ("rule", "support"), [("unseen", "pooled"), ("unseen", "pair"), ("expected", "pooled"), ("expected", "capped")]
+)
 def test_rules_by_counts_in_a_run(house, rule, support):
     """In a run every tried pair's r_int is (K − k̂)/(k + K) (unseen) or (K − 1)/(2k) (expected), k and k̂ counted
     here from the replay, K the most distinct next states of any pair (pooled: set again at every pair when it
@@ -174,7 +180,9 @@ def test_rules_by_counts_in_a_run(house, rule, support):
     distinct = np.zeros((house.n_cells, 4))
     pairs = np.unique(np.stack([cells, actions, next_cells]), axis=1)
     np.add.at(distinct, (pairs[0], pairs[1]), 1)
-    k_support = distinct.max() if support == "pooled" else distinct + 1
+    k_support = {"pooled": distinct.max(), "pair": distinct + 1, "capped": np.minimum(distinct + 1, distinct.max())}[
+        support
+    ]
     assert distinct.max() >= 3 and (distinct == 1).sum() > 20
     if rule == "unseen":
         value = (k_support - distinct) / np.maximum(tries + k_support, 1)

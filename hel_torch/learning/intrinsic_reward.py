@@ -52,6 +52,8 @@ The readings (``intrinsic.rule``):
 
   (with ``intrinsic.support=pooled``, K is instead the most distinct next states any pair of the
   run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere;
+  ``capped``: k̂ + 1, but at most that most, so a pair that has shown as many next states as any
+  pair ever has is not paid for one more it cannot have;
   with ``intrinsic.prior_counts`` α > 0 the estimate is the posterior mean under a Dirichlet(α)
   prior over the K next states, whose expected KL is about (K − 1) / (2(k + αK)): lower after a
   few visits than the asymptotic form, whose first visit reads (K − 1)/2, as much as an untried pair)
@@ -131,8 +133,8 @@ class IntrinsicReward(nn.Module):
         if rule not in RULES:
             raise ValueError(f"intrinsic.rule must be one of {', '.join(RULES)}, got {rule!r}")
         self.rule = rule  # module docstring; ``paper`` is ``visits`` with δ = 0
-        if support not in ("pair", "pooled"):
-            raise ValueError(f"intrinsic.support must be pair or pooled, got {support!r}")
+        if support not in ("pair", "pooled", "capped"):
+            raise ValueError(f"intrinsic.support must be pair, pooled or capped, got {support!r}")
         self.support = support  # K of the ``expected`` and ``unseen`` rules
         self.prior_counts = prior_counts  # α of the ``expected`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
@@ -171,7 +173,7 @@ class IntrinsicReward(nn.Module):
     @property
     def pools_support(self) -> bool:
         """Whether the rule reads K pooled over the run (``intrinsic.support=pooled``): set anew when K grows."""
-        return self.sets_values and self.support == "pooled"
+        return self.sets_values and self.support in ("pooled", "capped")
 
     @property
     def sets_values(self) -> bool:
@@ -226,7 +228,12 @@ class IntrinsicReward(nn.Module):
             raw = raw.double().numpy()
         if self.sets_values:
             a = np.zeros(len(r))
-            k_support = outcomes + 1 if self.support == "pair" else np.maximum(support, outcomes)
+            if self.support == "pair":
+                k_support = outcomes + 1
+            elif self.support == "pooled":
+                k_support = np.maximum(support, outcomes)
+            else:  # capped: one more than the pair has shown, but no more than any pair has shown
+                k_support = np.minimum(outcomes + 1, np.maximum(support, outcomes))
             if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
                 estimate = visits if self.prior_counts == 0 else visits + self.prior_counts * k_support
                 new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, self.initial)
