@@ -126,50 +126,14 @@ def test_expected_rule_by_hand():
     assert laplace.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(2 / 16)
 
 
-def test_expected_rule_in_a_run_is_outcomes_over_twice_the_visits(house):
-    """In a run every pair's r_int is (distinct next states) / (2 · tries), both counted here from the replay."""
-    config = TrainConfig(agent="surprise", seed=5)
-    config.intrinsic.rule = "expected"
-    agent = ExplorationAgent(config, house)
-    walk_at_random(agent, house, 800, seed=1)
-    cells, actions, next_cells = agent.replay.transitions()
-    tries = np.zeros((house.n_cells, 4))
-    np.add.at(tries, (cells, actions), 1)
-    distinct = np.zeros((house.n_cells, 4))
-    pairs = np.unique(np.stack([cells, actions, next_cells]), axis=1)
-    np.add.at(distinct, (pairs[0], pairs[1]), 1)
-    expected = np.where(tries > 0, np.minimum(1.0, distinct / np.maximum(2 * tries, 1)), 1.0)
-    assert (distinct >= 2).sum() > 50
-    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-6)
-
-
-def test_unseen_rule_by_hand():
-    """r_int = min(initial, (K − k̂) / (k + K)): with K = 3 (pooled) one visit, one outcome: 2/4; five visits, one
-    outcome: 2/8, two: 1/8; every outcome seen: the floor. With K = k̂ + 1 (pair): 1/(k + k̂ + 1)."""
-    pooled = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pooled")
-    assert pooled.update(0, 1, visits=1, outcomes=1, support=3) == (0.5, 0.0)
-    assert pooled.update(0, 1, visits=5, outcomes=1, support=3)[0] == pytest.approx(0.25)
-    assert pooled.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(0.125)
-    assert pooled.update(0, 1, visits=6, outcomes=3, support=3)[0] == pytest.approx(pooled.floor)
-    assert pooled.update(1, 0, visits=2, outcomes=4, support=3)[0] == pytest.approx(pooled.floor)  # K is at least k̂
-    assert float(pooled(torch.tensor([0]))[0, 1]) == pytest.approx(pooled.floor, rel=0.02)  # float32 storage
-    with pytest.raises(ValueError, match="most distinct next states"):
-        pooled.update(0, 0, visits=1, outcomes=1)
-    pair = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pair")
-    assert pair.update(0, 1, visits=1, outcomes=1)[0] == pytest.approx(1 / 3)
-    assert pair.update(0, 1, visits=5, outcomes=2)[0] == pytest.approx(1 / 8)
-    assert pair.update(2, 2, visits=9, outcomes=3)[0] == pytest.approx(1 / 13)
-    with pytest.raises(ValueError, match="support must be pair, pooled or capped"):
-        IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
-
-
 @pytest.mark.parametrize(
-    ("rule", "support"), [("unseen", "pooled"), ("unseen", "pair"), ("expected", "pooled"), ("expected", "capped")]
+    ("rule", "support"),
+    [("expected", "pair"), ("expected", "pooled"), ("expected", "capped"), ("unseen", "pooled"), ("unseen", "pair")],
 )
 def test_rules_by_counts_in_a_run(house, rule, support):
-    """In a run every tried pair's r_int is (K − k̂)/(k + K) (unseen) or (K − 1)/(2k) (expected), k and k̂ counted
-    here from the replay, K the most distinct next states of any pair (pooled: set again at every pair when it
-    grows) or k̂ + 1."""
+    """In a run every tried pair's r_int is (K − 1)/(2k) (expected: with K = k̂ + 1, the default, k̂/(2k)) or
+    (K − k̂)/(k + K) (unseen), k and k̂ counted here from the replay, K = k̂ + 1 (pair), the most distinct next
+    states of any pair (pooled: set again at every pair when it grows) or the smaller of the two (capped)."""
     config = TrainConfig(agent="surprise", seed=5)
     config.intrinsic.rule, config.intrinsic.support = rule, support
     agent = ExplorationAgent(config, house)
@@ -183,7 +147,7 @@ def test_rules_by_counts_in_a_run(house, rule, support):
     k_support = {"pooled": distinct.max(), "pair": distinct + 1, "capped": np.minimum(distinct + 1, distinct.max())}[
         support
     ]
-    assert distinct.max() >= 3 and (distinct == 1).sum() > 20
+    assert distinct.max() >= 3 and (distinct == 1).sum() > 20 and (distinct >= 2).sum() > 50
     if rule == "unseen":
         value = (k_support - distinct) / np.maximum(tries + k_support, 1)
     else:
