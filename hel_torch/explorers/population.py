@@ -66,7 +66,7 @@ class Population:
         # The distinct next states seen from each global pair (g·A + a), −1 padded, and how often each.
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
-        # The most distinct next states any pair of each member has shown: K of intrinsic.support=pooled.
+        # The most distinct next states any pair of each member has shown: K of intrinsic.support=pooled (capped).
         self.most_outcomes = np.ones(b, dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
@@ -300,7 +300,7 @@ class Population:
             self.most_outcomes[grew] = outcomes[grew]
             self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes)
             if self.reward.pools_support:
-                for b in grew.tolist():  # K grew: every pair of the member is worth less
+                for b in grew.tolist():  # K grew: every pair of the member is worth what the new K says
                     self._reset_pooled(b, cells[b], actions[b])
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
@@ -343,7 +343,7 @@ class Population:
 
     def _reset_pooled(self, index: int, cell: int, action: int) -> None:
         """r_int of every pair member ``index`` has tried but (``cell``, ``action``), set anew after its K of
-        ``intrinsic.support=pooled`` grew (its tries do not count this step's yet)."""
+        ``intrinsic.support=pooled`` or ``capped`` grew (its tries do not count this step's yet)."""
         n = self.world.n_cells
         tried = self.tries[index] > 0
         tried[cell, action] = False

@@ -52,8 +52,9 @@ The readings (``intrinsic.rule``):
 
   (with ``intrinsic.support=pooled``, K is instead the most distinct next states any pair of the
   run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere;
-  ``capped``: k̂ + 1, but at most that most, so a pair that has shown as many next states as any
-  pair ever has is not paid for one more it cannot have;
+  ``capped``: k̂ + 1, but never more than that run-wide most, so a pair that has shown as many next
+  states as any pair ever has is not paid for one more it cannot have — household 10x10, 100 seeds
+  paired against the default: level to 14k, −0.0055 nats at 20k; the candidate for the next default;
   with ``intrinsic.prior_counts`` α > 0 the estimate is the posterior mean under a Dirichlet(α)
   prior over the K next states, whose expected KL is about (K − 1) / (2(k + αK)): lower after a
   few visits than the asymptotic form, whose first visit reads (K − 1)/2, as much as an untried pair)
@@ -172,7 +173,8 @@ class IntrinsicReward(nn.Module):
 
     @property
     def pools_support(self) -> bool:
-        """Whether the rule reads K pooled over the run (``intrinsic.support=pooled``): set anew when K grows."""
+        """Whether the rule reads K pooled over the run (``intrinsic.support=pooled`` or ``capped``): set anew when K
+        grows."""
         return self.sets_values and self.support in ("pooled", "capped")
 
     @property
@@ -190,8 +192,8 @@ class IntrinsicReward(nn.Module):
         support: int | None = None,
     ) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; ``outcomes``: the
-        distinct next states seen from it, this one's included; ``support``: K of ``unseen`` with
-        ``support=pooled``); returns (new r_int(s, a), α used)."""
+        distinct next states seen from it, this one's included; ``support``: the most any pair of its run
+        has shown, with ``support=pooled`` or ``capped``); returns (new r_int(s, a), α used)."""
         k = None if visits is None else np.array([visits])
         seen = None if outcomes is None else np.array([outcomes])
         pooled = None if support is None else np.array([support])
@@ -211,13 +213,14 @@ class IntrinsicReward(nn.Module):
         the α used (0 for ``expected`` and ``unseen``), float64 arrays. ``visits``: how often each pair
         has been visited, this visit included (k ≥ 1; the ``root``, ``expected`` and ``unseen`` rules);
         ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
-        ``unseen``); ``support``: K of each pair's run (``unseen`` with ``support=pooled``)."""
+        ``unseen``); ``support``: the most distinct next states any pair of each one's run has shown
+        (``support=pooled`` or ``capped``)."""
         if self.rule in ("root", "expected", "unseen") and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
         if self.pools_support and support is None:
-            raise ValueError("intrinsic.rule=unseen with support=pooled needs the most distinct next states of a pair")
+            raise ValueError(f"intrinsic.support={self.support} needs the most distinct next states of a pair")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
             rows, bias = self.table.rows.numpy(), self.table.linear.bias.detach().numpy()
