@@ -114,16 +114,40 @@ def test_expected_rule_by_hand():
     with pytest.raises(ValueError, match="distinct next states"):
         reward.update(0, 0, visits=1)
     pooled = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled")  # (K − 1) / (2k), K = 3
-    assert pooled.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(0.25)
-    assert pooled.update(0, 2, visits=4, outcomes=3, support=3)[0] == pytest.approx(0.25)
-    assert pooled.update(1, 2, visits=1, outcomes=2, support=3)[0] == 1.0
+    assert pooled.update(0, 1, visits=4, outcomes=1, most_outcomes=3)[0] == pytest.approx(0.25)
+    assert pooled.update(0, 2, visits=4, outcomes=3, most_outcomes=3)[0] == pytest.approx(0.25)
+    assert pooled.update(1, 2, visits=1, outcomes=2, most_outcomes=3)[0] == 1.0
     capped = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped")  # K = min(k̂ + 1, 3)
-    assert capped.update(0, 1, visits=4, outcomes=1, support=3)[0] == pytest.approx(1 / 8)
-    assert capped.update(0, 2, visits=4, outcomes=2, support=3)[0] == pytest.approx(2 / 8)
-    assert capped.update(0, 3, visits=4, outcomes=3, support=3)[0] == pytest.approx(2 / 8)  # not 3/8: none left
+    assert capped.update(0, 1, visits=4, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 8)
+    assert capped.update(0, 2, visits=4, outcomes=2, most_outcomes=3)[0] == pytest.approx(2 / 8)
+    assert capped.update(0, 3, visits=4, outcomes=3, most_outcomes=3)[0] == pytest.approx(2 / 8)  # not 3/8: none left
     laplace = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", prior_counts=1.0)
-    assert laplace.update(0, 1, visits=1, outcomes=1, support=3)[0] == pytest.approx(2 / 8)  # (K − 1) / (2(k + αK))
-    assert laplace.update(0, 1, visits=5, outcomes=2, support=3)[0] == pytest.approx(2 / 16)
+    assert laplace.update(0, 1, visits=1, outcomes=1, most_outcomes=3)[0] == pytest.approx(
+        2 / 8
+    )  # (K − 1) / (2(k + αK))
+    assert laplace.update(0, 1, visits=5, outcomes=2, most_outcomes=3)[0] == pytest.approx(2 / 16)
+
+
+def test_unseen_rule_by_hand():
+    """r_int = min(initial, (K − k̂) / (k + K)): with K = 3 (pooled) one visit, one outcome: 2/4; five visits, one
+    outcome: 2/8, two: 1/8; every outcome seen: the floor. With K = k̂ + 1 (pair): 1/(k + k̂ + 1)."""
+    pooled = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pooled")
+    assert pooled.update(0, 1, visits=1, outcomes=1, most_outcomes=3) == (0.5, 0.0)
+    assert pooled.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(0.25)
+    assert pooled.update(0, 1, visits=5, outcomes=2, most_outcomes=3)[0] == pytest.approx(0.125)
+    assert pooled.update(0, 1, visits=6, outcomes=3, most_outcomes=3)[0] == pytest.approx(pooled.floor)
+    assert pooled.update(1, 0, visits=2, outcomes=4, most_outcomes=3)[0] == pytest.approx(
+        pooled.floor
+    )  # K is at least k̂
+    assert float(pooled(torch.tensor([0]))[0, 1]) == pytest.approx(pooled.floor, rel=0.02)  # float32 storage
+    with pytest.raises(ValueError, match="most distinct next states"):
+        pooled.update(0, 0, visits=1, outcomes=1)
+    pair = IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="pair")
+    assert pair.update(0, 1, visits=1, outcomes=1)[0] == pytest.approx(1 / 3)
+    assert pair.update(0, 1, visits=5, outcomes=2)[0] == pytest.approx(1 / 8)
+    assert pair.update(2, 2, visits=9, outcomes=3)[0] == pytest.approx(1 / 13)
+    with pytest.raises(ValueError, match="support must be pair, pooled or capped"):
+        IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
 
 
 @pytest.mark.parametrize(

@@ -116,10 +116,10 @@ def run_platform() -> dict[str, str]:
     }
 
 
-def platform_changes(run_dir: Path) -> str | None:
-    """What differs between the platform ``run_dir`` started on and this one (``a → b, ...``); None if nothing
-    does, or the run has no record of it."""
-    recorded, now = read_platform(run_dir), run_platform()
+def platform_changes(run_dir: Path, now: dict[str, str] | None = None) -> str | None:
+    """What differs between the platform ``run_dir`` started on and this one (``now``, :func:`run_platform` if
+    None), as ``a → b, ...``; None if nothing does, or the run has no record of it."""
+    recorded, now = read_platform(run_dir), run_platform() if now is None else now
     if recorded is None:
         return None
     changed = [f"{key} {recorded.get(key)} → {value}" for key, value in now.items() if recorded.get(key) != value]
@@ -129,7 +129,8 @@ def platform_changes(run_dir: Path) -> str | None:
 def warn_if_platform_changed(run_dirs: list[Path], program: str = "hel-train") -> None:
     """One line on stderr when runs resume from a checkpoint on another platform than they started on: the run goes
     on, but its steps from the checkpoint on are not the bit-identical continuation of the ones before."""
-    changed = [(run_dir, change) for run_dir in run_dirs if (change := platform_changes(run_dir)) is not None]
+    now = run_platform()
+    changed = [(run_dir, change) for run_dir in run_dirs if (change := platform_changes(run_dir, now)) is not None]
     if changed:
         first, change = changed[0]
         more = f" (and {len(changed) - 1} more runs)" if len(changed) > 1 else ""

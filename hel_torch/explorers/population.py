@@ -66,7 +66,7 @@ class Population:
         # The distinct next states seen from each global pair (g·A + a), −1 padded, and how often each.
         self.seen_cells = np.full((b * n * N_ACTIONS, 4), -1, dtype=np.int64)
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
-        # The most distinct next states any pair of each member has shown: K of intrinsic.support=pooled (capped).
+        # The most distinct next states any pair of each member has shown (intrinsic.support=pooled or capped only).
         self.most_outcomes = np.ones(b, dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
@@ -296,16 +296,17 @@ class Population:
                 log_m = self.model.log_masses(*at, torch.from_numpy(seen)).double().numpy()
             visits = self.tries[rows, cells, actions] + 1  # this visit included
             outcomes = (seen >= 0).sum(1)
-            grew = np.flatnonzero(outcomes > self.most_outcomes)
-            self.most_outcomes[grew] = outcomes[grew]
-            self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes)
             if self.reward.pools_support:
-                for b in grew.tolist():  # K grew: every pair of the member is worth what the new K says
-                    self._reset_pooled(b, cells[b], actions[b])
+                grew = np.flatnonzero(outcomes > self.most_outcomes)
+                self.most_outcomes[grew] = outcomes[grew]
+            self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes)
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
+        if isinstance(self.reward, IntrinsicReward) and self.reward.pools_support:
+            for b in grew.tolist():  # K grew: every pair the member has tried is worth what the new K says
+                self._reset_pooled(b)
         first_try = self.tries[rows, cells, actions] == 1
         self.surprise_sum[rows, cells] += surprise
         self.surprise_count[rows, cells] += 1
@@ -341,16 +342,14 @@ class Population:
             [m.replay.transitions() for m in chosen], only,
         )  # fmt: skip
 
-    def _reset_pooled(self, index: int, cell: int, action: int) -> None:
-        """r_int of every pair member ``index`` has tried but (``cell``, ``action``), set anew after its K of
-        ``intrinsic.support=pooled`` or ``capped`` grew (its tries do not count this step's yet)."""
+    def _reset_pooled(self, index: int) -> None:
+        """r_int of every pair member ``index`` has tried, set anew from its counts after its K of
+        ``intrinsic.support=pooled`` or ``capped`` grew."""
         n = self.world.n_cells
-        tried = self.tries[index] > 0
-        tried[cell, action] = False
-        s, a = np.nonzero(tried)
+        s, a = np.nonzero(self.tries[index] > 0)
         outcomes = (self.seen_cells[(index * n + s) * N_ACTIONS + a] >= 0).sum(1)
-        support = np.full(len(s), self.most_outcomes[index])
-        self.reward.update_many(index * n + s, a, np.zeros(len(s)), self.tries[index][s, a], outcomes, support)
+        most = np.full(len(s), self.most_outcomes[index])
+        self.reward.update_many(index * n + s, a, np.zeros(len(s)), self.tries[index][s, a], outcomes, most)
 
     def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Count s' as seen from each (distinct) global pair."""

@@ -189,15 +189,15 @@ class IntrinsicReward(nn.Module):
         log_m: float = 0.0,
         visits: int | None = None,
         outcomes: int | None = None,
-        support: int | None = None,
+        most_outcomes: int | None = None,
     ) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; ``outcomes``: the
-        distinct next states seen from it, this one's included; ``support``: the most any pair of its run
-        has shown, with ``support=pooled`` or ``capped``); returns (new r_int(s, a), α used)."""
+        distinct next states seen from it, this one's included; ``most_outcomes``: the most any pair of its
+        run has shown, with ``support=pooled`` or ``capped``); returns (new r_int(s, a), α used)."""
         k = None if visits is None else np.array([visits])
         seen = None if outcomes is None else np.array([outcomes])
-        pooled = None if support is None else np.array([support])
-        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen, pooled)
+        most = None if most_outcomes is None else np.array([most_outcomes])
+        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen, most)
         return float(new[0]), float(alpha[0])
 
     def update_many(
@@ -207,19 +207,19 @@ class IntrinsicReward(nn.Module):
         log_m: np.ndarray,
         visits: np.ndarray | None = None,
         outcomes: np.ndarray | None = None,
-        support: np.ndarray | None = None,
+        most_outcomes: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
         the α used (0 for ``expected`` and ``unseen``), float64 arrays. ``visits``: how often each pair
         has been visited, this visit included (k ≥ 1; the ``root``, ``expected`` and ``unseen`` rules);
         ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
-        ``unseen``); ``support``: the most distinct next states any pair of each one's run has shown
+        ``unseen``); ``most_outcomes``: the most distinct next states any pair of each one's run has shown
         (``support=pooled`` or ``capped``)."""
         if self.rule in ("root", "expected", "unseen") and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
-        if self.pools_support and support is None:
+        if self.pools_support and most_outcomes is None:
             raise ValueError(f"intrinsic.support={self.support} needs the most distinct next states of a pair")
         log_m = np.minimum(log_m, 0.0)  # m ≤ 1 in exact arithmetic; rounding must not raise the reward
         if self.features.one_hot:  # read and written in numpy: a few pairs a step
@@ -234,9 +234,9 @@ class IntrinsicReward(nn.Module):
             if self.support == "pair":
                 k_support = outcomes + 1
             elif self.support == "pooled":
-                k_support = np.maximum(support, outcomes)
+                k_support = np.maximum(most_outcomes, outcomes)
             else:  # capped: one more than the pair has shown, but no more than any pair has shown
-                k_support = np.minimum(outcomes + 1, np.maximum(support, outcomes))
+                k_support = np.minimum(outcomes + 1, np.maximum(most_outcomes, outcomes))
             if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
                 estimate = visits if self.prior_counts == 0 else visits + self.prior_counts * k_support
                 new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, self.initial)
