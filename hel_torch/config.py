@@ -58,9 +58,12 @@ class IntrinsicConfig:
         "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support)",
     )
     support: Literal["pair", "pooled", "capped"] = field_range(
-        "pair",
-        help="K of rules expected and unseen, the next states a pair can have: pair, one more than the pair itself "
-        "has shown; pooled, the most distinct next states any pair of the run has shown; capped: the smaller of both",
+        "capped",
+        help="K of rules expected and unseen, the next states a pair can have: pair (sessions 18-20), one more than "
+        "the pair itself has shown; pooled, the most distinct next states any pair of the run has shown; capped "
+        "(session 21), the smaller of both, so expected pays min(k^, K_run - 1) / (2k) (paired against pair: 10x10, "
+        "100 seeds, level to 10k and -0.0055 nats at 20k; 20x20, 10 seeds, lower from 5k, -0.095 at 7k; DeadEnds, "
+        "20 seeds, lower at every step)",
     )
     prior_counts: float = field_range(
         0.0,
