@@ -13,7 +13,9 @@ so its peak RSS is its own: B runs of seeds 0..B-1 take ``--warmup`` steps (not 
 of a run, when few options exist, is cheaper than its middle), then ``--steps`` timed steps. The
 figure is the aggregate agent steps per second, B x steps / time; its ratio to B = 1 on the same
 world and explorer is what the batching buys (issue 14's target: >= 20x for surprise_hel on
-household 10x10 with B = 100, and B = 100 within 8 GiB).
+household 10x10 with B = 100, and B = 100 within 8 GiB). The last column is the share of the timed
+steps spent in option updates: their TD sweeps are dense work on each option's U^o rows, which batching
+does not shrink, so with a share f the batching of everything else can give at most 1/f of this B's figure.
 """
 
 from __future__ import annotations
@@ -53,11 +55,29 @@ def measure(size: str, agent: str, batch: int, warmup: int, steps: int, all_opti
         for trainer in trainers:
             trainer.agent.options.discover_all()
     take_steps_together(trainers, warmup)
+    option_clock = _time_option_updates(trainers[0].agent.population)
     clock = time.perf_counter()
     take_steps_together(trainers, steps)
     seconds = time.perf_counter() - clock
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
-    return {"sps": batch * steps / seconds, "peak_mib": peak}
+    return {"sps": batch * steps / seconds, "peak_mib": peak, "options_share": option_clock[0] / seconds}
+
+
+def _time_option_updates(population) -> list[float]:
+    """Time the population's option updates (policies and models of every member, every T steps) from now
+    on: the one-element list holds their seconds. What is left when everything else costs nothing: the
+    ceiling batching the rest can reach, B x steps / those seconds."""
+    spent, update = [0.0], population.update_options
+
+    def timed(*args, **kwargs):
+        clock = time.perf_counter()
+        try:
+            return update(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - clock
+
+    population.update_options = timed
+    return spent
 
 
 def measure_late(runs: str, size: str, agent: str, batch: int, steps: int) -> dict:
@@ -86,11 +106,13 @@ def measure_late(runs: str, size: str, agent: str, batch: int, steps: int) -> di
             config.run.total_steps += steps
         (trainers,) = open_runs(configs, dirs)
         start = trainers[0].step
+        option_clock = _time_option_updates(trainers[0].agent.population)
         clock = time.perf_counter()
         take_steps_together(trainers, steps)
         seconds = time.perf_counter() - clock
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"sps": batch * steps / seconds, "peak_mib": peak, "from_step": start}
+    share = option_clock[0] / seconds
+    return {"sps": batch * steps / seconds, "peak_mib": peak, "from_step": start, "options_share": share}
 
 
 def main() -> int:
@@ -119,7 +141,7 @@ def main() -> int:
         print(f"{args.steps} timed steps continuing the runs of {args.from_runs}; one core, one torch thread")
     else:
         print(f"warm-up {args.warmup} steps, then {args.steps} timed steps; one core, one torch thread")
-    print(f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9}")
+    print(f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9} {'options':>8}")
     for size in args.sizes:
         for agent in args.agents:
             base = None
@@ -138,9 +160,11 @@ def main() -> int:
                 base = row["sps"] if batch == 1 else base
                 ratio = f"{row['sps'] / base:.1f}" if base else "-"
                 print(
-                    f"{size:>6} {agent:>13} {batch:>4} {row['sps']:>9,.0f} {ratio:>6} {row['peak_mib']:>9,.0f}",
+                    f"{size:>6} {agent:>13} {batch:>4} {row['sps']:>9,.0f} {ratio:>6} {row['peak_mib']:>9,.0f}"
+                    f" {row['options_share']:>8.0%}",
                     flush=True,
                 )
+    print("options: the share of the timed steps spent in option updates (every member's policies and models)")
     print(f"total wall time: {(time.perf_counter() - clock) / 60:.1f} min")
     return 0
 
