@@ -45,16 +45,18 @@ The readings (``intrinsic.rule``):
 * ``expected``: Eq. 6 itself, estimated from the pair's own experience instead of approximated
   by Eqs. 9–11. Eq. 6's r_int is the surprise KL(Q‖P) of the pair; what its k visits leave of
   it is the error of the best model the data allow, whose expectation for a maximum-likelihood
-  estimate over K outcomes is (K − 1) / (2k) (2k·KL → χ² with K − 1 degrees of freedom). With K
-  estimated by the distinct next states seen, k̂, plus one for an outcome not seen yet:
+  estimate over K outcomes is (K − 1) / (2k) (2k·KL → χ² with K − 1 degrees of freedom). K is
+  estimated (``intrinsic.support``, default ``capped``, session 21) by the distinct next states
+  seen, k̂, plus one for an outcome not seen yet, but never more than the most distinct next states
+  any pair of the run has shown, K_run (a pair that has shown as many as any pair ever has is not
+  paid for one more it cannot have):
 
-      r_int(s, a) = min(initial, k̂(s, a) / (2 k(s, a)))      (Eq. 6, expected)
+      r_int(s, a) = min(initial, min(k̂(s, a), K_run − 1) / (2 k(s, a)))      (Eq. 6, expected)
 
-  (with ``intrinsic.support=pooled``, K is instead the most distinct next states any pair of the
-  run has shown, the same for every pair: r_int = (K − 1) / (2k), which falls as 1/k everywhere;
-  ``capped``: k̂ + 1, but never more than that run-wide most, so a pair that has shown as many next
-  states as any pair ever has is not paid for one more it cannot have — household 10x10, 100 seeds
-  paired against the default: level to 14k, −0.0055 nats at 20k; the candidate for the next default;
+  (paired against ``support=pair``, k̂ / (2k) uncapped, sessions 18–20: household 10x10, 100 seeds,
+  level to 14k, −0.0055 nats at 20k; 20x20, 10 seeds, lower at every step from 5k, −0.095 at 7k;
+  DeadEnds, 20 seeds, lower at every step. With ``support=pooled`` K is K_run for every pair:
+  r_int = (K_run − 1) / (2k), which falls as 1/k everywhere;
   with ``intrinsic.prior_counts`` α > 0 the estimate is the posterior mean under a Dirichlet(α)
   prior over the K next states, whose expected KL is about (K − 1) / (2(k + αK)): lower after a
   few visits than the asymptotic form, whose first visit reads (K − 1)/2, as much as an untried pair)
@@ -71,9 +73,9 @@ The readings (``intrinsic.rule``):
 
       r_int(s, a) = min(initial, (K − k̂(s, a)) / (k(s, a) + K))      (Eq. 6, unseen)
 
-  K (``intrinsic.support``): ``pair``, k̂ + 1 as ``expected`` estimates it (r_int = 1/(k + k̂ + 1)),
-  or ``pooled``, the most distinct next states any pair of the run has shown so far (the world's
-  slip is the same everywhere; when it grows, every pair's r_int is set again). Unlike
+  K (``intrinsic.support``): ``pair``, k̂ + 1 (r_int = 1/(k + k̂ + 1)), ``pooled``, the most distinct
+  next states any pair of the run has shown so far (the world's slip is the same everywhere; when it
+  grows, every pair's r_int is set again), or ``capped``, the smaller of both. Unlike
   ``expected``, a pair that has shown more next states is worth less: it has fewer left to show.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
