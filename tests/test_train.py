@@ -168,15 +168,21 @@ def test_a_run_records_its_platform(smoke_run):
     assert platform_changes(smoke_run) is None
 
 
+def another_capability(here: str) -> str:
+    """CPU kernels of another machine than this one, whichever this one's are (AVX2, AVX512, ...)."""
+    return "AVX2" if here != "AVX2" else "AVX512"
+
+
 def test_a_run_resumed_on_another_platform_says_so(tmp_path, capsys):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     assert platform_changes(run_dir) is None  # a run from before the record: nothing to compare
-    other = {**run_platform(), "cpu_capability": "AVX512", "numpy": "1.26.4"}
+    now = run_platform()
+    elsewhere = another_capability(now["cpu_capability"])
+    other = {**now, "cpu_capability": elsewhere, "numpy": "1.26.4"}
     (run_dir / "platform.json").write_text(json.dumps(other))
     change = platform_changes(run_dir)
-    now = run_platform()
-    assert change == f"numpy 1.26.4 → {now['numpy']}, cpu_capability AVX512 → {now['cpu_capability']}"
+    assert change == f"numpy 1.26.4 → {now['numpy']}, cpu_capability {elsewhere} → {now['cpu_capability']}"
     warn_if_platform_changed([run_dir, run_dir], "hel-sweep")
     (line,) = capsys.readouterr().err.splitlines()
     assert line.startswith(f"hel-sweep: warning: {run_dir} (and 1 more runs) resumes on another platform")
@@ -189,9 +195,10 @@ def test_resume_warns_when_the_platform_changed(tmp_path):
     run_dir = only_run(tmp_path)
     (run_dir / "final_metrics.json").unlink()  # as if killed after its last checkpoint
     recorded = json.loads((run_dir / "platform.json").read_text())
-    (run_dir / "platform.json").write_text(json.dumps({**recorded, "cpu_capability": "AVX512"}))
+    elsewhere = another_capability(recorded["cpu_capability"])
+    (run_dir / "platform.json").write_text(json.dumps({**recorded, "cpu_capability": elsewhere}))
     out = hel_train("--resume", run_dir)
-    assert "hel-train: warning:" in out.stderr and "cpu_capability AVX512 →" in out.stderr
+    assert "hel-train: warning:" in out.stderr and f"cpu_capability {elsewhere} →" in out.stderr
     assert (run_dir / "final_metrics.json").exists()
 
 
