@@ -64,9 +64,8 @@ def measure(size: str, agent: str, batch: int, warmup: int, steps: int, all_opti
 
 
 def _time_option_updates(population) -> list[float]:
-    """Time the population's option updates (policies and models of every member, every T steps) from now
-    on: the one-element list holds their seconds. What is left when everything else costs nothing: the
-    ceiling batching the rest can reach, B x steps / those seconds."""
+    """Time the population's option updates (policies and models of every member: every T steps, and the
+    re-plans of overrunning executions) from now on; the one-element list holds their seconds so far."""
     spent, update = [0.0], population.update_options
 
     def timed(*args, **kwargs):

@@ -101,7 +101,7 @@ def test_root_rule_in_a_run_falls_as_one_over_root_visits(house):
 def test_expected_rule_by_hand():
     """r_int = min(initial, k̂ / (2k)): one visit, one outcome: 1/2; two visits, one outcome: 1/4; a second outcome at
     the third visit: 2/6; ten visits, three outcomes: 0.15 — and it rises again when a new outcome turns up late."""
-    reward = IntrinsicReward(OneHotFeatures(3), 4, rule="expected")
+    reward = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pair")  # runs default to capped (below)
     assert reward.update(0, 1, visits=1, outcomes=1) == (0.5, 0.0)
     assert reward.update(0, 1, visits=2, outcomes=1)[0] == pytest.approx(0.25)
     assert reward.update(0, 1, visits=3, outcomes=2)[0] == pytest.approx(1 / 3)
@@ -121,6 +121,10 @@ def test_expected_rule_by_hand():
     assert capped.update(0, 1, visits=4, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 8)
     assert capped.update(0, 2, visits=4, outcomes=2, most_outcomes=3)[0] == pytest.approx(2 / 8)
     assert capped.update(0, 3, visits=4, outcomes=3, most_outcomes=3)[0] == pytest.approx(2 / 8)  # not 3/8: none left
+    # Before any pair of the run has shown a second next state (K_run = 1), a tried pair pays the floor: the world
+    # looks deterministic, so a pair seen once is known; the first slip anywhere gives it back min(k̂, K_run − 1)/(2k).
+    assert capped.update(1, 0, visits=1, outcomes=1, most_outcomes=1)[0] == capped.floor
+    assert capped.update(1, 0, visits=2, outcomes=1, most_outcomes=2)[0] == pytest.approx(1 / 4)
     laplace = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", prior_counts=1.0)
     assert laplace.update(0, 1, visits=1, outcomes=1, most_outcomes=3)[0] == pytest.approx(
         2 / 8

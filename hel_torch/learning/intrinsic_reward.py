@@ -53,6 +53,10 @@ The readings (``intrinsic.rule``):
 
       r_int(s, a) = min(initial, min(k̂(s, a), K_run − 1) / (2 k(s, a)))      (Eq. 6, expected)
 
+  (so until some pair of the run has shown a second next state, K_run = 1, every tried pair is at
+  ``floor``: the world looks deterministic and a pair seen once is known; when K_run grows every
+  tried pair is set again)
+
   (paired against ``support=pair``, k̂ / (2k) uncapped, sessions 18–20: household 10x10, 100 seeds,
   level to 14k, −0.0055 nats at 20k; 20x20, 10 seeds, lower at every step from 5k, −0.095 at 7k;
   DeadEnds, 20 seeds, lower at every step. With ``support=pooled`` K is K_run for every pair:
