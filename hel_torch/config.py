@@ -47,7 +47,7 @@ class IntrinsicConfig:
     threshold: float = field_range(0.1, gt=0.0, lt=1.0, help="r_int below which α shrinks (Eq. 11)")
     shrink: float = field_range(0.5, gt=0.0, lt=1.0, help="largest fraction of r_int one update may remove")
     floor: float = field_range(1e-6, gt=0.0, lt=1.0, help="lowest r_int read")
-    rule: Literal["paper", "visits", "root", "expected", "unseen"] = field_range(
+    rule: Literal["paper", "visits", "root", "expected", "unseen", "gain"] = field_range(
         "expected",
         help="expected (session 18): Eq. 6 estimated from the pair's experience, the expected KL(Q||P) a model "
         "learned from its k visits keeps, (distinct next states seen) / (2k) (household 10x10, 100 seeds paired "
@@ -55,7 +55,8 @@ class IntrinsicConfig:
         "alpha (r_int stops falling once m -> 1); visits (sessions 4-17): also r_int <- (1 - decay) r_int at every "
         "visit, so it keeps falling where the model is right; root: the k-th visit keeps sqrt(k/(k+1)) of r_int "
         "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
-        "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support)",
+        "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support); gain: the information "
+        "the next visit brings, what it takes off expected's (K - 1)/(2k): (K - 1)/(2k(k + 1))",
     )
     support: Literal["pair", "pooled", "capped"] = field_range(
         "capped",

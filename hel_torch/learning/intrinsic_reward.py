@@ -96,7 +96,7 @@ from torch import nn
 
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
-RULES = ("paper", "visits", "root", "expected", "unseen")  # intrinsic.rule (module docstring)
+RULES = ("paper", "visits", "root", "expected", "unseen", "gain")  # intrinsic.rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -175,7 +175,7 @@ class IntrinsicReward(nn.Module):
     @property
     def needs_masses(self) -> bool:
         """Whether the rule reads Eq. 10's log m (every rule but ``expected`` and ``unseen``)."""
-        return self.rule not in ("expected", "unseen")
+        return not self.sets_values
 
     @property
     def pools_support(self) -> bool:
@@ -186,7 +186,7 @@ class IntrinsicReward(nn.Module):
     @property
     def sets_values(self) -> bool:
         """Whether the rule sets r_int from the pair's counts (``expected``, ``unseen``) instead of stepping it."""
-        return self.rule in ("expected", "unseen")
+        return self.rule in ("expected", "unseen", "gain")
 
     def update(
         self,
@@ -221,7 +221,7 @@ class IntrinsicReward(nn.Module):
         ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
         ``unseen``); ``most_outcomes``: the most distinct next states any pair of each one's run has shown
         (``support=pooled`` or ``capped``)."""
-        if self.rule in ("root", "expected", "unseen") and visits is None:
+        if self.rule in ("root", "expected", "unseen", "gain") and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
@@ -246,6 +246,8 @@ class IntrinsicReward(nn.Module):
             if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
                 estimate = visits if self.prior_counts == 0 else visits + self.prior_counts * k_support
                 new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, self.initial)
+            elif self.rule == "gain":  # what the next visit takes off Eq. 6's expected KL: (K − 1) / (2k(k + 1))
+                new = np.clip((k_support - 1) / (2.0 * visits * (visits + 1.0)), self.floor, self.initial)
             else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
                 new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
