@@ -154,9 +154,35 @@ def test_unseen_rule_by_hand():
         IntrinsicReward(OneHotFeatures(3), 4, rule="unseen", support="world")
 
 
+def test_gain_rule_by_hand():
+    """r_int = min(initial, (K − 1) / (2k(k + 1))), what the next visit takes off the expected rule's (K − 1)/(2k):
+    with K capped at K_run = 3, one visit, one outcome: 1/4; four visits, one outcome: 1/40, two or three: 2/40;
+    with K_run = 1 a tried pair is at the floor."""
+    gain = IntrinsicReward(OneHotFeatures(3), 4, rule="gain", support="capped")
+    assert gain.update(0, 1, visits=1, outcomes=1, most_outcomes=3) == (0.25, 0.0)
+    assert gain.update(0, 1, visits=4, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 40)
+    assert gain.update(0, 2, visits=4, outcomes=2, most_outcomes=3)[0] == pytest.approx(2 / 40)
+    assert gain.update(0, 3, visits=4, outcomes=3, most_outcomes=3)[0] == pytest.approx(2 / 40)
+    assert gain.update(1, 0, visits=1, outcomes=1, most_outcomes=1)[0] == gain.floor
+    expected = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped")
+    before = expected.update(2, 0, visits=4, outcomes=2, most_outcomes=3)[0]
+    after = expected.update(2, 0, visits=5, outcomes=2, most_outcomes=3)[0]
+    assert before - after == pytest.approx(gain.update(2, 0, visits=4, outcomes=2, most_outcomes=3)[0])
+    assert float(gain(torch.tensor([1])).max()) == 1  # an untried action of a tried cell: initial
+    with pytest.raises(ValueError, match="distinct next states"):
+        gain.update(0, 0, visits=1)
+
+
 @pytest.mark.parametrize(
     ("rule", "support"),
-    [("expected", "pair"), ("expected", "pooled"), ("expected", "capped"), ("unseen", "pooled"), ("unseen", "pair")],
+    [
+        ("expected", "pair"),
+        ("expected", "pooled"),
+        ("expected", "capped"),
+        ("unseen", "pooled"),
+        ("unseen", "pair"),
+        ("gain", "capped"),
+    ],
 )
 def test_rules_by_counts_in_a_run(house, rule, support):
     """In a run every tried pair's r_int is (K − 1)/(2k) (expected: with K = k̂ + 1, the default, k̂/(2k)) or
@@ -178,6 +204,8 @@ def test_rules_by_counts_in_a_run(house, rule, support):
     assert distinct.max() >= 3 and (distinct == 1).sum() > 20 and (distinct >= 2).sum() > 50
     if rule == "unseen":
         value = (k_support - distinct) / np.maximum(tries + k_support, 1)
+    elif rule == "gain":
+        value = (k_support - 1) / np.maximum(2 * tries * (tries + 1), 1)
     else:
         value = (k_support - 1) / np.maximum(2 * tries, 1)
     expected = np.where(tries > 0, np.clip(value, config.intrinsic.floor, 1.0), 1.0)

@@ -80,7 +80,15 @@ The readings (``intrinsic.rule``):
   K (``intrinsic.support``): ``pair``, k̂ + 1 (r_int = 1/(k + k̂ + 1)), ``pooled``, the most distinct
   next states any pair of the run has shown so far (the world's slip is the same everywhere; when it
   grows, every pair's r_int is set again), or ``capped``, the smaller of both. Unlike
-  ``expected``, a pair that has shown more next states is worth less: it has fewer left to show.
+  ``expected``, a pair that has shown more next states is worth less: it has fewer left to show;
+* ``gain``: Eq. 6 as the information the next visit brings (issue 12's "information gain"):
+  what it takes off the ``expected`` rule's surprise left, (K − 1)/(2k) − (K − 1)/(2(k + 1)),
+
+      r_int(s, a) = min(initial, (K − 1) / (2k(k + 1)))      (Eq. 6, gain; K as for ``expected``)
+
+  The planner sums the rewards of a route, so with ``expected`` one more visit is paid all the
+  surprise left, with ``gain`` what it removes of it; it falls as 1/k², so the fewest-tried pairs
+  weigh far more than a pair tried a few more times.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
