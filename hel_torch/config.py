@@ -66,6 +66,13 @@ class IntrinsicConfig:
         "100 seeds, level to 10k and -0.0055 nats at 20k; 20x20, 10 seeds, lower from 5k, -0.095 at 7k; DeadEnds, "
         "20 seeds, lower at every step)",
     )
+    covered_rule: Literal["same", "unseen"] = field_range(
+        "same",
+        help="r_int once the run has tried every pair of its world: same, the rule throughout; unseen, the chance "
+        "that the next visit shows a next state never seen, (K - distinct seen) / (visits + K) with K pooled over the "
+        "run (late in a run a pair's KL is set by the next states it has not shown, not by its tries); needs a rule "
+        "that sets r_int from counts (expected, unseen, gain)",
+    )
     prior_counts: float = field_range(
         0.0,
         ge=0.0,

@@ -173,6 +173,23 @@ def test_gain_rule_by_hand():
         gain.update(0, 0, visits=1)
 
 
+def test_covered_rule_by_hand():
+    """intrinsic.covered_rule=unseen: once the run has tried every pair, r_int is (K − k̂)/(k + K) with K pooled
+    over the run (K = 3: one outcome in five visits 2/8, two 1/8, three the floor); before, the rule (capped
+    expected: 1/10, 2/10, 2/10)."""
+    reward = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped", covered_rule="unseen")
+    assert reward.pools_support
+    for outcomes, before, after in ((1, 1 / 10, 2 / 8), (2, 2 / 10, 1 / 8), (3, 2 / 10, reward.floor)):
+        assert reward.update(0, 1, visits=5, outcomes=outcomes, most_outcomes=3)[0] == pytest.approx(before)
+        assert reward.update(0, 1, visits=5, outcomes=outcomes, most_outcomes=3, covered=True)[0] == pytest.approx(
+            after
+        )
+    with pytest.raises(ValueError, match="covered_rule=unseen needs a rule that sets r_int"):
+        IntrinsicReward(OneHotFeatures(3), 4, rule="visits", covered_rule="unseen")
+    with pytest.raises(ValueError, match="covered_rule must be same or unseen"):
+        IntrinsicReward(OneHotFeatures(3), 4, rule="expected", covered_rule="late")
+
+
 @pytest.mark.parametrize(
     ("rule", "support"),
     [

@@ -138,6 +138,7 @@ class IntrinsicReward(nn.Module):
         rule: str = "visits",
         support: str = "pair",
         prior_counts: float = 0.0,
+        covered_rule: str = "same",
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -153,6 +154,12 @@ class IntrinsicReward(nn.Module):
         self.support = support  # K of the ``expected`` and ``unseen`` rules
         self.prior_counts = prior_counts  # α of the ``expected`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
+        if covered_rule not in ("same", "unseen"):
+            raise ValueError(f"intrinsic.covered_rule must be same or unseen, got {covered_rule!r}")
+        if covered_rule != "same" and not self.sets_values:
+            raise ValueError(f"intrinsic.covered_rule={covered_rule} needs a rule that sets r_int from the pair's counts "
+                             f"(expected, unseen or gain), not {rule}")  # fmt: skip
+        self.covered_rule = covered_rule  # the reading once a run has tried every pair (module docstring)
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -161,7 +168,7 @@ class IntrinsicReward(nn.Module):
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
                               self.floor, self.decay, rule=self.rule, support=self.support,
-                              prior_counts=self.prior_counts)  # fmt: skip
+                              prior_counts=self.prior_counts, covered_rule=self.covered_rule)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -187,9 +194,9 @@ class IntrinsicReward(nn.Module):
 
     @property
     def pools_support(self) -> bool:
-        """Whether the rule reads K pooled over the run (``intrinsic.support=pooled`` or ``capped``): set anew when K
-        grows."""
-        return self.sets_values and self.support in ("pooled", "capped")
+        """Whether the rule reads K pooled over the run (``intrinsic.support=pooled`` or ``capped``, or a
+        ``covered_rule``): set anew when K grows."""
+        return self.sets_values and (self.support in ("pooled", "capped") or self.covered_rule != "same")
 
     @property
     def sets_values(self) -> bool:
@@ -204,14 +211,18 @@ class IntrinsicReward(nn.Module):
         visits: int | None = None,
         outcomes: int | None = None,
         most_outcomes: int | None = None,
+        covered: bool = False,
     ) -> tuple[float, float]:
         """Apply the rule at (s, a) after a visit (``visits``: its k, this one included; ``outcomes``: the
         distinct next states seen from it, this one's included; ``most_outcomes``: the most any pair of its
-        run has shown, with ``support=pooled`` or ``capped``); returns (new r_int(s, a), α used)."""
+        run has shown, with ``support=pooled`` or ``capped``; ``covered``: whether its run has tried every pair);
+        returns (new r_int(s, a), α used)."""
         k = None if visits is None else np.array([visits])
         seen = None if outcomes is None else np.array([outcomes])
         most = None if most_outcomes is None else np.array([most_outcomes])
-        new, alpha = self.update_many(np.array([cell]), np.array([action]), np.array([log_m]), k, seen, most)
+        new, alpha = self.update_many(
+            np.array([cell]), np.array([action]), np.array([log_m]), k, seen, most, np.array([covered])
+        )
         return float(new[0]), float(alpha[0])
 
     def update_many(
@@ -222,13 +233,15 @@ class IntrinsicReward(nn.Module):
         visits: np.ndarray | None = None,
         outcomes: np.ndarray | None = None,
         most_outcomes: np.ndarray | None = None,
+        covered: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
         the α used (0 for ``expected`` and ``unseen``), float64 arrays. ``visits``: how often each pair
         has been visited, this visit included (k ≥ 1; the ``root``, ``expected`` and ``unseen`` rules);
         ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
         ``unseen``); ``most_outcomes``: the most distinct next states any pair of each one's run has shown
-        (``support=pooled`` or ``capped``)."""
+        (``support=pooled`` or ``capped``, or a ``covered_rule``); ``covered``: whether each one's run has tried
+        every pair (``covered_rule``: read there instead of the rule)."""
         if self.rule in ("root", "expected", "unseen", "gain") and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
@@ -258,6 +271,11 @@ class IntrinsicReward(nn.Module):
                 new = np.clip((k_support - 1) / (2.0 * visits * (visits + 1.0)), self.floor, self.initial)
             else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
                 new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
+            if self.covered_rule == "unseen" and covered is not None and covered.any():
+                # Every pair of the run tried: the chance of a next state never seen, K pooled over the run.
+                pooled = np.maximum(most_outcomes, outcomes)
+                unseen = np.clip((pooled - outcomes) / (visits + pooled), self.floor, self.initial)
+                new = np.where(covered, unseen, new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
