@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
-from hel_torch.configtools import field_range
+from hel_torch.configtools import ConfigError, field_range
 
 # The explorers (hel_torch.explorers.explorer.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
 Explorer = Literal["surprise_hel", "surprise_options", "surprise", "count_hel", "ex2", "count", "random", "oracle"]
@@ -55,8 +55,8 @@ class IntrinsicConfig:
         "alpha (r_int stops falling once m -> 1); visits (sessions 4-17): also r_int <- (1 - decay) r_int at every "
         "visit, so it keeps falling where the model is right; root: the k-th visit keeps sqrt(k/(k+1)) of r_int "
         "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
-        "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support); gain: the information "
-        "the next visit brings, what it takes off expected's (K - 1)/(2k): (K - 1)/(2k(k + 1))",
+        "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support); gain: the "
+        "information the next visit brings, what it takes off expected's (K - 1)/(2k): (K - 1)/(2k(k + 1))",
     )
     support: Literal["pair", "pooled", "capped"] = field_range(
         "capped",
@@ -82,6 +82,13 @@ class IntrinsicConfig:
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"
     )
+
+    def __post_init__(self) -> None:
+        if self.covered_rule != "same" and self.rule not in ("expected", "unseen", "gain"):
+            raise ConfigError(
+                f"intrinsic.covered_rule={self.covered_rule} needs a rule that sets r_int from the pair's counts "
+                f"(expected, unseen or gain), not intrinsic.rule={self.rule}"
+            )
 
 
 @dataclass

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from hel_torch.config import TrainConfig
+from hel_torch.configtools import ConfigError, load_config
 from hel_torch.envs import World
 from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.option_check import check_option, live_states
@@ -188,6 +189,8 @@ def test_covered_rule_by_hand():
         IntrinsicReward(OneHotFeatures(3), 4, rule="visits", covered_rule="unseen")
     with pytest.raises(ValueError, match="covered_rule must be same or unseen"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="expected", covered_rule="late")
+    with pytest.raises(ConfigError, match="^intrinsic.covered_rule=unseen needs a rule .* not intrinsic.rule=paper$"):
+        load_config(TrainConfig, None, ["intrinsic.rule=paper", "intrinsic.covered_rule=unseen"])
 
 
 @pytest.mark.parametrize(
@@ -227,6 +230,45 @@ def test_rules_by_counts_in_a_run(house, rule, support):
         value = (k_support - 1) / np.maximum(2 * tries, 1)
     expected = np.where(tries > 0, np.clip(value, config.intrinsic.floor, 1.0), 1.0)
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
+
+
+def test_covered_rule_in_a_run(house):
+    """With intrinsic.covered_rule=unseen a run's r_int is capped expected's while some pair is untried, and from the
+    visit that tries the last one, at every pair (K − k̂)/(k + K), K the run's most distinct next states, k and k̂
+    counted here from the replay; a checkpoint knows the run is covered."""
+    config = TrainConfig(agent="surprise", seed=5)
+    config.intrinsic.covered_rule = "unseen"
+    agent = ExplorationAgent(config, house)
+
+    def counted():
+        cells, actions, next_cells = agent.replay.transitions()
+        tries, distinct = np.zeros((house.n_cells, 4)), np.zeros((house.n_cells, 4))
+        np.add.at(tries, (cells, actions), 1)
+        pairs = np.unique(np.stack([cells, actions, next_cells]), axis=1)
+        np.add.at(distinct, (pairs[0], pairs[1]), 1)
+        return tries, distinct
+
+    walk_at_random(agent, house, 150, seed=1)
+    tries, distinct = counted()
+    assert (tries == 0).any() and not agent.population.covered[0] and distinct.max() >= 2
+    capped = (np.minimum(distinct + 1, distinct.max()) - 1) / np.maximum(2 * tries, 1)
+    expected = np.where(tries > 0, np.clip(capped, config.intrinsic.floor, 1.0), 1.0)
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
+    rng, cell = np.random.default_rng(2), house.start_cell
+    for _ in range(5000):  # up to the visit that tries the last pair: every pair is set again there
+        action = int(rng.integers(4))
+        next_cell = house.step_cell(cell, action, rng)
+        agent.observe(cell, action, next_cell)
+        cell = next_cell
+        if agent.population.covered[0]:
+            break
+    tries, distinct = counted()
+    assert (tries > 0).all()
+    unseen = np.clip((distinct.max() - distinct) / (tries + distinct.max()), config.intrinsic.floor, 1.0)
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), unseen, rtol=1e-4, atol=1e-7)
+    again = ExplorationAgent(config, house)
+    again.load_state_dict(agent.state_dict())
+    assert again.population.covered[0]
 
 
 def test_paper_rule_stops_falling_where_the_model_is_right():

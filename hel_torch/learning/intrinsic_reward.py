@@ -90,6 +90,15 @@ The readings (``intrinsic.rule``):
   surprise left, with ``gain`` what it removes of it; it falls as 1/k², so the fewest-tried pairs
   weigh far more than a pair tried a few more times.
 
+``intrinsic.covered_rule``: the reading once the run has tried every pair of its world (until then,
+the rule). ``same``: the rule throughout; ``unseen``: the ``unseen`` rule with K pooled over the run,
+(K_run − k̂)/(k + K_run), at every pair from the visit that tries the last one. Late in a run a
+pair's KL(Q‖P) is set by the next states it has not shown, hardly by its tries (household 10x10,
+20k steps, 25 seeds: 1.62–1.83 nats for a pair that has shown one of its three next states,
+from 3 to 9 tries; 0.91–0.97 with two; 0.91 down to 0.33 with all three), which ranks pairs the
+other way round from ``expected``'s k̂/(2k); until every pair is tried, that ranking is what sends
+the robot on to untried ones (session 20).
+
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
 computed step; with one-hot features this is the tabular rule. With compact features other
@@ -157,8 +166,10 @@ class IntrinsicReward(nn.Module):
         if covered_rule not in ("same", "unseen"):
             raise ValueError(f"intrinsic.covered_rule must be same or unseen, got {covered_rule!r}")
         if covered_rule != "same" and not self.sets_values:
-            raise ValueError(f"intrinsic.covered_rule={covered_rule} needs a rule that sets r_int from the pair's counts "
-                             f"(expected, unseen or gain), not {rule}")  # fmt: skip
+            raise ValueError(
+                f"intrinsic.covered_rule={covered_rule} needs a rule that sets r_int from the pair's counts "
+                f"(expected, unseen or gain), not {rule}"
+            )
         self.covered_rule = covered_rule  # the reading once a run has tried every pair (module docstring)
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
