@@ -56,7 +56,8 @@ class IntrinsicConfig:
         "visit, so it keeps falling where the model is right; root: the k-th visit keeps sqrt(k/(k+1)) of r_int "
         "instead, so r_int falls as 1/sqrt(visits); unseen: Eq. 6 as the chance that the next visit shows a next "
         "state never seen from the pair, (K - distinct seen) / (visits + K) (K: intrinsic.support); gain: the "
-        "information the next visit brings, what it takes off expected's (K - 1)/(2k): (K - 1)/(2k(k + 1))",
+        "information the next visit brings, what it takes off expected's (K - 1)/(2k): (K - 1)/(2k(k + 1)) "
+        "(session 22, 25 seeds paired against expected: -0.09 at 7k, not clear, +0.0075 [+0.0003, +0.0152] at 20k)",
     )
     support: Literal["pair", "pooled", "capped"] = field_range(
         "capped",
@@ -71,7 +72,8 @@ class IntrinsicConfig:
         help="r_int once the run has tried every pair of its world: same, the rule throughout; unseen, the chance "
         "that the next visit shows a next state never seen, (K - distinct seen) / (visits + K) with K pooled over the "
         "run (late in a run a pair's KL is set by the next states it has not shown, not by its tries); needs a rule "
-        "that sets r_int from counts (expected, unseen, gain)",
+        "that sets r_int from counts (expected, unseen, gain) (session 22, household 10x10, 25 seeds paired: "
+        "+0.012 [+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k, so not the default)",
     )
     prior_counts: float = field_range(
         0.0,

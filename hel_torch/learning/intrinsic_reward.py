@@ -88,16 +88,21 @@ The readings (``intrinsic.rule``):
 
   The planner sums the rewards of a route, so with ``expected`` one more visit is paid all the
   surprise left, with ``gain`` what it removes of it; it falls as 1/k², so the fewest-tried pairs
-  weigh far more than a pair tried a few more times.
+  weigh far more than a pair tried a few more times. (Session 22, household 10x10, 25 seeds paired
+  against ``expected``: −0.09 nats at 7k, not clear of 0, +0.0075 [+0.0003, +0.0152] at 20k; with K
+  pooled +0.10 at 10k, +0.0085 at 20k: both left off.)
 
 ``intrinsic.covered_rule``: the reading once the run has tried every pair of its world (until then,
 the rule). ``same``: the rule throughout; ``unseen``: the ``unseen`` rule with K pooled over the run,
 (K_run − k̂)/(k + K_run), at every pair from the visit that tries the last one. Late in a run a
 pair's KL(Q‖P) is set by the next states it has not shown, hardly by its tries (household 10x10,
 20k steps, 25 seeds: 1.62–1.83 nats for a pair that has shown one of its three next states,
-from 3 to 9 tries; 0.91–0.97 with two; 0.91 down to 0.33 with all three), which ranks pairs the
+from 3 to 9 tries; 0.97–0.90 with two, from 4 to 9; 0.91 down to 0.33 with all three), which ranks pairs the
 other way round from ``expected``'s k̂/(2k); until every pair is tried, that ranking is what sends
-the robot on to untried ones (session 20).
+the robot on to untried ones (session 20). Measured and left off (session 22, household 10x10,
+25 seeds paired against the default): +0.006 to +0.012 nats from 12k to 15k, as the seeds switch,
+and −0.004 [−0.011, +0.005] at 20k: the pairs that have shown all three next states, at the floor
+after the switch, still had the most to give of their first few tries.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
