@@ -100,9 +100,9 @@ pair's KL(Q‖P) is set by the next states it has not shown, hardly by its tries
 from 3 to 9 tries; 0.97–0.90 with two, from 4 to 9; 0.91 down to 0.33 with all three), which ranks pairs the
 other way round from ``expected``'s k̂/(2k); until every pair is tried, that ranking is what sends
 the robot on to untried ones (session 20). Measured and left off (session 22, household 10x10,
-25 seeds paired against the default): +0.006 to +0.012 nats from 12k to 15k, as the seeds switch,
-and −0.004 [−0.011, +0.005] at 20k: the pairs that have shown all three next states, at the floor
-after the switch, still had the most to give of their first few tries.
+25 seeds paired against the default): +0.006 to +0.012 nats from 12k to 17k (clear of 0 at
+12k–15k), as the seeds switch, and −0.004 [−0.011, +0.005] at 20k: the pairs that have shown all
+three next states, at the floor after the switch, still had much to give of their first few tries.
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
