@@ -75,13 +75,6 @@ class IntrinsicConfig:
         "that sets r_int from counts (expected, unseen, gain) (session 22, household 10x10, 25 seeds paired: "
         "+0.012 [+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k, so not the default)",
     )
-    tried_cap: float = field_range(
-        1.0,
-        gt=0.0,
-        le=1.0,
-        help="the most r_int a tried pair pays, as a share of initial (rules expected, unseen, gain): 1, up to an "
-        "untried pair's; 0.5 with support=pooled keeps a pair tried once below an untried one",
-    )
     prior_counts: float = field_range(
         0.0,
         ge=0.0,

@@ -126,12 +126,6 @@ def test_expected_rule_by_hand():
     # looks deterministic, so a pair seen once is known; the first slip anywhere gives it back min(k̂, K_run − 1)/(2k).
     assert capped.update(1, 0, visits=1, outcomes=1, most_outcomes=1)[0] == capped.floor
     assert capped.update(1, 0, visits=2, outcomes=1, most_outcomes=2)[0] == pytest.approx(1 / 4)
-    # intrinsic.tried_cap: a tried pair pays at most that share of initial (a pair tried once 1/2, not 1 = untried)
-    halved = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", tried_cap=0.5)
-    assert halved.update(0, 1, visits=1, outcomes=1, most_outcomes=3)[0] == pytest.approx(0.5)
-    assert halved.update(0, 1, visits=2, outcomes=1, most_outcomes=3)[0] == pytest.approx(0.5)
-    assert halved.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(0.2)
-    assert float(halved(torch.tensor([1])).max()) == 1.0  # untried: initial
     laplace = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="pooled", prior_counts=1.0)
     assert laplace.update(0, 1, visits=1, outcomes=1, most_outcomes=3)[0] == pytest.approx(
         2 / 8

@@ -153,7 +153,6 @@ class IntrinsicReward(nn.Module):
         support: str = "pair",
         prior_counts: float = 0.0,
         covered_rule: str = "same",
-        tried_cap: float = 1.0,
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -177,7 +176,6 @@ class IntrinsicReward(nn.Module):
                 f"(expected, unseen or gain), not {rule}"
             )
         self.covered_rule = covered_rule  # the reading once a run has tried every pair (module docstring)
-        self.tried_cap = tried_cap  # the most a tried pair pays, a share of initial (rules that set r_int)
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -186,8 +184,7 @@ class IntrinsicReward(nn.Module):
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
                               self.floor, self.decay, rule=self.rule, support=self.support,
-                              prior_counts=self.prior_counts, covered_rule=self.covered_rule,
-                              tried_cap=self.tried_cap)  # fmt: skip
+                              prior_counts=self.prior_counts, covered_rule=self.covered_rule)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -277,7 +274,6 @@ class IntrinsicReward(nn.Module):
             raw = raw.double().numpy()
         if self.sets_values:
             a = np.zeros(len(r))
-            most = self.initial * self.tried_cap  # what a tried pair pays at most
             if self.support == "pair":
                 k_support = outcomes + 1
             elif self.support == "pooled":
@@ -286,15 +282,15 @@ class IntrinsicReward(nn.Module):
                 k_support = np.minimum(outcomes + 1, np.maximum(most_outcomes, outcomes))
             if self.rule == "expected":  # Eq. 6 from the pair's experience: (K − 1) / (2k), k̂ / (2k) with K = k̂ + 1
                 estimate = visits if self.prior_counts == 0 else visits + self.prior_counts * k_support
-                new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, most)
+                new = np.clip((k_support - 1) / (2.0 * estimate), self.floor, self.initial)
             elif self.rule == "gain":  # what the next visit takes off Eq. 6's expected KL: (K − 1) / (2k(k + 1))
-                new = np.clip((k_support - 1) / (2.0 * visits * (visits + 1.0)), self.floor, most)
+                new = np.clip((k_support - 1) / (2.0 * visits * (visits + 1.0)), self.floor, self.initial)
             else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
-                new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, most)
+                new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
             if self.covered_rule == "unseen" and covered is not None and covered.any():
                 # Every pair of the run tried: the chance of a next state never seen, K pooled over the run.
                 pooled = np.maximum(most_outcomes, outcomes)
-                unseen = np.clip((pooled - outcomes) / (visits + pooled), self.floor, most)
+                unseen = np.clip((pooled - outcomes) / (visits + pooled), self.floor, self.initial)
                 new = np.where(covered, unseen, new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
