@@ -205,7 +205,7 @@ class IntrinsicReward(nn.Module):
 
     @property
     def needs_masses(self) -> bool:
-        """Whether the rule reads Eq. 10's log m (every rule but ``expected`` and ``unseen``)."""
+        """Whether the rule reads Eq. 10's log m (every rule but those that set r_int from counts)."""
         return not self.sets_values
 
     @property
@@ -216,7 +216,8 @@ class IntrinsicReward(nn.Module):
 
     @property
     def sets_values(self) -> bool:
-        """Whether the rule sets r_int from the pair's counts (``expected``, ``unseen``) instead of stepping it."""
+        """Whether the rule sets r_int from the pair's counts (``expected``, ``unseen``, ``gain``) instead of stepping
+        it."""
         return self.rule in ("expected", "unseen", "gain")
 
     def update(
