@@ -235,12 +235,12 @@ def test_rules_by_counts_in_a_run(house, rule, support):
 def test_covered_rule_in_a_run(house):
     """With intrinsic.covered_rule=unseen a run's r_int is capped expected's while some pair is untried, and from the
     visit that tries the last one, at every pair (K − k̂)/(k + K), K the run's most distinct next states, k and k̂
-    counted here from the replay; a checkpoint knows the run is covered."""
+    counted here from the replay; a run resumed from its checkpoint goes on with the covered rule."""
     config = TrainConfig(agent="surprise", seed=5)
     config.intrinsic.covered_rule = "unseen"
     agent = ExplorationAgent(config, house)
 
-    def counted():
+    def counted(agent=agent):
         cells, actions, next_cells = agent.replay.transitions()
         tries, distinct = np.zeros((house.n_cells, 4)), np.zeros((house.n_cells, 4))
         np.add.at(tries, (cells, actions), 1)
@@ -250,7 +250,7 @@ def test_covered_rule_in_a_run(house):
 
     walk_at_random(agent, house, 150, seed=1)
     tries, distinct = counted()
-    assert (tries == 0).any() and not agent.population.covered[0] and distinct.max() >= 2
+    assert (tries == 0).any() and not agent.population.covered([0])[0] and distinct.max() >= 2
     capped = (np.minimum(distinct + 1, distinct.max()) - 1) / np.maximum(2 * tries, 1)
     expected = np.where(tries > 0, np.clip(capped, config.intrinsic.floor, 1.0), 1.0)
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
@@ -260,7 +260,7 @@ def test_covered_rule_in_a_run(house):
         next_cell = house.step_cell(cell, action, rng)
         agent.observe(cell, action, next_cell)
         cell = next_cell
-        if agent.population.covered[0]:
+        if agent.population.covered([0])[0]:
             break
     tries, distinct = counted()
     assert (tries > 0).all()
@@ -268,7 +268,10 @@ def test_covered_rule_in_a_run(house):
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), unseen, rtol=1e-4, atol=1e-7)
     again = ExplorationAgent(config, house)
     again.load_state_dict(agent.state_dict())
-    assert again.population.covered[0]
+    again.observe(house.start_cell, 0, house.step_cell(house.start_cell, 0, rng))  # a pair tried before, once more
+    tries, distinct = counted(again)
+    unseen = np.clip((distinct.max() - distinct) / (tries + distinct.max()), config.intrinsic.floor, 1.0)
+    np.testing.assert_allclose(again.intrinsic.every_pair().numpy(), unseen, rtol=1e-4, atol=1e-7)
 
 
 def test_paper_rule_stops_falling_where_the_model_is_right():

@@ -290,7 +290,6 @@ class ExplorationAgent:
         self.population.load_seen(self.index, seen)
         self.visits[:] = state["visits"]
         self.tries[:] = state["tries"]
-        self.population.covered[self.index] = not (self.tries == 0).any()
         self.surprise_sum[:] = state["surprise_sum"]
         self.surprise_count[:] = state["surprise_count"]
         self.steps = int(state["steps"])

@@ -68,8 +68,6 @@ class Population:
         self.seen_counts = np.zeros((b * n * N_ACTIONS, 4), dtype=np.int64)
         # The most distinct next states any pair of each member has shown (intrinsic.support=pooled or capped only).
         self.most_outcomes = np.ones(b, dtype=np.int64)
-        # Whether each member has tried every pair of its world (intrinsic.covered_rule reads r_int another way then).
-        self.covered = np.zeros(b, dtype=bool)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
         if members is None:
@@ -302,19 +300,19 @@ class Population:
             if self.reward.pools_support:
                 grew = np.flatnonzero(outcomes > self.most_outcomes)
                 self.most_outcomes[grew] = outcomes[grew]
-            self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes, self.covered)
+            covered = self.covered(rows) if self.reward.covered_rule != "same" else None
+            self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes, covered)
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
         self.visits[rows, next_cells] += 1
         self.tries[rows, cells, actions] += 1
         first_try = self.tries[rows, cells, actions] == 1
         if isinstance(self.reward, IntrinsicReward) and self.reward.pools_support:
-            newly = []
-            if self.reward.covered_rule != "same":
-                newly = [b for b in np.flatnonzero(first_try).tolist() if not (self.tries[b] == 0).any()]
-                self.covered[newly] = True
-            for b in sorted(set(grew.tolist()) | set(newly)):
-                # K grew, or every pair is tried (intrinsic.covered_rule): each tried pair is worth what that says
+            reset = grew.tolist()  # K grew: every pair the member has tried is worth what the new K says
+            if self.reward.covered_rule != "same":  # and so is every pair of a member that just tried its last one
+                first = np.flatnonzero(first_try)
+                reset = sorted(set(reset) | set(first[self.covered(first)].tolist()))
+            for b in reset:
                 self._reset_pooled(b)
         self.surprise_sum[rows, cells] += surprise
         self.surprise_count[rows, cells] += 1
@@ -356,8 +354,12 @@ class Population:
         n = self.world.n_cells
         s, a = np.nonzero(self.tries[index] > 0)
         outcomes = (self.seen_cells[(index * n + s) * N_ACTIONS + a] >= 0).sum(1)
-        most, covered = np.full(len(s), self.most_outcomes[index]), np.full(len(s), self.covered[index])
+        most, covered = np.full(len(s), self.most_outcomes[index]), np.repeat(self.covered([index]), len(s))
         self.reward.update_many(index * n + s, a, np.zeros(len(s)), self.tries[index][s, a], outcomes, most, covered)
+
+    def covered(self, members) -> np.ndarray:
+        """Whether each of ``members`` has tried every pair of its world (``intrinsic.covered_rule``): ``[len]``."""
+        return ~(self.tries[members] == 0).any(axis=(1, 2))
 
     def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Count s' as seen from each (distinct) global pair."""

@@ -97,9 +97,9 @@ the rule). ``same``: the rule throughout; ``unseen``: the ``unseen`` rule with K
 (K_run − k̂)/(k + K_run), at every pair from the visit that tries the last one. Late in a run a
 pair's KL(Q‖P) is set by the next states it has not shown, hardly by its tries (household 10x10,
 20k steps, 25 seeds: 1.62–1.83 nats for a pair that has shown one of its three next states,
-from 3 to 9 tries; 0.97–0.90 with two, from 4 to 9; 0.91 down to 0.33 with all three), which ranks pairs the
-other way round from ``expected``'s k̂/(2k); until every pair is tried, that ranking is what sends
-the robot on to untried ones (session 20). Measured and left off (session 22, household 10x10,
+from 3 to 9 tries; 0.97–0.90 with two, from 4 to 9; 0.91 down to 0.33 with all three), which
+ranks pairs the other way round from ``expected``'s k̂/(2k); until every pair is tried, that
+ranking is what sends the robot on to untried ones (session 20). Measured and left off (session 22, household 10x10,
 25 seeds paired against the default): +0.006 to +0.012 nats from 12k to 17k (clear of 0 at
 12k–15k), as the seeds switch, and −0.004 [−0.011, +0.005] at 20k: the pairs that have shown all
 three next states, at the floor after the switch, still had much to give of their first few tries.
@@ -253,13 +253,13 @@ class IntrinsicReward(nn.Module):
         covered: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Apply the rule at each (s_i, a_i) (distinct pairs) after a visit; returns the new r_int and
-        the α used (0 for ``expected`` and ``unseen``), float64 arrays. ``visits``: how often each pair
-        has been visited, this visit included (k ≥ 1; the ``root``, ``expected`` and ``unseen`` rules);
-        ``outcomes``: the distinct next states seen from each, this visit's included (``expected``,
-        ``unseen``); ``most_outcomes``: the most distinct next states any pair of each one's run has shown
+        the α used (0 for the rules that set r_int from counts: ``expected``, ``unseen``, ``gain``), float64
+        arrays. ``visits``: how often each pair has been visited, this visit included (k ≥ 1; ``root`` and
+        those rules); ``outcomes``: the distinct next states seen from each, this visit's included (those
+        rules); ``most_outcomes``: the most distinct next states any pair of each one's run has shown
         (``support=pooled`` or ``capped``, or a ``covered_rule``); ``covered``: whether each one's run has tried
         every pair (``covered_rule``: read there instead of the rule)."""
-        if self.rule in ("root", "expected", "unseen", "gain") and visits is None:
+        if (self.rule == "root" or self.sets_values) and visits is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's visit count")
         if self.sets_values and outcomes is None:
             raise ValueError(f"intrinsic.rule={self.rule} needs each pair's count of distinct next states")
