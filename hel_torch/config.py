@@ -67,13 +67,14 @@ class IntrinsicConfig:
         "100 seeds, level to 10k and -0.0055 nats at 20k; 20x20, 10 seeds, lower from 5k, -0.095 at 7k; DeadEnds, "
         "20 seeds, lower at every step)",
     )
-    covered_rule: Literal["same", "unseen"] = field_range(
+    covered_rule: Literal["same", "unseen", "left"] = field_range(
         "same",
         help="r_int once the run has tried every pair of its world: same, the rule throughout; unseen, the chance "
         "that the next visit shows a next state never seen, (K - distinct seen) / (visits + K) with K pooled over the "
         "run (late in a run a pair's KL is set by the next states it has not shown, not by its tries); needs a rule "
         "that sets r_int from counts (expected, unseen, gain) (session 22, household 10x10, 25 seeds paired: "
-        "+0.012 [+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k, so not the default)",
+        "+0.012 [+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k, so not the default); left, unseen's chance "
+        "plus the error left on the next states seen, (distinct seen - 1) / (2 visits)",
     )
     prior_counts: float = field_range(
         0.0,

@@ -103,6 +103,14 @@ ranking is what sends the robot on to untried ones (session 20). Measured and le
 25 seeds paired against the default): +0.006 to +0.012 nats from 12k to 17k (clear of 0 at
 12k–15k), as the seeds switch, and −0.004 [−0.011, +0.005] at 20k: the pairs that have shown all
 three next states, at the floor after the switch, still had much to give of their first few tries.
+``left``: Eq. 6 as the whole surprise a pair has left, in its two parts: the chance of a next state it has not
+shown (``unseen``'s, K pooled) and the error of its estimate over the k̂ it has, whose expectation for the
+maximum-likelihood estimate over k̂ outcomes is (k̂ − 1)/(2k) (``expected``'s form with K = k̂):
+
+    r_int(s, a) = min(initial, (K_run − k̂)/(k + K_run) + (k̂ − 1)/(2k))      (Eq. 6, left; every pair tried)
+
+so a pair that has shown one next state is paid for the ones it may still show, and one that has shown all of
+them for its few tries (at k = 3 with K_run = 3 every k̂ reads 1/3; at k = 8, k̂ = 1 0.18, 2 0.15, 3 0.125).
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
@@ -119,6 +127,7 @@ from torch import nn
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 RULES = ("paper", "visits", "root", "expected", "unseen", "gain")  # intrinsic.rule (module docstring)
+COVERED_RULES = ("same", "unseen", "left")  # intrinsic.covered_rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -168,8 +177,8 @@ class IntrinsicReward(nn.Module):
         self.support = support  # K of the ``expected`` and ``unseen`` rules
         self.prior_counts = prior_counts  # α of the ``expected`` rule
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
-        if covered_rule not in ("same", "unseen"):
-            raise ValueError(f"intrinsic.covered_rule must be same or unseen, got {covered_rule!r}")
+        if covered_rule not in COVERED_RULES:
+            raise ValueError(f"intrinsic.covered_rule must be one of {', '.join(COVERED_RULES)}, got {covered_rule!r}")
         if covered_rule != "same" and not self.sets_values:
             raise ValueError(
                 f"intrinsic.covered_rule={covered_rule} needs a rule that sets r_int from the pair's counts "
@@ -288,11 +297,13 @@ class IntrinsicReward(nn.Module):
                 new = np.clip((k_support - 1) / (2.0 * visits * (visits + 1.0)), self.floor, self.initial)
             else:  # Eq. 6 as the chance of a next state never seen: (K − k̂) / (k + K)
                 new = np.clip((k_support - outcomes) / (visits + k_support), self.floor, self.initial)
-            if self.covered_rule == "unseen" and covered is not None and covered.any():
-                # Every pair of the run tried: the chance of a next state never seen, K pooled over the run.
+            if self.covered_rule != "same" and covered is not None and covered.any():
+                # Every pair of the run tried: the chance of a next state never seen, K pooled over the run ...
                 pooled = np.maximum(most_outcomes, outcomes)
-                unseen = np.clip((pooled - outcomes) / (visits + pooled), self.floor, self.initial)
-                new = np.where(covered, unseen, new)
+                late = (pooled - outcomes) / (visits + pooled)
+                if self.covered_rule == "left":  # ... plus the error left on the ones seen: (k̂ − 1) / (2k)
+                    late = late + (outcomes - 1) / (2.0 * visits)
+                new = np.where(covered, np.clip(late, self.floor, self.initial), new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
             decay = 1.0 - np.sqrt(visits / (visits + 1.0)) if self.rule == "root" else self.decay
