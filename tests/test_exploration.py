@@ -185,9 +185,17 @@ def test_covered_rule_by_hand():
         assert reward.update(0, 1, visits=5, outcomes=outcomes, most_outcomes=3, covered=True)[0] == pytest.approx(
             after
         )
+    left = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped", covered_rule="left")
+    # left: unseen's chance plus (k̂ − 1)/(2k) on the seen ones; at 5 visits 2/8 + 0, 1/8 + 1/10, 0 + 2/10;
+    # at 3 visits every k̂ reads 1/3; a pair of the run's first K_run outcomes is never paid below unseen's
+    for visits, outcomes, after in ((5, 1, 2 / 8), (5, 2, 1 / 8 + 1 / 10), (5, 3, 2 / 10), (3, 1, 1 / 3), (3, 3, 1 / 3)):
+        assert left.update(0, 1, visits=visits, outcomes=outcomes, most_outcomes=3, covered=True)[0] == pytest.approx(
+            after
+        )
+    assert left.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 10)  # not covered: capped
     with pytest.raises(ValueError, match="covered_rule=unseen needs a rule that sets r_int"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="visits", covered_rule="unseen")
-    with pytest.raises(ValueError, match="covered_rule must be same or unseen"):
+    with pytest.raises(ValueError, match="covered_rule must be one of same, unseen, left"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="expected", covered_rule="late")
     with pytest.raises(ConfigError, match="^intrinsic.covered_rule=unseen needs a rule .* not intrinsic.rule=paper$"):
         load_config(TrainConfig, None, ["intrinsic.rule=paper", "intrinsic.covered_rule=unseen"])
@@ -232,12 +240,21 @@ def test_rules_by_counts_in_a_run(house, rule, support):
     np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), expected, rtol=1e-5, atol=1e-7)
 
 
-def test_covered_rule_in_a_run(house):
-    """With intrinsic.covered_rule=unseen a run's r_int is capped expected's while some pair is untried, and from the
-    visit that tries the last one, at every pair (K − k̂)/(k + K), K the run's most distinct next states, k and k̂
-    counted here from the replay; a run resumed from its checkpoint goes on with the covered rule."""
+@pytest.mark.parametrize("covered_rule", ["unseen", "left"])
+def test_covered_rule_in_a_run(house, covered_rule):
+    """With an intrinsic.covered_rule a run's r_int is capped expected's while some pair is untried, and from the
+    visit that tries the last one, at every pair (K − k̂)/(k + K) (plus (k̂ − 1)/(2k) for ``left``), K the run's
+    most distinct next states, k and k̂ counted here from the replay; a run resumed from its checkpoint goes on
+    with the covered rule."""
     config = TrainConfig(agent="surprise", seed=5)
-    config.intrinsic.covered_rule = "unseen"
+    config.intrinsic.covered_rule = covered_rule
+
+    def late(tries, distinct):
+        value = (distinct.max() - distinct) / (tries + distinct.max())
+        if covered_rule == "left":
+            value = value + (distinct - 1) / (2 * tries)
+        return np.clip(value, config.intrinsic.floor, 1.0)
+
     agent = ExplorationAgent(config, house)
 
     def counted(agent=agent):
@@ -264,14 +281,12 @@ def test_covered_rule_in_a_run(house):
             break
     tries, distinct = counted()
     assert (tries > 0).all()
-    unseen = np.clip((distinct.max() - distinct) / (tries + distinct.max()), config.intrinsic.floor, 1.0)
-    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), unseen, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(agent.intrinsic.every_pair().numpy(), late(tries, distinct), rtol=1e-4, atol=1e-7)
     again = ExplorationAgent(config, house)
     again.load_state_dict(agent.state_dict())
     again.observe(house.start_cell, 0, house.step_cell(house.start_cell, 0, rng))  # a pair tried before, once more
     tries, distinct = counted(again)
-    unseen = np.clip((distinct.max() - distinct) / (tries + distinct.max()), config.intrinsic.floor, 1.0)
-    np.testing.assert_allclose(again.intrinsic.every_pair().numpy(), unseen, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(again.intrinsic.every_pair().numpy(), late(tries, distinct), rtol=1e-4, atol=1e-7)
 
 
 def test_paper_rule_stops_falling_where_the_model_is_right():
