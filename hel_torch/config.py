@@ -67,7 +67,7 @@ class IntrinsicConfig:
         "100 seeds, level to 10k and -0.0055 nats at 20k; 20x20, 10 seeds, lower from 5k, -0.095 at 7k; DeadEnds, "
         "20 seeds, lower at every step)",
     )
-    covered_rule: Literal["same", "unseen", "left", "pooled"] = field_range(
+    covered_rule: Literal["same", "unseen", "left", "pooled", "root"] = field_range(
         "same",
         help="r_int once the run has tried every pair of its world: same, the rule throughout; unseen, the chance "
         "that the next visit shows a next state never seen, (K - distinct seen) / (visits + K) with K pooled over the "

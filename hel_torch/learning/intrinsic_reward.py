@@ -127,7 +127,7 @@ from torch import nn
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 RULES = ("paper", "visits", "root", "expected", "unseen", "gain")  # intrinsic.rule (module docstring)
-COVERED_RULES = ("same", "unseen", "left", "pooled")  # intrinsic.covered_rule (module docstring)
+COVERED_RULES = ("same", "unseen", "left", "pooled", "root")  # intrinsic.covered_rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -305,6 +305,8 @@ class IntrinsicReward(nn.Module):
                     late = late + (outcomes - 1) / (2.0 * visits)
                 elif self.covered_rule == "pooled":  # expected's (K − 1) / (2k) with K_run at every pair
                     late = (pooled - 1) / (2.0 * visits)
+                elif self.covered_rule == "root":  # the count bonus's shape, 1 / √k
+                    late = 1.0 / np.sqrt(visits)
                 new = np.where(covered, np.clip(late, self.floor, self.initial), new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
