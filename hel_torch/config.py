@@ -114,6 +114,11 @@ class PlanningConfig:
         "the optimistic value initial/(1-γ), so that a pair seen once or twice is tried again (0: trust it fully, "
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
+    covered_doubt: bool = field_range(
+        True,
+        help="whether the plan keeps doubting little-tried pairs once the run has tried every pair; false: from then "
+        "on it trusts the model of every pair (kappa = 0), so r_int alone says where to go",
+    )
     doubt_value: Literal["initial", "reward"] = field_range(
         "initial",
         help="what the plan gives the share κ/(n + κ) of a pair's next state it doubts: initial: V_opt = "
