@@ -705,6 +705,32 @@ def test_plan_doubts_a_pair_by_its_tries(house, kappa, doubt_value):
         assert got[0] == pytest.approx(1.0 / (1.0 - gamma)) and (np.diff(got) < 0).all()  # untried first
 
 
+@pytest.mark.parametrize("covered_doubt", [True, False])
+def test_the_plan_stops_doubting_once_every_pair_is_tried(house, covered_doubt):
+    """planning.covered_doubt=false: while a run has an untried pair its plan doubts little-tried pairs
+    (Q_int = r + γ [n/(n+κ) E_P[V] + κ/(n+κ) V_opt], as above); from the moment it has tried every pair,
+    Q_int = r + γ E_P[V(s')] at every pair (κ = 0), whatever their tries; with the default (true) the doubt stays."""
+    config = TrainConfig(agent="surprise")
+    config.planning.covered_doubt = covered_doubt
+    agent = ExplorationAgent(config, house)
+    cell = house.cell(2, 2)
+    r = np.array([0.6, 0.5, 0.5, 0.2])
+    set_r_int(agent, [cell], r)
+    with torch.no_grad():
+        agent.values.theta.rows.fill_(3.0)
+    gamma, kappa = config.planning.gamma, config.planning.trust_visits
+    n = np.array([1.0, 1.0, 2.0, 5.0])
+    doubted = r + gamma * (n / (n + kappa) * 3.0 + kappa / (n + kappa) / (1.0 - gamma))
+    agent.tries[:] = 0
+    agent.tries[cell] = n
+    np.testing.assert_allclose(agent.q_values(torch.tensor([cell]))[0].numpy(), doubted, rtol=1e-5)
+    agent.tries[:] = 1  # every pair tried: the run is covered
+    agent.tries[cell] = n
+    assert agent.population.covered([0])[0]
+    got = agent.q_values(torch.tensor([cell]))[0].numpy()
+    np.testing.assert_allclose(got, doubted if covered_doubt else r + gamma * 3.0, rtol=1e-5)
+
+
 @pytest.mark.parametrize("backup", [True, False])
 def test_a_decision_backs_up_the_value_of_the_robots_cell(house, backup):
     """planning.decision_backup: a stale plan valued the robot's cell c above its neighbours (V(c) = 99,
