@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
-from hel_torch.configtools import ConfigError, field_range
+from hel_torch.configtools import field_range
 
 # The explorers (hel_torch.explorers.explorer.EXPLORERS): Surprise-HEL, the flat surprise explorer and the baselines.
 Explorer = Literal["surprise_hel", "surprise_options", "surprise", "count_hel", "ex2", "count", "random", "oracle"]
@@ -67,14 +67,17 @@ class IntrinsicConfig:
         "100 seeds, level to 10k and -0.0055 nats at 20k; 20x20, 10 seeds, lower from 5k, -0.095 at 7k; DeadEnds, "
         "20 seeds, lower at every step)",
     )
-    covered_rule: Literal["same", "unseen", "left", "pooled", "root"] = field_range(
-        "same",
-        help="r_int once the run has tried every pair of its world: same, the rule throughout; unseen, the chance "
-        "that the next visit shows a next state never seen, (K - distinct seen) / (visits + K) with K pooled over the "
-        "run (late in a run a pair's KL is set by the next states it has not shown, not by its tries); needs a rule "
-        "that sets r_int from counts (expected, unseen, gain) (session 22, household 10x10, 25 seeds paired: "
-        "+0.012 [+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k, so not the default); left, unseen's chance "
-        "plus the error left on the next states seen, (distinct seen - 1) / (2 visits)",
+    covered_rule: Literal["same", "unseen", "left"] = field_range(
+        "left",
+        help="r_int once the run has tried every pair of its world (until then, the rule): left (session 23), the "
+        "surprise the pair has left in its two parts, the chance that the next visit shows a next state never seen, "
+        "(K - distinct seen) / (visits + K) with K pooled over the run, plus the error of the estimate over the ones "
+        "seen, (distinct seen - 1) / (2 visits); unseen, the chance alone (session 22, 25 seeds paired: +0.012 "
+        "[+0.006, +0.018] at 14k, -0.004 [-0.011, +0.005] at 20k); same, the rule throughout (sessions 4-22). With "
+        "the plan's doubt kept (planning.covered_doubt) the reading hardly matters: the doubt decides where to go; "
+        "without it left is what makes r_int right (household 10x10, 25 seeds paired against same with the doubt: "
+        "-0.0165 [-0.0226, -0.0103] at 20k; same without the doubt +0.025). Read by the rules that set r_int from "
+        "counts (expected, unseen, gain); the stepping rules (paper, visits, root) keep their own throughout",
     )
     prior_counts: float = field_range(
         0.0,
@@ -85,13 +88,6 @@ class IntrinsicConfig:
     decay: float = field_range(
         0.5, ge=0.0, lt=1.0, help="δ of rule=visits: the share of r_int one visit removes (0.5: session 9 sweep)"
     )
-
-    def __post_init__(self) -> None:
-        if self.covered_rule != "same" and self.rule not in ("expected", "unseen", "gain"):
-            raise ConfigError(
-                f"intrinsic.covered_rule={self.covered_rule} needs a rule that sets r_int from the pair's counts "
-                f"(expected, unseen or gain), not intrinsic.rule={self.rule}"
-            )
 
 
 @dataclass
@@ -115,9 +111,13 @@ class PlanningConfig:
         "the reading before this setting; 3 measured best of 0.1, 1, 3, 10 for both surprise_hel and count)",
     )
     covered_doubt: bool = field_range(
-        True,
-        help="whether the plan keeps doubting little-tried pairs once the run has tried every pair; false: from then "
-        "on it trusts the model of every pair (kappa = 0), so r_int alone says where to go",
+        False,
+        help="whether the plan keeps doubting little-tried pairs (trust_visits) once the run has tried every pair. "
+        "false (session 23): from then on it trusts the model of every pair, so the exploration reward alone says "
+        "where to go; with the doubt, kappa/(n + kappa) V_opt outweighs any r_int <= 1 by up to 100x and every "
+        "explorer's late steps go by its tries alone (household 10x10, 25 seeds paired: Surprise-HEL with "
+        "intrinsic.covered_rule=left -0.0165 [-0.0226, -0.0103] nats at 20k; count +0.004 [-0.004, +0.014]). "
+        "true: sessions 5-22",
     )
     doubt_value: Literal["initial", "reward"] = field_range(
         "initial",

@@ -193,12 +193,13 @@ def test_covered_rule_by_hand():
             after
         )
     assert left.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 10)  # not covered: capped
-    with pytest.raises(ValueError, match="covered_rule=unseen needs a rule that sets r_int"):
-        IntrinsicReward(OneHotFeatures(3), 4, rule="visits", covered_rule="unseen")
+    stepping = IntrinsicReward(OneHotFeatures(3), 4, rule="visits", decay=0.5, covered_rule="left")
+    assert stepping.covered_rule == "same"  # a stepping rule keeps its own fixed point: r ← (1 − δ) r at m = 1
+    assert stepping.update(0, 1, 0.0, visits=5, outcomes=1, most_outcomes=3, covered=True)[0] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="covered_rule must be one of same, unseen, left"):
         IntrinsicReward(OneHotFeatures(3), 4, rule="expected", covered_rule="late")
-    with pytest.raises(ConfigError, match="^intrinsic.covered_rule=unseen needs a rule .* not intrinsic.rule=paper$"):
-        load_config(TrainConfig, None, ["intrinsic.rule=paper", "intrinsic.covered_rule=unseen"])
+    with pytest.raises(ConfigError, match="intrinsic.covered_rule"):
+        load_config(TrainConfig, None, ["intrinsic.covered_rule=late"])
 
 
 @pytest.mark.parametrize(
@@ -741,6 +742,7 @@ def test_a_decision_backs_up_the_value_of_the_robots_cell(house, backup):
     wall every time, until the next plan."""
     config = TrainConfig(agent="surprise")
     config.planning.decision_backup = backup
+    config.planning.covered_doubt = True  # every pair is tried below: the hand values keep the doubt
     agent = ExplorationAgent(config, house)
     with torch.no_grad():
         agent.population.model.logits.rows.copy_(TransitionModel.exact(house).logits.rows)

@@ -93,7 +93,7 @@ The readings (``intrinsic.rule``):
   pooled +0.10 at 10k, +0.0085 at 20k: both left off.)
 
 ``intrinsic.covered_rule``: the reading once the run has tried every pair of its world (until then,
-the rule). ``same``: the rule throughout; ``unseen``: the ``unseen`` rule with K pooled over the run,
+the rule). ``same``: the rule throughout (sessions 4–22); ``unseen``: the ``unseen`` rule with K pooled over the run,
 (K_run − k̂)/(k + K_run), at every pair from the visit that tries the last one. Late in a run a
 pair's KL(Q‖P) is set by the next states it has not shown, hardly by its tries (household 10x10,
 20k steps, 25 seeds: 1.62–1.83 nats for a pair that has shown one of its three next states,
@@ -111,6 +111,12 @@ maximum-likelihood estimate over k̂ outcomes is (k̂ − 1)/(2k) (``expected``'
 
 so a pair that has shown one next state is paid for the ones it may still show, and one that has shown all of
 them for its few tries (at k = 3 with K_run = 3 every k̂ reads 1/3; at k = 8, k̂ = 1 0.18, 2 0.15, 3 0.125).
+``left`` is the default (session 23), with the plan's doubt of little-tried pairs ending at the same moment
+(``planning.covered_doubt=false``): while the doubt stays, κ/(n + κ)·V_opt outweighs any r_int and the late steps
+go by tries alone, so no reading of r_int mattered there (household 10x10, 25 seeds paired against ``same``:
+``unseen`` +0.012 at 14k, ``left`` +0.011 at 15k, both −0.003/−0.004 at 20k and not clear; (K_run − 1)/(2k) and
+1/√k at every pair level at every step). Without the doubt r_int decides, and the reading matters: ``left``
+−0.0165 [−0.0226, −0.0103] nats at 20k, ``same`` +0.025 [+0.019, +0.030] (it pays least the pairs that carry most).
 
 r_int is an ``nn.Linear`` of φ(s) (one output per action, bias = ``initial``). The change at
 (s, a) is applied along φ(s), scaled by 1/‖φ(s)‖² so that r_int(s, a) itself moves by exactly the
@@ -127,7 +133,7 @@ from torch import nn
 from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 RULES = ("paper", "visits", "root", "expected", "unseen", "gain")  # intrinsic.rule (module docstring)
-COVERED_RULES = ("same", "unseen", "left", "pooled", "root")  # intrinsic.covered_rule (module docstring)
+COVERED_RULES = ("same", "unseen", "left")  # intrinsic.covered_rule (module docstring)
 
 
 def alpha_rule(r_int: float, log_m: float, alpha: float, threshold: float, shrink: float) -> float:
@@ -179,12 +185,9 @@ class IntrinsicReward(nn.Module):
         self.decay = decay if rule == "visits" else 0.0  # δ of the ``visits`` rule
         if covered_rule not in COVERED_RULES:
             raise ValueError(f"intrinsic.covered_rule must be one of {', '.join(COVERED_RULES)}, got {covered_rule!r}")
-        if covered_rule != "same" and not self.sets_values:
-            raise ValueError(
-                f"intrinsic.covered_rule={covered_rule} needs a rule that sets r_int from the pair's counts "
-                f"(expected, unseen or gain), not {rule}"
-            )
-        self.covered_rule = covered_rule  # the reading once a run has tried every pair (module docstring)
+        # the reading once a run has tried every pair (module docstring), of the rules that set r_int from counts;
+        # the stepping rules (paper, visits, root) keep their own fixed point throughout
+        self.covered_rule = covered_rule if self.sets_values else "same"
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -303,10 +306,6 @@ class IntrinsicReward(nn.Module):
                 late = (pooled - outcomes) / (visits + pooled)
                 if self.covered_rule == "left":  # ... plus the error left on the ones seen: (k̂ − 1) / (2k)
                     late = late + (outcomes - 1) / (2.0 * visits)
-                elif self.covered_rule == "pooled":  # expected's (K − 1) / (2k) with K_run at every pair
-                    late = (pooled - 1) / (2.0 * visits)
-                elif self.covered_rule == "root":  # the count bonus's shape, 1 / √k
-                    late = 1.0 / np.sqrt(visits)
                 new = np.where(covered, np.clip(late, self.floor, self.initial), new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
