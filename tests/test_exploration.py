@@ -187,8 +187,9 @@ def test_covered_rule_by_hand():
         )
     left = IntrinsicReward(OneHotFeatures(3), 4, rule="expected", support="capped", covered_rule="left")
     # left: unseen's chance plus (k̂ − 1)/(2k) on the seen ones; at 5 visits 2/8 + 0, 1/8 + 1/10, 0 + 2/10;
-    # at 3 visits every k̂ reads 1/3; a pair of the run's first K_run outcomes is never paid below unseen's
-    for visits, outcomes, after in ((5, 1, 2 / 8), (5, 2, 1 / 8 + 1 / 10), (5, 3, 2 / 10), (3, 1, 1 / 3), (3, 3, 1 / 3)):
+    # at 3 visits every k̂ reads 1/3
+    cases = ((5, 1, 2 / 8), (5, 2, 1 / 8 + 1 / 10), (5, 3, 2 / 10), (3, 1, 1 / 3), (3, 3, 1 / 3))
+    for visits, outcomes, after in cases:
         assert left.update(0, 1, visits=visits, outcomes=outcomes, most_outcomes=3, covered=True)[0] == pytest.approx(
             after
         )
