@@ -114,8 +114,8 @@ class PlanningConfig:
         False,
         help="whether the plan keeps doubting little-tried pairs (trust_visits) once the run has tried every pair. "
         "false (session 23): from then on it trusts the model of every pair, so the exploration reward alone says "
-        "where to go; with the doubt, kappa/(n + kappa) V_opt outweighs any r_int <= 1 by up to 100x and every "
-        "explorer's late steps go by its tries alone (household 10x10, 25 seeds paired: Surprise-HEL with "
+        "where to go; with the doubt, kappa/(n + kappa) V_opt outweighs any r_int <= 1 by 25x or more up to 9 tries "
+        "and every explorer's late steps go by its tries alone (household 10x10, 25 seeds paired: Surprise-HEL with "
         "intrinsic.covered_rule=left -0.0165 [-0.0226, -0.0103] nats at 20k; count +0.004 [-0.004, +0.014]). "
         "true: sessions 5-22",
     )

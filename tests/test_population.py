@@ -144,6 +144,28 @@ def test_decisions_read_what_the_population_computed_for_all_deciding_members():
     assert checked == {"q": 3, "options": 3, "frontier": 2}
 
 
+def test_only_the_members_that_tried_every_pair_stop_doubting():
+    """planning.covered_doubt=false in a population: a member that has tried every pair plans with the model alone
+    (Q_int = r + γ E_P[V]), while the member beside it, with a pair left untried, keeps the doubt of its
+    little-tried pairs (κ/(n + κ) V_opt); each member's Q_int equals the hand value of its own case."""
+    trainers = batch_of_trainers([config("surprise", seed) for seed in (0, 1)], [None] * 2)
+    population = trainers[0].agent.population
+    assert not population.config.planning.covered_doubt
+    n, cell = population.world.n_cells, 3
+    population.tries[0] = 2  # member 0: every pair tried twice; member 1 the same but one pair untried
+    population.tries[1] = 2
+    population.tries[1, n - 1, 0] = 0
+    assert population.covered([0, 1]).tolist() == [True, False]
+    with torch.no_grad():
+        population.values.theta.rows.fill_(3.0)
+    gamma, kappa = population.config.planning.gamma, population.config.planning.trust_visits
+    v_opt = population.config.intrinsic.initial / (1.0 - gamma)
+    q = population.primitive_q(torch.tensor([cell, n + cell]))(population.values.all_values())
+    rewards = population.reward(torch.tensor([cell, n + cell]))
+    torch.testing.assert_close(q[0], rewards[0] + gamma * 3.0)
+    torch.testing.assert_close(q[1], rewards[1] + gamma * (2 / (2 + kappa) * 3.0 + kappa / (2 + kappa) * v_opt))
+
+
 def test_what_decisions_read_of_the_options_follows_their_updates():
     """OptionSet.rows_at (the rows a decision at a cell reads, looked up once per cell) holds each available
     option's current U^o φ(s), P^o φ(s) and route after the options update, not those of the last lookup."""

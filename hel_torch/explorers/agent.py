@@ -29,15 +29,18 @@ from hel_torch.skills.options import (
 )
 
 
-def explore_q(rewards: torch.Tensor, next_values, tries: np.ndarray, config: TrainConfig, doubted=None):
+def explore_q(
+    rewards: torch.Tensor, next_values, tries: np.ndarray, config: TrainConfig, trusted: np.ndarray | None = None
+):
     """Q_int(s, a) = r_int(s, a) + γ [n/(n+κ) E_P[V(s')|s, a] + κ/(n+κ) V_opt] over primitives at a
     batch of cells, as a function of V_all (``next_values``: the model's, read once; ``tries``: n of
     each pair, ``[B, 4]``); κ = ``planning.trust_visits``, V_opt = initial / (1 − γ) (θ_int^0), or
-    r_int(s, a) / (1 − γ) with ``planning.doubt_value=reward``."""
+    r_int(s, a) / (1 − γ) with ``planning.doubt_value=reward``. ``trusted`` (``[B]`` bool): rows read with
+    κ = 0, the model alone (``planning.covered_doubt=false``: cells of a run that has tried every pair)."""
     p = config.planning
     trust = visit_trust(tries, p.trust_visits)
-    if doubted is not None:  # planning.covered_doubt=off: rows of a run that has tried every pair trust the model
-        trust = torch.where(torch.from_numpy(doubted)[:, None], trust, torch.ones_like(trust))
+    if trusted is not None:
+        trust[torch.from_numpy(trusted)] = 1.0
     optimism = config.intrinsic.initial if p.doubt_value == "initial" else rewards
     unknown = (1.0 - trust) * optimism / (1.0 - p.gamma)
     return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
