@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hel_torch.envs import World
+from hel_torch.learning.evaluation import ModelEvaluator
 from hel_torch.learning.features import CompactFeatures, FeatureLinear, Features, OneHotFeatures
 from hel_torch.learning.intrinsic_reward import IntrinsicReward, alpha_rule
 from hel_torch.learning.replay import ReplayBuffer, ReplayTable
@@ -148,6 +149,46 @@ def test_transition_model_learns_fourrooms(fourrooms, features):
     assert kl_end < (0.2 if features == "onehot" else 1.0)
     assert torch.isfinite(model.log_probs_all_actions(torch.arange(n))).all()
     assert model.probs_all_actions(torch.arange(n)).min() > 0
+
+
+def test_the_evaluator_splits_the_kl_at_the_next_states_never_seen(fourrooms):
+    """ModelEvaluator's KL(Q‖P) against the sum written out outcome by outcome, and its part on the next
+    states a pair never showed: all of it for an untrained model (log n − H(Q) a pair), the terms of the
+    outcomes never drawn (read from the training data, not from the model) after some training, none once
+    every outcome of every pair has been trained on; a compact model has no support and no such part."""
+    n = fourrooms.n_cells
+    evaluate = ModelEvaluator(fourrooms, samples_per_pair=1)
+    next_cells, probs = fourrooms.true_transitions()
+    q_log = np.where(probs > 0, np.log(np.where(probs > 0, probs, 1.0)), 0.0)
+
+    model = TransitionModel(OneHotFeatures(n), n, 4, lr=1.0)
+    untrained = evaluate(model)
+    entropy = -(probs * q_log).sum(-1).mean()
+    assert untrained["kl"] == pytest.approx(math.log(n) - entropy, rel=1e-6)
+    assert untrained["kl_unseen"] == pytest.approx(untrained["kl"], rel=1e-9)
+
+    cells, actions, nexts = random_batch(fourrooms, 600, seed=3)  # about 1.4 draws a pair: many outcomes unseen
+    for start in range(0, 600, 30):
+        model.learn(cells[start : start + 30], actions[start : start + 30], nexts[start : start + 30])
+    drawn = set(zip(cells.tolist(), actions.tolist(), nexts.tolist()))
+    log_p = model.log_probs_all_actions(torch.arange(n)).double().numpy()
+    total = unseen = 0.0
+    for s in range(n):
+        for a in range(4):
+            for k in np.flatnonzero(probs[s, a] > 0):
+                term = probs[s, a, k] * (q_log[s, a, k] - log_p[s, a, next_cells[s, a, k]])
+                total += term
+                unseen += term if (s, a, int(next_cells[s, a, k])) not in drawn else 0.0
+    trained = evaluate(model)
+    assert trained["kl"] == pytest.approx(total / (4 * n), rel=1e-5)
+    assert trained["kl_unseen"] == pytest.approx(unseen / (4 * n), rel=1e-5)
+    assert 0.1 * trained["kl"] < trained["kl_unseen"] < trained["kl"]
+
+    every = np.argwhere(probs > 0)  # every (s, a, k) with Q > 0, once
+    s, a, k = every.T
+    model.learn(torch.from_numpy(s), torch.from_numpy(a), torch.from_numpy(next_cells[s, a, k]))
+    assert evaluate(model)["kl_unseen"] == 0.0
+    assert "kl_unseen" not in evaluate(TransitionModel(CompactFeatures(fourrooms), n, 4, lr=1.0))
 
 
 # -- intrinsic reward: Eq. 11 branches by hand (alpha 0.05, threshold 0.1, shrink 0.5) --------------

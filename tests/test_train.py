@@ -37,6 +37,7 @@ SCALAR_TAGS = {
     "model/loss",
     "model/accuracy",
     "model/kl",
+    "model/kl_unseen",
     "explore/visited_states",
     "intrinsic/surprise",
     "intrinsic/reward_mean",

@@ -195,6 +195,7 @@ DASHBOARD = {
     },
     "Exploration": {
         "KL(Q||P)": ["Multiline", ["^model/kl$"]],
+        "KL(Q||P) on next states never seen": ["Multiline", ["^model/kl_unseen$"]],
         "surprise": ["Multiline", ["^intrinsic/surprise$"]],
         "mean intrinsic reward": ["Multiline", ["^intrinsic/reward_mean$"]],
         "options": ["Multiline", ["^options/count$"]],
@@ -310,6 +311,7 @@ class Trainer:
             "model/accuracy": model["accuracy"],
             "model/kl": model["kl"],
             "model/accuracy_ceiling": model["accuracy_ceiling"],
+            **({"model/kl_unseen": model["kl_unseen"]} if "kl_unseen" in model else {}),
             "explore/visited_states": float(visited),
             "explore/visited_fraction": visited / self.world.n_cells,
             "explore/untried_pairs": float(self.agent.untried_pairs()),

@@ -5,7 +5,10 @@ draws for every state–action pair with a fixed seed:
 
 * model loss ℓ(P; D) = −(1/|D|) Σ log P(s'|s, a),
 * model accuracy P̄(D) = (1/|D|) Σ P(s'|s, a),
-* exact mean KL(Q‖P) over all state–action pairs, from the world's true Q.
+* exact mean KL(Q‖P) over all state–action pairs, from the world's true Q,
+* and (one-hot models) the part of it carried by next states the pair has never shown, those off the
+  model's support (``kl_unseen``): the model has next to no mass there, so late in a run most of the
+  KL sits on them (household 10x10 at 20k steps: about 1.00 of 1.08 nats, session 24).
 
 The set depends only on the world and the seed, so every run and every explorer is measured on
 the same D.
@@ -46,6 +49,9 @@ class ModelEvaluator:
         log_lik = 0.0
         lik = 0.0
         kl = 0.0
+        kl_unseen = 0.0
+        # Whether each true next state was ever a pair's training target (the one-hot model's support).
+        seen = self._on_support(model) if model.features.one_hot else None
         for start in range(0, n, self.chunk):
             cells = torch.arange(start, min(start + self.chunk, n))
             log_p = model.log_probs_all_actions(cells).double()  # [c, A, n]
@@ -53,12 +59,22 @@ class ModelEvaluator:
             log_lik += float(at_eval.sum())
             lik += float(at_eval.exp().sum())
             at_q = log_p.gather(2, self.q_next[cells])
-            q = self.q_probs[cells]
-            kl += float((q * (self.q_log[cells] - at_q)).sum())
+            terms = self.q_probs[cells] * (self.q_log[cells] - at_q)  # [c, A, 3]: each true next state's share
+            kl += float(terms.sum())
+            if seen is not None:
+                kl_unseen += float(terms[~seen[cells]].sum())
         size = n * N_ACTIONS * self.samples_per_pair
-        return {
+        metrics = {
             "loss": -log_lik / size,
             "accuracy": lik / size,
             "kl": kl / (n * N_ACTIONS),
             "accuracy_ceiling": self.accuracy_ceiling,
         }
+        if seen is not None:
+            metrics["kl_unseen"] = kl_unseen / (n * N_ACTIONS)
+        return metrics
+
+    def _on_support(self, model: TransitionModel) -> torch.Tensor:
+        """``[n, A, 3]``: whether each true next state of each pair is on the model's support."""
+        support = torch.from_numpy(model.support).view(self.world.n_cells, N_ACTIONS, -1)  # −1 padded
+        return (self.q_next[..., None] == support[:, :, None, :]).any(-1)
