@@ -182,7 +182,7 @@ def test_the_evaluator_splits_the_kl_at_the_next_states_never_seen(fourrooms):
     trained = evaluate(model)
     assert trained["kl"] == pytest.approx(total / (4 * n), rel=1e-5)
     assert trained["kl_unseen"] == pytest.approx(unseen / (4 * n), rel=1e-5)
-    assert 0.1 * trained["kl"] < trained["kl_unseen"] < trained["kl"]
+    assert trained["kl_unseen"] > 0.1 * trained["kl"]  # no law: the seen outcomes' part may be negative too
 
     every = np.argwhere(probs > 0)  # every (s, a, k) with Q > 0, once
     s, a, k = every.T

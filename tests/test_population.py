@@ -52,14 +52,19 @@ def fingerprint(trainer: Trainer) -> str:
 @pytest.mark.parametrize("agent", ["surprise_hel", "count", "ex2", "oracle", "random", "surprise"])
 def test_a_population_gives_each_run_its_own_numbers(agent):
     seeds = [0, 1, 2]
-    alone = []
+    alone, measured = [], []
     for seed in seeds:
         trainer = Trainer(config(agent, seed))
         trainer.take_steps(400)
         alone.append(fingerprint(trainer))
+        measured.append(trainer.evaluator(trainer.agent.model))
     together = batch_of_trainers([config(agent, seed) for seed in seeds], [None] * len(seeds))
     take_steps_together(together, 400)
     assert [fingerprint(t) for t in together] == alone
+    # What is measured of a member's model (its KL and the part on next states it never showed, read through the
+    # member's view of the population's support) is the run's own.
+    assert [t.evaluator(t.agent.model) for t in together] == measured
+    assert all(m["kl_unseen"] > 0.0 for m in measured)
     assert len(set(alone)) == len(seeds)  # the seeds really differ
     if agent in ("surprise_hel", "count"):
         assert all(

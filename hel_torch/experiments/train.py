@@ -311,13 +311,14 @@ class Trainer:
             "model/accuracy": model["accuracy"],
             "model/kl": model["kl"],
             "model/accuracy_ceiling": model["accuracy_ceiling"],
-            **({"model/kl_unseen": model["kl_unseen"]} if "kl_unseen" in model else {}),
             "explore/visited_states": float(visited),
             "explore/visited_fraction": visited / self.world.n_cells,
             "explore/untried_pairs": float(self.agent.untried_pairs()),
             "intrinsic/surprise": self.window_surprise / max(self.window_steps, 1),
             "replay/size": float(len(self.agent.replay)),
         }
+        if "kl_unseen" in model:  # one-hot models: the part of the KL on next states never shown
+            metrics["model/kl_unseen"] = model["kl_unseen"]
         if r_int is not None:  # the exploration reward: r_int, or a baseline's bonus
             metrics["intrinsic/reward_mean"] = float(r_int.mean())
             metrics["intrinsic/reward_min"] = float(r_int.min())

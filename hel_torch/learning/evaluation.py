@@ -8,7 +8,8 @@ draws for every state–action pair with a fixed seed:
 * exact mean KL(Q‖P) over all state–action pairs, from the world's true Q,
 * and (one-hot models) the part of it carried by next states the pair has never shown, those off the
   model's support (``kl_unseen``): the model has next to no mass there, so late in a run most of the
-  KL sits on them (household 10x10 at 20k steps: about 1.00 of 1.08 nats, session 24).
+  KL sits on them (household 10x10 at 20k steps: about 1.00 of 1.08 nats, session 24). The rest, on the
+  next states seen, may be negative (a seen one predicted above its Q), so ``kl_unseen`` can exceed ``kl``.
 
 The set depends only on the world and the seed, so every run and every explorer is measured on
 the same D.
@@ -51,7 +52,7 @@ class ModelEvaluator:
         kl = 0.0
         kl_unseen = 0.0
         # Whether each true next state was ever a pair's training target (the one-hot model's support).
-        seen = self._on_support(model) if model.features.one_hot else None
+        seen = self._seen_outcomes(model) if model.features.one_hot else None
         for start in range(0, n, self.chunk):
             cells = torch.arange(start, min(start + self.chunk, n))
             log_p = model.log_probs_all_actions(cells).double()  # [c, A, n]
@@ -74,7 +75,7 @@ class ModelEvaluator:
             metrics["kl_unseen"] = kl_unseen / (n * N_ACTIONS)
         return metrics
 
-    def _on_support(self, model: TransitionModel) -> torch.Tensor:
+    def _seen_outcomes(self, model: TransitionModel) -> torch.Tensor:
         """``[n, A, 3]``: whether each true next state of each pair is on the model's support."""
         support = torch.from_numpy(model.support).view(self.world.n_cells, N_ACTIONS, -1)  # −1 padded
         return (self.q_next[..., None] == support[:, :, None, :]).any(-1)
