@@ -461,7 +461,9 @@ class Population:
         offset = (cells.numpy() // n * n)[:, None, None]
         at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
         weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
-        targets = torch.from_numpy(self.frontier_targets().reshape(-1, N_ACTIONS)[cells.numpy()])  # walked to
+        members = np.unique(cells.numpy() // n)  # the targets of these members only (each a scan of its tables)
+        row = np.searchsorted(members, cells.numpy() // n)
+        targets = torch.from_numpy(self.frontier_targets(members)[row, cells.numpy() % n])  # walked to
         unvisited = torch.from_numpy(self.visits.reshape(-1) == 0)
 
         def q(v_all: torch.Tensor) -> torch.Tensor:
@@ -470,32 +472,40 @@ class Population:
 
         return q if not dense else q(self.frontier.all_values())
 
-    def frontier_targets(self) -> np.ndarray:
-        """The pairs each member's frontier plan walks to, ``[B, n, 4]``, at cells where it has been: the untried
-        ones while it knows one; else those tried at most ``planning.stall_below`` times (the little-tried
-        ones), or with ``planning.stall_fewest`` while a cell was never visited, the least-tried pairs (a
+    def frontier_targets(self, members: np.ndarray | None = None) -> np.ndarray:
+        """The pairs the frontier plan of each of ``members`` (all: None) walks to, ``[M, n, 4]``, at cells where it
+        has been: the untried ones while it knows one; else those tried at most ``planning.stall_below`` times (the
+        little-tried ones), or with ``planning.stall_fewest`` while a cell was never visited, the least-tried pairs (a
         pair whose few tries all slipped may be the way to it; the model cannot tell which) — with
         ``planning.stall_border`` only those of cells next to one never visited on the grid (by the cells'
         coordinates, which the areas of Alg. 2 line 4 use too): the only pairs that can lead there. With
         ``planning.stall_unreachable``, also the pairs its last frontier plan chose where its robot could reach
         none of these (:meth:`plan_frontier`)."""
         p = self.config.planning
-        visited = self.visits > 0
-        untried = (self.tries == 0) & visited[..., None]
-        targets = (self.tries <= p.stall_below) & visited[..., None]  # untried ones with stall_below = 0
-        if p.stall_fewest or p.stall_border:
-            where = visited & self._next_to_unvisited() if p.stall_border else visited
-            fewest = np.where(where[..., None], self.tries, np.iinfo(np.int64).max).min((1, 2))
-            hidden = (~visited).any(1) & where.any(1)  # a cell never visited, and somewhere to look for it
-            targets[hidden] = ((self.tries <= fewest[:, None, None]) & where[..., None])[hidden]
+        chosen = slice(None) if members is None else members
+        tries, visits = self.tries[chosen], self.visits[chosen]
+        visited = visits > 0
+        untried = (tries == 0) & visited[..., None]
         knows_untried = untried.any((1, 2))
+        targets = (tries <= p.stall_below) & visited[..., None]  # untried ones with stall_below = 0
+        if p.stall_fewest or p.stall_border:
+            # Only where it counts: a member that knows an untried pair walks to those, one that has visited
+            # every cell has nothing hidden to look for.
+            look = np.flatnonzero(~knows_untried & (~visited).any(1))
+            if len(look):
+                seen, taken = visited[look], tries[look]
+                where = seen & self._next_to_unvisited(visits[look]) if p.stall_border else seen
+                fewest = np.where(where[..., None], taken, np.iinfo(np.int64).max).min((1, 2))
+                hidden = where.any(1)  # somewhere to look for it
+                targets[look[hidden]] = ((taken <= fewest[:, None, None]) & where[..., None])[hidden]
         targets[knows_untried] = untried[knows_untried]
-        return targets | self.frontier_fallback
+        return targets | self.frontier_fallback[chosen]
 
-    def _next_to_unvisited(self) -> np.ndarray:
-        """``[B, n]``: the cells with a grid neighbour (up, down, left or right) that the member never visited."""
+    def _next_to_unvisited(self, visits: np.ndarray) -> np.ndarray:
+        """``[M, n]``: the cells with a grid neighbour (up, down, left or right) that a member, of the visit counts
+        ``visits`` (``[M, n]``), never visited."""
         neighbours = self.world.neighbours
-        return ((self.visits[:, neighbours] == 0) & (neighbours >= 0)).any(-1)
+        return ((visits[:, neighbours] == 0) & (neighbours >= 0)).any(-1)
 
     def plan_frontier(self, stalled: list[int], per_member: list[torch.Tensor], cells: np.ndarray) -> None:
         """The frontier plan of the stuck members (planning.stall_frontier), from V_f = 0 over their
@@ -510,8 +520,8 @@ class Population:
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
         # With no pair to walk to where a member has been, its V_f stays 0 and the greedy plan decides.
-        targets = self.frontier_targets().any(2)
-        stalled = [b for b in stalled if targets[b].any()]
+        targets = self.frontier_targets(np.array(stalled, dtype=np.int64)).any((1, 2))
+        stalled = [b for b, some in zip(stalled, targets.tolist()) if some]
         self._sweep_frontier(stalled, per_member)
         if not self.config.planning.stall_unreachable or not stalled:
             return

@@ -337,9 +337,7 @@ class Option:
             with torch.no_grad():
                 self.values.rows[self.local[self.goal], 0] = 1.0
         self.policy = np.full(self.size, -1, dtype=np.int64)  # choice per local cell, -1 = none yet
-        # The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
-        # through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act.
-        self.route = np.full(self.size, -1, dtype=np.int64)
+        self.route = np.full(self.size, -1, dtype=np.int64)  # none yet (:attr:`route`)
         self.inner: list[str] = []  # choices N_ACTIONS + j call option self.inner[j]
         self.learned = False
         self.stats = OptionStats()
@@ -412,9 +410,18 @@ class Option:
         return route_rewards(torch.from_numpy(self.route_pairs), torch.from_numpy(self.cells), pairs)
 
     @property
-    def route_pairs(self) -> np.ndarray:
-        """The pair (global cell · 4 + a) :attr:`route` takes at each local cell, −1 where the option does not act."""
-        return np.where(self.route >= 0, self.cells * N_ACTIONS + self.route, -1)
+    def route(self) -> np.ndarray:
+        """The primitive an execution deciding at each local cell takes there: the policy's choice, resolved
+        through the inner options it calls (:func:`resolve_routes`); -1 where the option does not act. Set as a
+        whole (never in place): setting it sets :attr:`route_pairs`."""
+        return self._route
+
+    @route.setter
+    def route(self, route: np.ndarray) -> None:
+        self._route = route
+        # The pair (global cell · 4 + a) it takes at each local cell, −1 where the option does not act: read at
+        # every decision at a cell new since the last update (:meth:`OptionSet.rows_at`), so kept, not recomputed.
+        self.route_pairs = np.where(route >= 0, self.cells * N_ACTIONS + route, -1)
 
     def model_row(self, local: int) -> tuple[np.ndarray, np.ndarray]:
         """U^o φ(s) and P^o φ(s) at one local cell, as the option uses them: two float32 ``[|L|]``
@@ -933,8 +940,13 @@ class OptionSet:
 
         # U's targets and errors are [S, |L|] (dense rows): one storage each for every sweep, not one a sweep.
         u_target, u_error = torch.empty(len(states), option.size), torch.empty(len(states), option.size)
+        # One-hot: P^o's columns ``ends`` as one block, stepped row by row like U^o's table (the step of
+        # FeatureLinear.sgd_step at distinct states, x + (−η·error)) and written back after the sweeps.
+        p_block = option.p.rows[:, ends] if option.one_hot else None
+        lr = self.lr / option.features.active  # compact: 3 features share a state's step
         for sweep in range(self.model_iterations + 1):
-            u_table, p_table = option.u_table(), option.p_table()[:, ends]
+            u_table = option.u_table()
+            p_table = p_block if option.one_hot else option.p_table()[:, ends]
             u_target, p_target = uom_targets(occupancy, continues, stops, u_table, p_table, u_out=u_target)
             torch.index_select(u_table, 0, states, out=u_error).sub_(u_target)  # U φ(s) − target, in place
             p_error = p_table[states] - p_target
@@ -942,9 +954,13 @@ class OptionSet:
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
                 break
-            lr = self.lr / option.features.active  # compact: 3 features share a state's step
             option.u.sgd_step(states, u_error, lr, distinct=True)
-            option.p.sgd_step(states, p_error, lr, columns=ends if option.one_hot else None, distinct=True)
+            if option.one_hot:
+                p_block.index_add_(0, states, p_error * -lr)
+            else:
+                option.p.sgd_step(states, p_error, lr, distinct=True)
+        if option.one_hot:
+            option.p.rows[:, ends] = p_block
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
