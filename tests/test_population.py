@@ -171,6 +171,34 @@ def test_only_the_members_that_tried_every_pair_stop_doubting():
     torch.testing.assert_close(q[1], rewards[1] + gamma * (2 / (2 + kappa) * 3.0 + kappa / (2 + kappa) * v_opt))
 
 
+def test_the_frontier_targets_of_some_members_are_their_rows_of_everyones():
+    """Population.frontier_targets for some members (what a decision and a frontier plan ask) equals their rows of
+    the table for all, in each of its cases, each by hand: a member that knows an untried pair walks to it; one
+    that has tried every pair where it has been but never visited a cell walks to the least-tried pairs of the
+    cells next to that one (planning.stall_border); one that has tried every pair of its world has none."""
+    trainers = batch_of_trainers([config("surprise", seed) for seed in (0, 1, 2)], [None] * 3)
+    population = trainers[0].agent.population
+    p, world = population.config.planning, population.world
+    assert p.stall_border and p.stall_below == 0
+    population.visits[:], population.tries[:] = 1, 2
+    population.tries[0, 5, 2] = 0  # member 0: one untried pair
+    hidden = int(np.flatnonzero((world.neighbours >= 0).all(1))[0])  # member 1: a cell never visited
+    population.visits[1, hidden], population.tries[1, hidden] = 0, 0
+    border = world.neighbours[hidden]
+    population.tries[1, border, 1] = 1  # the least-tried pairs next to it
+    expected = np.zeros_like(population.tries, dtype=bool)
+    expected[0, 5, 2] = True
+    expected[1, border, 1] = True
+    everyone = population.frontier_targets()
+    np.testing.assert_array_equal(everyone, expected)
+    for members in ([1], [2, 0], [0, 1, 2]):
+        np.testing.assert_array_equal(population.frontier_targets(np.array(members)), everyone[members])
+    n = world.n_cells
+    cells = torch.tensor([5, n + int(border[0]), 2 * n + 5])
+    q = population.frontier_q(cells)
+    assert q[0, 2] == 1.0 and q[1, 1] == 1.0 and (q[2] < 1.0).all()
+
+
 def test_what_decisions_read_of_the_options_follows_their_updates():
     """OptionSet.rows_at (the rows a decision at a cell reads, looked up once per cell) holds each available
     option's current U^o φ(s), P^o φ(s) and route after the options update, not those of the last lookup."""
