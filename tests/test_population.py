@@ -120,8 +120,8 @@ def test_decisions_value_each_option_as_the_plan_does():
 
 
 def test_decisions_read_what_the_population_computed_for_all_deciding_members():
-    """Population.act's inputs of each deciding member (Q_int, option values, Q_f where stuck),
-    computed for all of them at once, equal those computed for that member alone."""
+    """Population.act's inputs of each deciding member (Q_int, option values, Q_f where stuck, the untried pairs
+    of the override's areas), computed for all of them at once, equal those computed for that member alone."""
     trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1, 2)], [None] * 3)
     take_steps_together(trainers, 400)
     population = trainers[0].agent.population
@@ -131,7 +131,7 @@ def test_decisions_read_what_the_population_computed_for_all_deciding_members():
     for b in (0, 2):
         population.members[b].last_first_try = -population.config.options.stall_steps
     population._prepare_decisions([0, 1, 2], cells)
-    checked = {"q": 0, "options": 0, "frontier": 0}
+    checked = {"q": 0, "options": 0, "frontier": 0, "areas": 0}
     for b, (member, cell) in enumerate(zip(population.members, cells.tolist())):
         alone_q = population.primitive_q(torch.tensor([b * n + cell]))(population.values.all_values())[0]
         torch.testing.assert_close(member.this_step("q", cell), alone_q, rtol=0, atol=0)
@@ -145,8 +145,15 @@ def test_decisions_read_what_the_population_computed_for_all_deciding_members():
             alone_f = population.frontier_q(torch.tensor([b * n + cell]))[0]
             torch.testing.assert_close(member.this_step("frontier", cell), alone_f, rtol=0, atol=0)
             checked["frontier"] += 1
+        areas = [cell] + [option.goal for option in member.options]
+        read = member.area_surprise(areas)  # with the untried pairs of every cell counted for all members at once
+        assert member.this_step("untried_cells", cell) is not None and read.max() > 0
+        decided, member._now = member._now, {}
+        np.testing.assert_array_equal(read, member.area_surprise(areas))  # counted at the areas' cells alone
+        member._now = decided
+        checked["areas"] += 1
         assert member.this_step("q", cell + 1) is None  # another cell: nothing computed for it
-    assert checked == {"q": 3, "options": 3, "frontier": 2}
+    assert checked == {"q": 3, "options": 3, "frontier": 2, "areas": 3}
 
 
 def test_only_the_members_that_tried_every_pair_stop_doubting():

@@ -186,8 +186,10 @@ class ExplorationAgent:
             """Each area's sum of per-cell values given at its cells (``near``, the areas one after another)."""
             return np.add.reduceat(at_near, starts)
 
-        if measure == "untried":  # counted at the areas' cells only, not the world's
-            return area_sums((self.tries[near] == 0).sum(1)) / (N_ACTIONS * np.array([len(area) for area in areas]))
+        if measure == "untried":  # counted at the areas' cells only, unless the decision's count is at hand
+            untried = self._now.get("untried_cells")  # Population.act's, for all deciding members at once
+            at_near = (self.tries[near] == 0).sum(1) if untried is None else untried[near]
+            return area_sums(at_near) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":
             return area_sums(self.state_rewards().double().numpy()[near]) / np.array([len(area) for area in areas])
         unvisited = self.visits[near] == 0

@@ -58,6 +58,7 @@ class RandomExplorer:
     reward: str | None = None  # the exploration reward the agent learns: surprise, count, ex2
     plans = False  # whether the agent re-plans Q_int every K steps
     generative = False  # whether it draws its transitions from a generative model instead of walking
+    measures_areas = False  # whether its decisions compare areas (Alg. 2 line 4: the override)
 
     def __init__(self) -> None:
         self.stack: list[Frame] = []
@@ -137,10 +138,10 @@ class GreedyExplorer(RandomExplorer):
     def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
         if agent.config.planning.stall_frontier and agent.stalled:
             # Stuck (planning.stall_frontier): the way to the nearest untried pair, where one is known.
-            q_frontier = agent.frontier_q(cell)
+            q_frontier = agent.frontier_q(cell).numpy()
             if q_frontier.max() > 0:
                 noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
-                return int(np.argmax(q_frontier.numpy() + noise))
+                return int(np.argmax(q_frontier + noise))
         q = agent.q_at(cell).tolist()
         if options:
             q += agent.option_values_at(cell, options)
@@ -177,6 +178,8 @@ class HierarchicalExplorer(GreedyExplorer):
     most ``options.known_below``).
     """
 
+    measures_areas = True
+
     def __init__(self, reward: str = "surprise") -> None:
         super().__init__(reward=reward, uses_options=True)
         self.measured: dict[str, float] = {}  # option -> its goal area's surprise when its last override trip ended
@@ -190,7 +193,7 @@ class HierarchicalExplorer(GreedyExplorer):
         options = agent.available_options(cell)
         choice = self.greedy(agent, cell, agent.greedy_options(cell))
         # An option whose goal lies in the robot's own area shows nothing new: not a candidate.
-        here = set(agent.population.area(cell).tolist())
+        here = agent.population.area_set(cell)
         candidates = [o for o in options if o.goal not in here]
         if not candidates:
             return choice

@@ -70,6 +70,7 @@ class Population:
         self.most_outcomes = np.ones(b, dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
         self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
+        self._area_sets: dict[tuple, frozenset[int]] = {}  # the same keys -> the area as a set (:meth:`area_set`)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -128,6 +129,14 @@ class Population:
             near = self._areas[key] = np.flatnonzero(within)
         return near
 
+    def area_set(self, cell: int) -> frozenset[int]:
+        """:meth:`area` as a set (what a decision asks: is a goal in the robot's area?), computed once per cell."""
+        key = (cell, self.config.options.area_radius, self.config.options.area_rooms)
+        found = self._area_sets.get(key)
+        if found is None:
+            found = self._area_sets[key] = frozenset(self.area(cell).tolist())
+        return found
+
     # -- acting --------------------------------------------------------------------------------
     def start(self, cells: np.ndarray) -> None:
         for member, cell in zip(self.members, cells.tolist()):
@@ -148,14 +157,18 @@ class Population:
 
     def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
         """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
-        for all of them at once: Q_int over primitives and options, and Q_f where the member is stuck
-        (planning.stall_frontier)."""
+        for all of them at once: Q_int over primitives and options, Q_f where the member is stuck
+        (planning.stall_frontier), and for the override the untried pairs of each cell (``options.area_measure``)."""
         n = self.world.n_cells
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
         q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
         for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
             member._now = {"cell": cell, "q": q[row]}
+        if members[0].explorer.measures_areas and self.config.options.area_measure == "untried":
+            untried = (self.tries[deciding] == 0).sum(2)  # each cell's untried pairs, for the override's areas
+            for row, member in enumerate(members):
+                member._now["untried_cells"] = untried[row]
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
@@ -190,6 +203,19 @@ class Population:
             [m.intrinsic.every_pair() if m.intrinsic is not None else torch.zeros(n, N_ACTIONS) for m in self.members]
         )
 
+    def rewards_at(self, cells: torch.Tensor) -> torch.Tensor:
+        """r(s, ·) of each member at global cells: ``[len(cells), 4]`` (:meth:`pair_rewards`' rows there)."""
+        if self.reward is not None:
+            return self.reward(cells)
+        n = self.world.n_cells  # each member's own (EX2)
+        member = torch.div(cells, n, rounding_mode="floor")
+        rewards = torch.zeros(len(cells), N_ACTIONS)
+        for b in torch.unique(member).tolist():
+            mine = member == b
+            if self.members[b].intrinsic is not None:
+                rewards[mine] = self.members[b].intrinsic(cells[mine] - b * n)
+        return rewards
+
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``."""
         return self.pair_rewards().mean(2)
@@ -209,7 +235,7 @@ class Population:
         u_rows = torch.from_numpy(np.concatenate([r.u for r in rows]))
         p_rows = torch.from_numpy(np.concatenate([r.p for r in rows]))
         if self.config.options.route_reward == "mean":
-            rewards = self.state_rewards().flatten()[at]
+            rewards = self.rewards_at(at).mean(1)  # r_o(s) at the options' cells only
         else:
             route = np.concatenate([r.route_pairs for r in rows])
             route = torch.from_numpy(np.where(route >= 0, route + offset * N_ACTIONS, -1))
@@ -262,14 +288,7 @@ class Population:
         times V (decisions, a cell per member) or P's support (planning, every replayed state); either
         way the same for any number of members (:meth:`TransitionModel.next_values`)."""
         n = self.world.n_cells
-        if self.reward is not None:
-            rewards = self.reward(cells)
-        else:  # each member's own (EX2)
-            member = torch.div(cells, n, rounding_mode="floor")
-            rewards = torch.empty(len(cells), N_ACTIONS)
-            for b in torch.unique(member).tolist():
-                mine = member == b
-                rewards[mine] = self.members[b].intrinsic(cells[mine] - b * n)
+        rewards = self.rewards_at(cells)
         tries = self.tries.reshape(-1, N_ACTIONS)[cells.numpy()]
         trusted = None
         if not self.config.planning.covered_doubt:  # one scan of the tries a call: ~30 µs at B = 25 on 10x10
