@@ -156,6 +156,34 @@ def test_report_writes_figures_and_table1(report):
     assert [int(row["step"]) for row in visited] == STEPS * 2
 
 
+def test_report_pairs_the_runs_seed_by_seed(sweep, report):
+    """paired_differences.csv: Surprise-HEL − random at every logged step, the mean over the seeds both ran of
+    the two runs' values read back from their event files, by hand; the markdown has its row."""
+    out, _, _ = report
+    with open(out / "paired_differences.csv") as handle:
+        rows = [r for r in csv.DictReader(handle) if r["metric"] == analysis.VISITED]
+    runs = load_sweep(sweep)
+    checked = 0
+    for row in rows:
+        assert (row["first_explorer"], row["second_explorer"]) == ("surprise_hel", "random")
+        domain, step = row["first_domain"], int(row["step"])
+
+        def value(explorer: str, seed: int, domain: str = domain, step: int = step) -> float:
+            (run,) = [r for r in runs if (r.domain, r.explorer, r.seed) == (domain, explorer, seed)]
+            series = run.scalars[analysis.VISITED]
+            return float(series.values[series.steps.tolist().index(step)])
+
+        seeds = sorted({r.seed for r in runs if r.domain == domain})
+        differences = [value("surprise_hel", seed) - value("random", seed) for seed in seeds]
+        assert int(row["n_pairs"]) == len(seeds) and float(row["mean_difference"]) == pytest.approx(
+            np.mean(differences)
+        )
+        assert int(row["equal_pairs"]) == sum(d == 0 for d in differences)
+        checked += 1
+    assert checked == 2 * len(STEPS)  # two domains
+    assert "| Surprise-HEL − random |" in (out / "paired_differences.md").read_text()
+
+
 def test_curves_at_steps_are_the_mean_curves_read_at_those_steps(sweep, report):
     out, _, _ = report
     text = (out / "curves_at_steps.md").read_text()

@@ -1,5 +1,6 @@
 """Explorers at equal steps and against the oracle (hel_torch.experiments.comparison), on hand-made curves."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -67,3 +68,49 @@ def test_no_limit_rows_for_runs_without_the_ceiling(runs):
     for r in runs:
         del r.scalars[comparison.CEILING]
     assert comparison.steps_to_limit(runs) == []
+
+
+def test_paired_differences_seed_by_seed(runs):
+    """Surprise-HEL − each explorer over the seeds both ran, by hand: the mean of the pairs' differences, pairs equal
+    to the bit counted, the steps where the interval is clear of 0 on each side (KL: lower is better)."""
+    hel = [r for r in runs if r.explorer == "surprise_hel"]
+    for r, kl_at_3000 in zip(hel, (2.5, 1.5)):  # one pair 0.5 above count's 2.0 at step 3000, one 0.5 below
+        r.scalars[KL].values[3] = kl_at_3000
+    runs = runs + [run("count", 7, [0, 0.9, 0.9, 0.9, 0.9], [5, 0, 0, 0, 0], [10, 99, 99, 99, 99])]  # no pair: left out
+    paired = {(d.metric, d.second[1]): d for d in comparison.paired_differences(runs, n_resamples=999)}
+    assert {second for _, second in paired} == {"count", "oracle"}
+    kl = paired[KL, "count"]
+    assert kl.seeds == (0, 1) and kl.first == ("FourRooms-v0", "surprise_hel")
+    np.testing.assert_allclose(kl.mean, [0, -1, -1, 0, -0.7])  # (3 − 4) in both pairs at step 1000, ...
+    np.testing.assert_array_equal(kl.equal, [2, 0, 0, 0, 0])  # every run starts at KL 5
+    assert kl.clear_steps(better=True).tolist() == [1000, 2000, 4000]  # at 3000 the pairs differ by +0.5 and −0.5
+    assert kl.clear_steps(better=False).size == 0
+    accuracy = paired[ACCURACY, "oracle"]
+    assert accuracy.clear_steps(better=False).tolist() == [1000, 2000, 3000]  # 0.2 − 0.57, ..., 0.56 − 0.6, 0.58 − 0.6
+    assert accuracy.clear_steps(better=True).size == 0 and accuracy.equal[-1] == 2  # both at 0.6 at the end
+    text = comparison.paired_markdown(list(paired.values()))
+    assert "| Surprise-HEL − count | 2 | 0 | -1.000 [-1.000, -1.000] (1,000) |" in text
+    assert "| 1,000–2,000, 4,000 | — |" in text
+
+
+def test_paired_differences_of_an_explorers_settings(runs):
+    """Runs of one world that differ in a setting are variants: each variant of an explorer is paired with its
+    others (and Surprise-HEL of each variant with the other explorers of that variant only)."""
+    variants = []
+    for r in runs:
+        if r.explorer == "surprise_hel":
+            slow = run("surprise_hel", r.seed, r.scalars[ACCURACY].values - 0.1, r.scalars[KL].values,
+                       r.scalars[VISITED].values)  # fmt: skip
+            variants += [
+                dataclasses.replace(r, domain="FourRooms-v0 [model.lr=0.5]"),
+                dataclasses.replace(slow, domain="FourRooms-v0 [model.lr=0.1]"),
+            ]
+    paired = comparison.paired_differences(variants, [ACCURACY], n_resamples=999)
+    assert len(paired) == 1
+    (d,) = paired
+    assert {d.first[0], d.second[0]} == {"FourRooms-v0 [model.lr=0.5]", "FourRooms-v0 [model.lr=0.1]"}
+    sign = 1 if d.first[0].endswith("0.5]") else -1
+    np.testing.assert_allclose(d.mean, sign * 0.1)
+    assert d.equal.tolist() == [0] * 5 and d.clear_steps(better=sign > 0).size == 5
+    text = comparison.paired_markdown(paired)
+    assert "Surprise-HEL [model.lr=0.1]" in text and "## model accuracy, FourRooms-v0" in text

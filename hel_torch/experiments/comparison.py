@@ -6,6 +6,12 @@ run, and accuracy rewards over-confidence; what is read here instead:
 * :func:`equal_step_gains`: Surprise-HEL − baseline at a few equal steps, for model accuracy,
   visited states and the exact mean KL(Q‖P) (lower is better), each with a two-sample bootstrap
   interval of the difference of means (seeds resampled within each explorer);
+* :func:`paired_differences`: the same differences seed by seed, at every logged step: Surprise-HEL − each
+  explorer over the seeds both ran, and each setting of an explorer against its others (runs of one world that
+  differ in a setting are its variants, ``FourRooms-v0 [model.lr=0.5]``), with the bootstrap interval of the
+  mean difference (pairs resampled) and the steps at which it is clear of 0. Pairs share a seed, so they share the
+  world's draws until their paths part; a variant's runs are often the base's to the bit for thousands of steps,
+  and a pair's difference is then exactly 0 (counted: ``equal``), which the two-sample interval cannot see;
 * :func:`steps_to_limit`: for each explorer the first logged step at which its mean curve reaches
   95% of the ceiling accuracy (the true model's accuracy on the evaluation set,
   ``model/accuracy_ceiling``) and the step at which its mean KL falls to a level, each as a ratio to
@@ -32,6 +38,7 @@ from hel_torch.experiments.analysis import (
     METRIC_LABELS,
     RESAMPLES,
     VISITED,
+    CurveGroup,
     Run,
     curve_groups,
     domain_label,
@@ -40,6 +47,7 @@ from hel_torch.experiments.analysis import (
     explorer_label,
     explorer_sort_key,
     explorers_of,
+    mean_interval,
 )
 from hel_torch.experiments.analysis.stats import random_stream  # the bands' random streams, one per named cell
 
@@ -251,5 +259,160 @@ def gains_markdown(gains: Sequence[Gain], *, confidence: float = CONFIDENCE) -> 
                     if not np.isnan(g.low):
                         text += f" [{scale * g.low:+.{digits}f}, {scale * g.high:+.{digits}f}]"
                     row.append(text)
+                lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """``first`` − ``second`` (each a curve: (domain, explorer)) seed by seed, at every step both logged: the mean
+    over the seeds both ran, its bootstrap interval (pairs resampled) and how many pairs are equal to the bit."""
+
+    metric: str
+    first: tuple[str, str]
+    second: tuple[str, str]
+    seeds: tuple[int, ...]
+    steps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    equal: np.ndarray  # [T] pairs whose two values are the same number
+
+    def clear_steps(self, better: bool) -> np.ndarray:
+        """The steps at which ``first`` is clearly better (``better``) or clearly worse than ``second``: the interval
+        excludes 0 on that side (KL: lower is better)."""
+        lower_is_better = self.metric == KL
+        ahead = self.high < 0 if lower_is_better == better else self.low > 0
+        return self.steps[ahead]
+
+
+def _paired(
+    metric: str, first: CurveGroup, second: CurveGroup, confidence: float, n_resamples: int, seed: int
+) -> PairedDifference | None:
+    seeds = sorted(set(first.seeds) & set(second.seeds))
+    steps = np.intersect1d(first.steps, second.steps)
+    if not seeds or not steps.size:
+        return None
+
+    def rows(group: CurveGroup) -> np.ndarray:
+        by_seed = [group.seeds.index(s) for s in seeds]
+        return group.values[np.ix_(by_seed, np.searchsorted(group.steps, steps))]
+
+    a, b = rows(first), rows(second)
+    rng = random_stream("paired", metric, first.domain, first.explorer, second.domain, second.explorer, seed=seed)
+    low, high = mean_interval(a - b, confidence=confidence, n_resamples=n_resamples, rng=rng)
+    return PairedDifference(
+        metric, (first.domain, first.explorer), (second.domain, second.explorer), tuple(seeds), steps,
+        (a - b).mean(0), low, high, (a == b).sum(0),
+    )  # fmt: skip
+
+
+def _base_domain(domain: str) -> str:
+    """A domain without the settings its runs differ in: ``FourRooms-v0 [env.slip=0.1]`` -> ``FourRooms-v0``."""
+    return domain.partition(" [")[0]
+
+
+def paired_differences(
+    runs: Sequence[Run],
+    metrics: Sequence[str] = GAIN_METRICS,
+    *,
+    confidence: float = CONFIDENCE,
+    n_resamples: int = RESAMPLES,
+    seed: int = ANALYSIS_SEED,
+) -> list[PairedDifference]:
+    """Surprise-HEL − each other explorer of its domain, and each variant of an explorer's settings − each of its
+    later ones on the same world (in the report's order), seed by seed over the seeds both ran (see the module
+    docstring); seeds with a run on one side only are left out, and a comparison without a shared seed too."""
+    out = []
+    for metric in metrics:
+        groups = curve_groups(runs, metric, skip_missing=True)
+        keys = sorted(groups, key=lambda key: (domain_sort_key(key[0]), explorer_sort_key(key[1])))
+        pairs = [((d, HEL), (d, e)) for d, e in keys if e != HEL and (d, HEL) in groups]
+        for i, (domain, explorer) in enumerate(keys):
+            pairs += [
+                ((domain, explorer), (other, explorer))
+                for other, same in keys[i + 1 :]
+                if same == explorer and other != domain and _base_domain(other) == _base_domain(domain)
+            ]
+        for first, second in pairs:
+            paired = _paired(metric, groups[first], groups[second], confidence, n_resamples, seed)
+            if paired is not None:
+                out.append(paired)
+    return out
+
+
+PAIRED_FIELDS = (
+    "metric", "first_domain", "first_explorer", "second_domain", "second_explorer", "step", "n_pairs",
+    "equal_pairs", "mean_difference", "low", "high",
+)  # fmt: skip
+
+
+def paired_rows(differences: Sequence[PairedDifference]) -> list[tuple]:
+    """The paired differences as rows of :data:`PAIRED_FIELDS`, one per step."""
+    return [
+        (d.metric, *d.first, *d.second, int(step), len(d.seeds), int(equal), float(mean), float(low), float(high))
+        for d in differences
+        for step, equal, mean, low, high in zip(d.steps, d.equal, d.mean, d.low, d.high)
+    ]
+
+
+def _step_ranges(steps: np.ndarray, logged: np.ndarray) -> str:
+    """Steps as runs of consecutive logged steps: ``1,000–2,000, 5,000``; ``—`` for none."""
+    if not steps.size:
+        return "—"
+    index = np.searchsorted(logged, steps)
+    breaks = np.flatnonzero(np.diff(index) > 1) + 1
+    parts = []
+    for run in np.split(steps, breaks):
+        parts.append(f"{run[0]:,}" if len(run) == 1 else f"{run[0]:,}–{run[-1]:,}")
+    return ", ".join(parts)
+
+
+def _curve_label(key: tuple[str, str], other: tuple[str, str]) -> str:
+    """An explorer's name, with its domain's settings where the two sides differ in them."""
+    domain, explorer = key
+    settings = domain[len(_base_domain(domain)) :].strip()
+    return explorer_label(explorer) + (f" {settings}" if domain != other[0] and settings else "")
+
+
+def paired_markdown(
+    differences: Sequence[PairedDifference],
+    *,
+    fractions: Sequence[float] = (0.25, 0.5, 1.0),
+    confidence: float = CONFIDENCE,
+) -> str:
+    """One table per metric and world: a row per comparison, its mean difference at the logged steps nearest
+    ``fractions`` of the run, and the steps where the first is clearly better, or clearly worse."""
+    lines = [
+        "# Seed by seed",
+        "",
+        f"First − second over the seeds both ran, the mean of the differences of each pair of runs (same seed) and its "
+        f"{confidence:.0%} bootstrap interval (pairs resampled). Accuracy in percentage points; KL(Q‖P) in nats, "
+        "lower is better. *Clearly better* / *worse*: the logged steps at which the interval excludes 0 on that "
+        "side. *Equal*: pairs whose values are the same number at the last step (a variant's runs are often the "
+        "base's to the bit until the setting first matters).",
+    ]
+    for metric in GAIN_METRICS:
+        mine = [d for d in differences if d.metric == metric]
+        for world in sorted({_base_domain(d.first[0]) for d in mine}, key=domain_sort_key):
+            group = [d for d in mine if _base_domain(d.first[0]) == world]
+            scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric == KL else 1)
+            lines += ["", f"## {METRIC_LABELS[metric]}, {domain_label(world)}", ""]
+            lines += [
+                "| first − second | seeds | equal | at ¼ | at ½ | at the end | clearly better | clearly worse |",
+                "|---|---|---|---|---|---|---|---|",
+            ]
+            for d in group:
+                cells = []
+                for fraction in fractions:
+                    i = int(np.abs(d.steps - fraction * d.steps[-1]).argmin())
+                    text = f"{scale * d.mean[i]:+.{digits}f}"
+                    if not np.isnan(d.low[i]):
+                        text += f" [{scale * d.low[i]:+.{digits}f}, {scale * d.high[i]:+.{digits}f}]"
+                    cells.append(f"{text} ({d.steps[i]:,})")
+                label = f"{_curve_label(d.first, d.second)} − {_curve_label(d.second, d.first)}"
+                better = _step_ranges(d.clear_steps(better=True), d.steps)
+                worse = _step_ranges(d.clear_steps(better=False), d.steps)
+                row = [label, str(len(d.seeds)), str(int(d.equal[-1])), *cells, better, worse]
                 lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"

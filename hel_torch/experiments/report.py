@@ -18,7 +18,10 @@ map, are another domain: ``FourRooms-v0 [env.slip=0.1]``, never averaged togethe
 * ``gains_at_equal_steps.md`` — Surprise-HEL − each explorer at 1/4, 1/2 and all of the run, in accuracy,
   visited states and KL(Q‖P), with intervals; ``against_the_limit.md`` — the steps each explorer needs to reach
   95% of the ceiling accuracy and a KL level, as multiples of the oracle's
-  (see :mod:`hel_torch.experiments.comparison`).
+  (see :mod:`hel_torch.experiments.comparison`);
+* ``paired_differences.md`` and ``.csv`` — the same differences seed by seed at every logged step: Surprise-HEL −
+  each explorer, and each setting of an explorer against its others (the runs of a world that differ in a setting),
+  over the seeds both ran, with intervals and the steps at which the difference is clear of 0.
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
 stderr and exit code 2, and so is an ``--out`` that already holds report files, unless ``--force`` (a report is
@@ -45,6 +48,8 @@ AT_STEPS = "curves_at_steps.md"
 TABLE1_MD = "table1.md"
 GAINS = "gains_at_equal_steps.md"
 LIMITS = "against_the_limit.md"
+PAIRED_MD = "paired_differences.md"
+PAIRED_CSV = "paired_differences.csv"
 TABLE1_CSV = "table1.csv"
 
 
@@ -110,6 +115,14 @@ def write_report(
     if gains:
         (out / GAINS).write_text(comparison.gains_markdown(gains, confidence=confidence))
         written.append(out / GAINS)
+    paired = comparison.paired_differences(runs, **bootstrap)
+    if paired:
+        (out / PAIRED_MD).write_text(comparison.paired_markdown(paired, confidence=confidence))
+        analysis.write_csv(out / PAIRED_CSV, comparison.PAIRED_FIELDS, comparison.paired_rows(paired))
+        written += [out / PAIRED_MD, out / PAIRED_CSV]
+    else:  # no pair of curves shares a seed: no stale comparison beside the new figures
+        for name in (PAIRED_MD, PAIRED_CSV):
+            (out / name).unlink(missing_ok=True)
     limits = comparison.steps_to_limit(runs)
     if limits:
         (out / LIMITS).write_text(comparison.limits_markdown(limits, runs))
@@ -131,6 +144,7 @@ def write_report(
 def existing_report_files(out: Path, plan_outputs: list[Path]) -> list[Path]:
     """The files in ``out`` that a report (with Figure 5 of ``plan_outputs``) would overwrite."""
     names = [FIGURE4, *map(_row_file, analysis.FIGURE4_METRICS), EXTRA, CURVES, AT_STEPS, TABLE1_MD, TABLE1_CSV]
+    names += [GAINS, LIMITS, PAIRED_MD, PAIRED_CSV]
     existing = [out / name for name in names if (out / name).exists()]
     for plan_dir in plan_outputs:
         existing += sorted(out.glob(f"figure5*_{plan_dir.name}.png"))

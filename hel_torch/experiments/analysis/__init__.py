@@ -100,6 +100,7 @@ from hel_torch.experiments.analysis.stats import (
     compute_bands,
     curve_groups,
     mean_band,
+    mean_interval,
 )
 from hel_torch.experiments.analysis.table1 import (
     TABLE1_FIELDS,
@@ -167,6 +168,7 @@ __all__ = [
     "Band",
     "curve_groups",
     "mean_band",
+    "mean_interval",
     "compute_bands",
     "BAND_FIELDS",
     "band_rows",

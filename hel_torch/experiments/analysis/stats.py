@@ -110,23 +110,32 @@ def mean_band(
     group: CurveGroup, *, confidence: float = CONFIDENCE, n_resamples: int = RESAMPLES, seed: int = ANALYSIS_SEED
 ) -> Band:
     """Mean over runs per step and its percentile bootstrap interval (runs resampled), vectorised over steps."""
+    rng = random_stream("band", group.metric, group.domain, group.explorer, seed=seed)
+    low, high = mean_interval(group.values, confidence=confidence, n_resamples=n_resamples, rng=rng)
     mean = group.values.mean(axis=0)
-    if group.values.shape[0] < 2:  # one run: no spread to resample from
-        low = high = np.full_like(mean, np.nan)
-    else:
-        result = stats.bootstrap(
-            (group.values,),
-            np.mean,
-            axis=0,
-            vectorized=True,
-            n_resamples=n_resamples,
-            batch=resample_batch(group.values.size),
-            confidence_level=confidence,
-            method="percentile",  # BCa is undefined where all runs agree (e.g. at step 0)
-            rng=random_stream("band", group.metric, group.domain, group.explorer, seed=seed),
-        )
-        low, high = result.confidence_interval.low, result.confidence_interval.high
     return Band(group.domain, group.explorer, group.metric, group.steps, mean, low, high, group.values.shape[0])
+
+
+def mean_interval(
+    values: np.ndarray, *, confidence: float, n_resamples: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The percentile bootstrap interval of the mean over rows (runs, or pairs of runs) of ``values`` ``[n, T]``,
+    per column (step), rows resampled; NaN where there is one row (no spread to resample from)."""
+    if values.shape[0] < 2:
+        nothing = np.full(values.shape[1], np.nan)
+        return nothing, nothing.copy()
+    result = stats.bootstrap(
+        (values,),
+        np.mean,
+        axis=0,
+        vectorized=True,
+        n_resamples=n_resamples,
+        batch=resample_batch(values.size),
+        confidence_level=confidence,
+        method="percentile",  # BCa is undefined where all runs agree (e.g. at step 0)
+        rng=rng,
+    )
+    return result.confidence_interval.low, result.confidence_interval.high
 
 
 def compute_bands(
