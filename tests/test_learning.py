@@ -149,6 +149,10 @@ def test_transition_model_learns_fourrooms(fourrooms, features):
     assert kl_end < (0.2 if features == "onehot" else 1.0)
     assert torch.isfinite(model.log_probs_all_actions(torch.arange(n))).all()
     assert model.probs_all_actions(torch.arange(n)).min() > 0
+    # P of chosen pairs (what the options' successors read) is the same numbers as those rows of every action's
+    cells, actions = torch.randint(0, n, (50,)), torch.randint(0, 4, (50,))
+    every = model.probs_all_actions(cells)[torch.arange(50), actions]
+    torch.testing.assert_close(model.probs(cells, actions), every, rtol=0, atol=0)
 
 
 def test_the_evaluator_splits_the_kl_at_the_next_states_never_seen(fourrooms):

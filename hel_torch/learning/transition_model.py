@@ -206,6 +206,10 @@ class TransitionModel(nn.Module):
         """log P(s'|s, a): ``[B]``, floored."""
         return self.log_probs(cells, actions).gather(1, next_cells[:, None])[:, 0]
 
+    def probs(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """P(·|s, a) for a batch of pairs: ``[B, n_cells]`` (the rows of :meth:`probs_all_actions` at those actions)."""
+        return torch.softmax(self._block_logits(cells, actions), -1)
+
     def probs_all_actions(self, cells: torch.Tensor) -> torch.Tensor:
         """P(·|s, a) for every action: ``[B, n_actions, n_cells]``."""
         return torch.softmax(self.logits(cells).view(-1, self.n_actions, self.n_cells), -1)

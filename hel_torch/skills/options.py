@@ -736,24 +736,25 @@ class OptionSet:
         self, option: Option, model: TransitionModel, need: np.ndarray | None = None
     ) -> list[Successors]:
         """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells, at
-        the acting states where ``need`` (``[S]`` bool; all if None; the others get no successors).
+        the pairs (action, acting state) where ``need`` (``[4, S]`` bool; all if None; the others get no successors).
 
         Not renormalised: what the model puts elsewhere, or outside L^o, is mass the option
         cannot count on, so an untrained pair (P near uniform) is worth almost nothing to it.
         """
-        where = torch.arange(len(option.states)) if need is None else torch.from_numpy(np.flatnonzero(need))
-        global_states = torch.from_numpy(option.cells[option.states[where].numpy()])
+        n_states = len(option.states)
+        need = np.ones((N_ACTIONS, n_states), dtype=bool) if need is None else need
+        actions, where = (torch.from_numpy(a) for a in np.nonzero(need))
+        global_states = torch.from_numpy(option.cells[option.states.numpy()])[where]
         local = torch.from_numpy(option.local)
         k = min(self.k, self.world.n_cells)
-        cells = torch.zeros(N_ACTIONS, len(option.states), k, dtype=torch.int64)
-        weights = torch.zeros(N_ACTIONS, len(option.states), k)
-        for start in range(0, len(global_states), _CHUNK):
-            probs = model.probs_all_actions(global_states[start : start + _CHUNK])  # [c, A, n]
-            top = probs.topk(k, dim=-1)
+        cells = torch.zeros(N_ACTIONS, n_states, k, dtype=torch.int64)
+        weights = torch.zeros(N_ACTIONS, n_states, k)
+        for start in range(0, len(where), N_ACTIONS * _CHUNK):  # P's rows of the pairs asked only, a chunk at a time
+            chunk = slice(start, start + N_ACTIONS * _CHUNK)
+            top = model.probs(global_states[chunk], actions[chunk]).topk(k, dim=-1)  # [c, n] -> [c, k]
             idx = local[top.indices]
-            rows = where[start : start + _CHUNK]
-            cells[:, rows] = idx.clamp(min=0).transpose(0, 1)
-            weights[:, rows] = top.values.masked_fill(idx < 0, 0.0).transpose(0, 1)
+            cells[actions[chunk], where[chunk]] = idx.clamp(min=0)
+            weights[actions[chunk], where[chunk]] = top.values.masked_fill(idx < 0, 0.0)
         everywhere = torch.ones(len(option.states), dtype=torch.bool)
         return [Successors(cells[a], self.gamma * weights[a], everywhere) for a in range(N_ACTIONS)]
 
@@ -900,7 +901,7 @@ class OptionSet:
             distinct = np.bincount(r, minlength=len(option.states))  # next states per row
             by_action.append((r, local_next[mine][order], n[mine][order], distinct))
         has_data = np.stack([distinct > 0 for *_, distinct in by_action])
-        primitives = self._primitive_successors(option, model, need=~has_data.all(0))
+        primitives = self._primitive_successors(option, model, need=~has_data)
         out = []
         for model_succ, (r, nxt, cnt, distinct) in zip(primitives, by_action):
             if not len(r):
