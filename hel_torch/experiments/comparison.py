@@ -40,6 +40,7 @@ from hel_torch.experiments.analysis import (
     VISITED,
     CurveGroup,
     Run,
+    base_domain,
     curve_groups,
     domain_label,
     domain_sort_key,
@@ -307,11 +308,6 @@ def _paired(
     )  # fmt: skip
 
 
-def _base_domain(domain: str) -> str:
-    """A domain without the settings its runs differ in: ``FourRooms-v0 [env.slip=0.1]`` -> ``FourRooms-v0``."""
-    return domain.partition(" [")[0]
-
-
 def paired_differences(
     runs: Sequence[Run],
     metrics: Sequence[str] = GAIN_METRICS,
@@ -332,7 +328,7 @@ def paired_differences(
             pairs += [
                 ((domain, explorer), (other, explorer))
                 for other, same in keys[i + 1 :]
-                if same == explorer and other != domain and _base_domain(other) == _base_domain(domain)
+                if same == explorer and other != domain and base_domain(other) == base_domain(domain)
             ]
         for first, second in pairs:
             paired = _paired(metric, groups[first], groups[second], confidence, n_resamples, seed)
@@ -371,7 +367,7 @@ def _step_ranges(steps: np.ndarray, logged: np.ndarray) -> str:
 def _curve_label(key: tuple[str, str], other: tuple[str, str]) -> str:
     """An explorer's name, with its domain's settings where the two sides differ in them."""
     domain, explorer = key
-    settings = domain[len(_base_domain(domain)) :].strip()
+    settings = domain[len(base_domain(domain)) :].strip()
     return explorer_label(explorer) + (f" {settings}" if domain != other[0] and settings else "")
 
 
@@ -392,10 +388,10 @@ def paired_markdown(
         "side. *Equal*: pairs whose values are the same number at the last step (a variant's runs are often the "
         "base's to the bit until the setting first matters).",
     ]
-    for metric in GAIN_METRICS:
+    for metric in dict.fromkeys(d.metric for d in differences):  # in the order asked
         mine = [d for d in differences if d.metric == metric]
-        for world in sorted({_base_domain(d.first[0]) for d in mine}, key=domain_sort_key):
-            group = [d for d in mine if _base_domain(d.first[0]) == world]
+        for world in sorted({base_domain(d.first[0]) for d in mine}, key=domain_sort_key):
+            group = [d for d in mine if base_domain(d.first[0]) == world]
             scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric == KL else 1)
             lines += ["", f"## {METRIC_LABELS[metric]}, {domain_label(world)}", ""]
             lines += [

@@ -69,8 +69,7 @@ class Population:
         # The most distinct next states any pair of each member has shown (intrinsic.support=pooled or capped only).
         self.most_outcomes = np.ones(b, dtype=np.int64)
         self.reward = self._exploration_reward(EXPLORERS[config.agent]().reward, b)
-        self._areas: dict[tuple, np.ndarray] = {}  # (cell, radius, rooms) -> its area (:meth:`area`)
-        self._area_sets: dict[tuple, frozenset[int]] = {}  # the same keys -> the area as a set (:meth:`area_set`)
+        self._areas: dict[tuple, tuple] = {}  # (cell, radius, rooms) -> its area, as cells and as a set (:meth:`area`)
         if members is None:
             members = [ExplorationAgent.__new__(ExplorationAgent) for _ in configs]
         self.members = members
@@ -115,9 +114,16 @@ class Population:
         """The area of Alg. 2 line 4 around ``cell``, sorted: the cells within ``options.area_radius``
         steps (Manhattan), with ``options.area_rooms`` only those of the rooms of ``cell`` (its room, or
         the two a doorway joins) and those rooms' doorways. Computed once per cell, for every member."""
+        return self._area(cell)[0]
+
+    def area_set(self, cell: int) -> frozenset[int]:
+        """:meth:`area` as a set (what a decision asks: is a goal in the robot's area?)."""
+        return self._area(cell)[1]
+
+    def _area(self, cell: int) -> tuple[np.ndarray, frozenset[int]]:
         key = (cell, self.config.options.area_radius, self.config.options.area_rooms)
-        near = self._areas.get(key)
-        if near is None:
+        found = self._areas.get(key)
+        if found is None:
             world, rc = self.world, self.world.cell_rc
             within = np.abs(rc - rc[cell]).sum(1) <= self.config.options.area_radius
             if self.config.options.area_rooms and world.n_rooms > 1:
@@ -126,15 +132,8 @@ class Population:
                 inside = np.isin(world.cell_room, sorted(rooms))
                 inside[[door for door, joins in doors.items() if rooms & set(joins)]] = True
                 within &= inside
-            near = self._areas[key] = np.flatnonzero(within)
-        return near
-
-    def area_set(self, cell: int) -> frozenset[int]:
-        """:meth:`area` as a set (what a decision asks: is a goal in the robot's area?), computed once per cell."""
-        key = (cell, self.config.options.area_radius, self.config.options.area_rooms)
-        found = self._area_sets.get(key)
-        if found is None:
-            found = self._area_sets[key] = frozenset(self.area(cell).tolist())
+            near = np.flatnonzero(within)
+            found = self._areas[key] = near, frozenset(near.tolist())
         return found
 
     # -- acting --------------------------------------------------------------------------------
@@ -199,9 +198,7 @@ class Population:
         n = self.world.n_cells
         if self.reward is not None:
             return self.reward.every_pair().view(-1, n, N_ACTIONS)
-        return torch.stack(
-            [m.intrinsic.every_pair() if m.intrinsic is not None else torch.zeros(n, N_ACTIONS) for m in self.members]
-        )
+        return self.rewards_at(torch.arange(len(self.members) * n)).view(-1, n, N_ACTIONS)
 
     def rewards_at(self, cells: torch.Tensor) -> torch.Tensor:
         """r(s, ·) of each member at global cells: ``[len(cells), 4]`` (:meth:`pair_rewards`' rows there)."""

@@ -138,20 +138,13 @@ class FeatureLinear(nn.Module):
         cells: torch.Tensor,
         grad_out: torch.Tensor,
         lr: float,
-        columns: torch.Tensor | None = None,
         distinct: bool = False,
     ) -> None:
-        """The step for the samples at ``cells`` with output gradients ``grad_out``; ``columns``, if
-        given, are the outputs ``grad_out`` holds (one-hot features, no bias: the others' gradient is 0);
-        ``distinct``: no cell occurs twice (a sweep over states), so with one-hot features each is its own mean."""
-        if columns is not None and (not self.features.one_hot or self.linear.bias is not None):
-            raise ValueError("sgd_step: columns needs one-hot features and no bias")
+        """The step for the samples at ``cells`` with output gradients ``grad_out``; ``distinct``: no cell
+        occurs twice (a sweep over states), so with one-hot features each is its own mean."""
         if self.features.one_hot:
             step = grad_out if distinct else grad_out * (1.0 / self.features.counts(cells)[cells])[:, None]
-            if columns is None:
-                self.rows.index_add_(0, cells, step, alpha=-lr)
-            else:
-                self.rows.index_put_((cells[:, None], columns[None, :]), step * -lr, accumulate=True)
+            self.rows.index_add_(0, cells, step, alpha=-lr)
         else:
             phi = self.features.encode(cells)
             grad = phi.t() @ grad_out / phi.sum(0).clamp(min=1.0)[:, None]

@@ -755,7 +755,7 @@ class OptionSet:
             idx = local[top.indices]
             cells[actions[chunk], where[chunk]] = idx.clamp(min=0)
             weights[actions[chunk], where[chunk]] = top.values.masked_fill(idx < 0, 0.0)
-        everywhere = torch.ones(len(option.states), dtype=torch.bool)
+        everywhere = torch.ones(n_states, dtype=torch.bool)
         return [Successors(cells[a], self.gamma * weights[a], everywhere) for a in range(N_ACTIONS)]
 
     def _inner_successors(self, outer: Option, inner: Option) -> Successors:

@@ -345,9 +345,19 @@ def _split_by_settings(runs: Sequence[Run]) -> list[Run]:
         ]
         for run, flat in zip(group, settings):
             if differing:
-                run = dataclasses.replace(run, domain=f"{domain} [{', '.join(f'{k}={flat[k]}' for k in differing)}]")
+                settings = ", ".join(f"{k}={flat[k]}" for k in differing)
+                run = dataclasses.replace(run, domain=f"{domain}{_SETTINGS_OPEN}{settings}]")
             split.append(run)
     return split
+
+
+_SETTINGS_OPEN = " ["  # a domain's settings, after its world (:func:`_split_by_settings`, :func:`base_domain`)
+
+
+def base_domain(domain: str) -> str:
+    """The world of a domain, without the settings its runs differ in: ``FourRooms-v0 [env.slip=0.1]`` ->
+    ``FourRooms-v0`` (the domains of one world that :func:`_split_by_settings` tells apart)."""
+    return domain.partition(_SETTINGS_OPEN)[0]
 
 
 def runs_by_curve(runs: Iterable[Run]) -> dict[tuple[str, str], list[Run]]:
