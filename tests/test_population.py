@@ -8,6 +8,7 @@ bit (model logits, values, counts, final metrics), against the same seeds run on
 import copy
 import hashlib
 import json
+from dataclasses import astuple
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,7 @@ def fingerprint(trainer: Trainer) -> str:
         agent.visits,
         agent.tries,
         np.array([trainer.cell, agent.steps, agent.capped_steps, agent.planning_residual]),
+        np.array(astuple(agent.trips)),
     ]
     if agent.intrinsic is not None:
         parts.append(agent.intrinsic_table())
@@ -70,6 +72,37 @@ def test_a_population_gives_each_run_its_own_numbers(agent):
         assert all(
             len(t.agent.options) > 0 and t.agent.planning_residual == t.agent.planning_residual for t in together
         )
+
+
+@pytest.mark.parametrize("agent", ["surprise_hel", "count"])
+def test_trip_steps_count_the_steps_option_executions_take(agent, monkeypatch):
+    """``options/steps``, ``options/first_tries`` and the override's part of both, counted here by hand step by
+    step from each member's execution stack (a frame on it: the step is an option's) and its tries of the pair
+    before it learns from the step. A trip crosses known ground (on this map none tries a new pair in 600 steps),
+    so halfway every pair is made untried again: the first tries of the executions after it must be counted."""
+    trainers = batch_of_trainers([config(agent, seed) for seed in (0, 1)], [None, None])
+    expected = [np.zeros(4, dtype=np.int64) for _ in trainers]
+    observe = Population.observe
+
+    def counting(self, cells, actions, next_cells):
+        for b, (member, cell, action) in enumerate(zip(self.members, cells.tolist(), actions.tolist())):
+            if member.explorer.stack:
+                first, sent = int(member.tries[cell, action] == 0), getattr(member.explorer, "sent", None) is not None
+                expected[b] += [1, first, sent, sent * first]
+        return observe(self, cells, actions, next_cells)
+
+    monkeypatch.setattr(Population, "observe", counting)
+    take_steps_together(trainers, 300)
+    for trainer in trainers:  # every pair untried again: an execution's steps then try pairs for the first time
+        trainer.agent.tries[:] = 0
+    take_steps_together(trainers, 300)
+    counted = [astuple(t.agent.trips) for t in trainers]
+    assert counted == [tuple(e.tolist()) for e in expected]
+    assert all(0 < c[0] < 600 for c in counted) and any(c[1] > 0 for c in counted)  # options ran, and found pairs
+    if agent == "surprise_hel":
+        assert any(c[2] > 0 for c in counted)  # the override sent some
+    else:
+        assert all(c[2] == 0 for c in counted)  # count has no override
 
 
 def test_members_share_the_population_tables_as_views():

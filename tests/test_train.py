@@ -138,6 +138,7 @@ def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
     assert charts["untried state-action pairs"] == ["^explore/untried_pairs$"]
     assert charts["steps in options stopped by the cap"] == ["^options/capped_steps$"]
     assert charts["executions re-planned as they overran"] == ["^options/replans$"]
+    assert charts["steps in option executions (all, the override's)"] == ["^options/steps$", "^options/override_steps$"]
     assert "explore/untried_pairs" in {m.name.tag for m in experiment.metric_infos}
 
 
@@ -150,8 +151,13 @@ def test_surprise_hel_logs_options(tmp_path):
     scalar_tags, image_tags = set(acc.Tags()["scalars"]), set(acc.Tags()["images"])
     counts = [e.value for e in acc.Scalars("options/count")]
     assert counts == sorted(counts) and counts[-1] >= 1
-    totals = {"options/count", "options/capped_steps", "options/replans"}
+    totals = {"options/count", "options/capped_steps", "options/replans", "options/steps", "options/first_tries"}
+    totals |= {"options/override_steps", "options/override_first_tries"}
     assert totals <= scalar_tags and "explore/untried_pairs" in scalar_tags
+    steps = [e.value for e in acc.Scalars("options/steps")]
+    override = [e.value for e in acc.Scalars("options/override_steps")]
+    assert steps == sorted(steps) and 0 < steps[-1] <= acc.Scalars("options/steps")[-1].step
+    assert all(o <= s for o, s in zip(override, steps))
     names = {tag.split("/")[1] for tag in scalar_tags if tag.startswith("options/") and tag not in totals}
     assert names <= {"H1", "H2", "H3", "H4"} and len(names) == counts[-1]
     assert any(f"options/{n}/policy" in image_tags for n in names)

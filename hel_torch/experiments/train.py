@@ -202,6 +202,14 @@ DASHBOARD = {
         "untried state-action pairs": ["Multiline", ["^explore/untried_pairs$"]],
         "steps in options stopped by the cap": ["Multiline", ["^options/capped_steps$"]],
         "executions re-planned as they overran": ["Multiline", ["^options/replans$"]],
+        "steps in option executions (all, the override's)": [
+            "Multiline",
+            ["^options/steps$", "^options/override_steps$"],
+        ],
+        "pairs first tried by option executions (all, the override's)": [
+            "Multiline",
+            ["^options/first_tries$", "^options/override_first_tries$"],
+        ],
     },
 }
 
@@ -328,6 +336,12 @@ class Trainer:
             metrics["options/count"] = float(len(self.agent.options))
             metrics["options/capped_steps"] = float(self.agent.capped_steps)
             metrics["options/replans"] = float(self.agent.replans)
+            trips = self.agent.trips
+            metrics["options/steps"] = float(trips.steps)
+            metrics["options/first_tries"] = float(trips.first_tries)
+            if self.agent.explorer.measures_areas:
+                metrics["options/override_steps"] = float(trips.override_steps)
+                metrics["options/override_first_tries"] = float(trips.override_first_tries)
             for option in self.agent.options:
                 stats = option.stats
                 metrics[f"options/{option.name}/executions"] = float(stats.executions)

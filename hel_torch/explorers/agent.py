@@ -11,6 +11,7 @@ what to do next. :func:`explore_q` is the exploration plan's Q_int over primitiv
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -44,6 +45,27 @@ def explore_q(
     optimism = config.intrinsic.initial if p.doubt_value == "initial" else rewards
     unknown = (1.0 - trust) * optimism / (1.0 - p.gamma)
     return lambda v_all: rewards + p.gamma * (trust * next_values(v_all) + unknown)
+
+
+@dataclass
+class TripSteps:
+    """Where a run's steps went (cumulative): the environment steps taken by option executions and the pairs
+    they tried for the first time, and the part of both in executions the override sent (Alg. 2 line 4).
+    Beside ``explore/untried_pairs`` they say how much of the new ground the options' trips found and at what
+    cost in steps; a trip re-crosses known pairs on its way, the greedy plan's steps go where it values most."""
+
+    steps: int = 0
+    first_tries: int = 0
+    override_steps: int = 0
+    override_first_tries: int = 0
+
+    def count(self, first_try: bool, override: bool) -> None:
+        """One step of an option execution (``override``: one the override sent)."""
+        self.steps += 1
+        self.first_tries += first_try
+        if override:
+            self.override_steps += 1
+            self.override_first_tries += first_try
 
 
 class ExplorationAgent:
@@ -81,6 +103,7 @@ class ExplorationAgent:
         self.last_first_try = 0  # the last step at which a pair was tried for the first time
         self.capped_steps = 0  # environment steps spent in option executions stopped by a cap
         self.replans = 0  # executions whose options were re-planned as they overran (options.replan_overrun)
+        self.trips = TripSteps()
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         # What Population.act computed for this step's decision at ``cell``, for all deciding members at once:
         # Q_int over primitives ("q"), of each available option ("options") and Q_f ("frontier", when stuck).
@@ -276,6 +299,7 @@ class ExplorationAgent:
             "last_first_try": self.last_first_try,
             "capped_steps": self.capped_steps,
             "replans": self.replans,
+            "trips": asdict(self.trips),
             "planning_residual": self.planning_residual,
             "options": self.options.state_dict(),
             "explorer": self.explorer.state_dict(),
@@ -303,6 +327,7 @@ class ExplorationAgent:
         self.last_first_try = int(state.get("last_first_try", self.steps))  # older checkpoints: from now on
         self.capped_steps = int(state.get("capped_steps", 0))
         self.replans = int(state.get("replans", 0))
+        self.trips = TripSteps(**state.get("trips", {}))  # older checkpoints: counted from now on
         self.planning_residual = float(state["planning_residual"])
         self.options.load_state_dict(state["options"])
         self.explorer.load_state_dict(state["explorer"], self.options)

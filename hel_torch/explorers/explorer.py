@@ -63,6 +63,11 @@ class RandomExplorer:
     def __init__(self) -> None:
         self.stack: list[Frame] = []
 
+    @property
+    def override_running(self) -> bool:
+        """Whether the execution running was sent by the override (Alg. 2 line 4; only Surprise-HEL's has one)."""
+        return False
+
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
         pick = int(agent.rng.integers(N_ACTIONS + len(options)))
@@ -188,6 +193,10 @@ class HierarchicalExplorer(GreedyExplorer):
         # without a pair tried for the first time, and which stall_steps-long stretch of it).
         self.stall_period: tuple[int, int] = (-1, -1)
         self.stall_sent: set[str] = set()
+
+    @property
+    def override_running(self) -> bool:
+        return self.sent is not None
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
         options = agent.available_options(cell)
