@@ -154,6 +154,12 @@ def test_report_writes_figures_and_table1(report):
         curves = list(csv.DictReader(handle))
     visited = [row for row in curves if row["metric"] == analysis.VISITED and row["explorer"] == "random"]
     assert [int(row["step"]) for row in visited] == STEPS * 2
+    # Where the steps went: windows from step 0 to the steps nearest ¼ and ½ (both 100) and all (300) of the run, in
+    # both domains; random draws options too, and has no override.
+    trips = (out / "where_the_steps_went.md").read_text()
+    for explorer in ("Surprise-HEL", "random"):
+        assert trips.count(f"| {explorer} | 2 | 0–100 | ") == 2 and trips.count(f"| {explorer} | 2 | 100–300 | ") == 2
+    assert all(line.split(" | ")[4] == "—" for line in trips.splitlines() if line.startswith("| random |"))
 
 
 def test_report_pairs_the_runs_seed_by_seed(sweep, report):

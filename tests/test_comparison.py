@@ -114,3 +114,43 @@ def test_paired_differences_of_an_explorers_settings(runs):
     assert d.equal.tolist() == [0] * 5 and d.clear_steps(better=sign > 0).size == 5
     text = comparison.paired_markdown(paired)
     assert "Surprise-HEL [model.lr=0.1]" in text and "## model accuracy, FourRooms-v0" in text
+
+
+def trip_run(explorer: str, seed: int, steps, first, untried, override=None) -> Run:
+    scalars = {
+        comparison.TRIP_STEPS: Series(STEPS, np.array(steps, dtype=float)),
+        comparison.TRIP_FIRST: Series(STEPS, np.array(first, dtype=float)),
+        comparison.UNTRIED: Series(STEPS, np.array(untried, dtype=float)),
+    }
+    if override is not None:
+        scalars[comparison.OVERRIDE_STEPS] = Series(STEPS, np.array(override, dtype=float))
+    config = {"agent": explorer, "seed": seed, "env": {"id": "hel_torch/FourRooms-v0"}}
+    return Run(Path(f"/runs/{explorer}/{seed}"), explorer, "FourRooms-v0", seed, True, config, scalars, ())
+
+
+def test_where_the_steps_went_pooled_over_runs_by_hand():
+    """Windows from the first logged step to the ones nearest ¼, ½ and all of the run (1,000, 2,000, 4,000), then
+    between them: the shares and rates pooled over the runs, each computed here by hand; an explorer without
+    the override has no override share, one without executions no rate inside them, one without the tags no row."""
+    runs = [
+        trip_run("surprise_hel", 0, [0, 100, 300, 400, 600], [0, 10, 10, 20, 20], [400, 200, 100, 60, 20],
+                 override=[0, 50, 250, 300, 500]),
+        trip_run("surprise_hel", 1, [0, 0, 100, 100, 300], [0, 0, 0, 0, 10], [400, 300, 200, 150, 100],
+                 override=[0, 0, 100, 100, 200]),
+        trip_run("count", 0, [0] * 5, [0] * 5, [400, 300, 200, 100, 0]),
+        run("random", 0, [0] * 5, [5] * 5, [10] * 5),  # logs no trips
+    ]  # fmt: skip
+    windows = comparison.trip_windows(runs)
+    hel = [w for w in windows if w.explorer == "surprise_hel"]
+    assert [(w.start, w.end, w.n_runs) for w in hel] == [(0, 1000, 2), (1000, 2000, 2), (2000, 4000, 2)]
+    assert [w.in_options for w in hel] == pytest.approx([100 / 2000, 300 / 2000, 500 / 4000])
+    assert [w.by_override for w in hel] == pytest.approx([50 / 2000, 300 / 2000, 350 / 4000])
+    assert [w.first_in_options for w in hel] == pytest.approx([1000 * 10 / 100, 0.0, 1000 * 20 / 500])
+    assert [w.first_outside for w in hel] == pytest.approx([1000 * 290 / 1900, 1000 * 200 / 1700, 1000 * 160 / 3500])
+    count = [w for w in windows if w.explorer == "count"]
+    assert [(w.in_options, w.by_override, w.first_in_options) for w in count] == [(0.0, None, None)] * 3
+    assert [w.first_outside for w in count] == pytest.approx([100.0, 100.0, 100.0])
+    assert {w.explorer for w in windows} == {"surprise_hel", "count"}
+    text = comparison.trips_markdown(windows)
+    assert "| Surprise-HEL | 2 | 0–1,000 | 5.0% | 2.5% | 100.0 | 152.6 |" in text
+    assert "| count | 1 | 2,000–4,000 | 0.0% | — | — | 100.0 |" in text

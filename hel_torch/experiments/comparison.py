@@ -18,7 +18,10 @@ run, and accuracy rewards over-confidence; what is read here instead:
   the oracle's. The ``oracle`` explorer feeds the same learner from a generative model that samples
   every pair in turn: no explorer that has to walk can feed it better, so a ratio says how many
   times the oracle's steps an explorer needs. The KL level is the oracle's mean KL at a quarter of
-  the run, a level every good explorer reaches within the run.
+  the run, a level every good explorer reaches within the run;
+* :func:`trip_windows`: where the steps went — the share of them taken by option executions (and by the ones
+  the override sent), and the pairs tried for the first time per 1,000 steps inside executions and outside, from
+  the runs' ``options/steps``, ``options/first_tries`` and ``explore/untried_pairs``.
 """
 
 from __future__ import annotations
@@ -411,4 +414,92 @@ def paired_markdown(
                 worse = _step_ranges(d.clear_steps(better=False), d.steps)
                 row = [label, str(len(d.seeds)), str(int(d.equal[-1])), *cells, better, worse]
                 lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+TRIP_STEPS, TRIP_FIRST = "options/steps", "options/first_tries"
+OVERRIDE_STEPS = "options/override_steps"
+UNTRIED = "explore/untried_pairs"
+
+
+@dataclass(frozen=True)
+class TripWindow:
+    """Where the steps of one explorer's runs went between two logged steps, pooled over its runs: the share taken
+    by option executions (and by those the override sent), and the pairs tried for the first time per 1,000 steps
+    inside them and outside (``options/steps``, ``options/first_tries``, ``explore/untried_pairs``)."""
+
+    domain: str
+    explorer: str
+    start: int
+    end: int
+    n_runs: int
+    in_options: float
+    by_override: float | None  # None: the explorer has no override
+    first_in_options: float | None  # None: no step in an execution
+    first_outside: float | None  # None: every step in one
+
+
+def trip_windows(runs: Sequence[Run], fractions: Sequence[float] = (0.25, 0.5, 1.0)) -> list[TripWindow]:
+    """:class:`TripWindow` of each explorer whose runs log their option executions' steps, from the first logged step
+    to the logged step nearest each of ``fractions`` of the run, then between those (the seeds and steps every tag
+    was logged at)."""
+    tags = (TRIP_STEPS, TRIP_FIRST, UNTRIED, OVERRIDE_STEPS)
+    groups = {tag: curve_groups(runs, tag, skip_missing=True) for tag in tags}
+    out = []
+    for key in groups[TRIP_STEPS]:
+        parts = {tag: groups[tag][key] for tag in tags if key in groups[tag]}
+        if TRIP_FIRST not in parts or UNTRIED not in parts:
+            continue
+        seeds = sorted(set.intersection(*(set(group.seeds) for group in parts.values())))
+        steps = parts[TRIP_STEPS].steps
+        for group in parts.values():
+            steps = np.intersect1d(steps, group.steps)
+        if not seeds or steps.size < 2:
+            continue
+        values = {
+            tag: group.values[np.ix_([group.seeds.index(s) for s in seeds], np.searchsorted(group.steps, steps))]
+            for tag, group in parts.items()
+        }
+        ends = sorted({int(np.abs(steps - f * steps[-1]).argmin()) for f in fractions} - {0})
+        for start, end in zip([0, *ends[:-1]], ends):
+            change = {tag: float((v[:, end] - v[:, start]).sum()) for tag, v in values.items()}
+            span = float(steps[end] - steps[start]) * len(seeds)
+            in_options, first = change[TRIP_STEPS], change[TRIP_FIRST]
+            first_all = -change[UNTRIED]  # every pair tried for the first time leaves the untried ones
+            out.append(
+                TripWindow(
+                    key[0], key[1], int(steps[start]), int(steps[end]), len(seeds), in_options / span,
+                    change[OVERRIDE_STEPS] / span if OVERRIDE_STEPS in change else None,
+                    1000.0 * first / in_options if in_options > 0 else None,
+                    1000.0 * (first_all - first) / (span - in_options) if span > in_options else None,
+                )
+            )  # fmt: skip
+    return sorted(out, key=lambda w: (domain_sort_key(w.domain), explorer_sort_key(w.explorer), w.start))
+
+
+def trips_markdown(windows: Sequence[TripWindow]) -> str:
+    """The trip windows, one table per domain."""
+    lines = [
+        "# Where the steps went",
+        "",
+        "The share of the steps taken by option executions (and by those the override sent, Alg. 2 line 4) between "
+        "two logged steps, and the pairs tried for the first time per 1,000 steps inside executions and outside "
+        "them, pooled over the runs. An option's route crosses pairs it knows; what a trip buys is where it ends.",
+    ]
+
+    def show(value: float | None, form: str) -> str:
+        return "—" if value is None else format(value, form)
+
+    for domain in sorted({w.domain for w in windows}, key=domain_sort_key):
+        lines += ["", f"## {domain_label(domain)}", ""]
+        lines += [
+            "| explorer | runs | steps | in executions | the override's | first tries / 1k in executions | outside |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for w in (w for w in windows if w.domain == domain):
+            row = [
+                explorer_label(w.explorer), str(w.n_runs), f"{w.start:,}–{w.end:,}", f"{w.in_options:.1%}",
+                show(w.by_override, ".1%"), show(w.first_in_options, ".1f"), show(w.first_outside, ".1f"),
+            ]  # fmt: skip
+            lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"

@@ -21,7 +21,9 @@ map, are another domain: ``FourRooms-v0 [env.slip=0.1]``, never averaged togethe
   (see :mod:`hel_torch.experiments.comparison`);
 * ``paired_differences.md`` and ``.csv`` — the same differences seed by seed at every logged step: Surprise-HEL −
   each explorer, and each setting of an explorer against its others (the runs of a world that differ in a setting),
-  over the seeds both ran, with intervals and the steps at which the difference is clear of 0.
+  over the seeds both ran, with intervals and the steps at which the difference is clear of 0;
+* ``where_the_steps_went.md`` — for explorers with options (runs that log ``options/steps``): the share of the steps
+  their executions took, the override's part, and the pairs first tried per 1,000 steps inside them and outside.
 
 Only finished runs count unless ``--include-unfinished``. A missing, empty or run-less RUNS_DIR is one line on
 stderr and exit code 2, and so is an ``--out`` that already holds report files, unless ``--force`` (a report is
@@ -50,6 +52,7 @@ GAINS = "gains_at_equal_steps.md"
 LIMITS = "against_the_limit.md"
 PAIRED_MD = "paired_differences.md"
 PAIRED_CSV = "paired_differences.csv"
+TRIPS = "where_the_steps_went.md"
 TABLE1_CSV = "table1.csv"
 
 
@@ -123,6 +126,12 @@ def write_report(
     else:  # no pair of curves shares a seed: no stale comparison beside the new figures
         for name in (PAIRED_MD, PAIRED_CSV):
             (out / name).unlink(missing_ok=True)
+    trips = comparison.trip_windows(runs)
+    if trips:
+        (out / TRIPS).write_text(comparison.trips_markdown(trips))
+        written.append(out / TRIPS)
+    else:  # runs from before the counts, or without options: no stale table
+        (out / TRIPS).unlink(missing_ok=True)
     limits = comparison.steps_to_limit(runs)
     if limits:
         (out / LIMITS).write_text(comparison.limits_markdown(limits, runs))
@@ -144,7 +153,7 @@ def write_report(
 def existing_report_files(out: Path, plan_outputs: list[Path]) -> list[Path]:
     """The files in ``out`` that a report (with Figure 5 of ``plan_outputs``) would overwrite."""
     names = [FIGURE4, *map(_row_file, analysis.FIGURE4_METRICS), EXTRA, CURVES, AT_STEPS, TABLE1_MD, TABLE1_CSV]
-    names += [GAINS, LIMITS, PAIRED_MD, PAIRED_CSV]
+    names += [GAINS, LIMITS, PAIRED_MD, PAIRED_CSV, TRIPS]
     existing = [out / name for name in names if (out / name).exists()]
     for plan_dir in plan_outputs:
         existing += sorted(out.glob(f"figure5*_{plan_dir.name}.png"))
