@@ -404,6 +404,8 @@ def test_notebook_reproduces_the_report(sweep, report, monkeypatch):
     markdown = [output.data["text/markdown"] for output in outputs if "text/markdown" in output.get("data", {})]
     tables = [text for text in markdown if text.startswith("# Table 1.")]
     assert tables == [(out / "table1.md").read_text()]
+    for name in ("paired_differences.md", "where_the_steps_went.md"):  # the report's own tables
+        assert (out / name).read_text() in markdown
     # Figure 4, extra metrics, Figure 5 (a) and (b) of the planning output, the maps
     assert sum("image/png" in output.get("data", {}) for output in outputs) == 5
     assert any("1 hel-plan output(s) below" in output.get("text", "") for output in outputs)
