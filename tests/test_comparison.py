@@ -154,3 +154,6 @@ def test_where_the_steps_went_pooled_over_runs_by_hand():
     text = comparison.trips_markdown(windows)
     assert "| Surprise-HEL | 2 | 0–1,000 | 5.0% | 2.5% | 100.0 | 152.6 |" in text
     assert "| count | 1 | 2,000–4,000 | 0.0% | — | — | 100.0 |" in text
+    done = [trip_run("count", 0, [0, 5, 5, 5, 5], [0] * 5, [0] * 5)]  # nothing left to try: no "-0.0"
+    assert "| 0.0 | 0.0 |" in comparison.trips_markdown(comparison.trip_windows(done))
+    assert comparison.trip_windows(runs[3:]) == []  # runs from before the counts: no table, no error

@@ -443,10 +443,10 @@ def trip_windows(runs: Sequence[Run], fractions: Sequence[float] = (0.25, 0.5, 1
     """:class:`TripWindow` of each explorer whose runs log their option executions' steps, from the first logged step
     to the logged step nearest each of ``fractions`` of the run, then between those (the seeds and steps every tag
     was logged at)."""
-    tags = (TRIP_STEPS, TRIP_FIRST, UNTRIED, OVERRIDE_STEPS)
+    tags = [tag for tag in (TRIP_STEPS, TRIP_FIRST, UNTRIED, OVERRIDE_STEPS) if any(tag in r.scalars for r in runs)]
     groups = {tag: curve_groups(runs, tag, skip_missing=True) for tag in tags}
     out = []
-    for key in groups[TRIP_STEPS]:
+    for key in groups.get(TRIP_STEPS, {}):
         parts = {tag: groups[tag][key] for tag in tags if key in groups[tag]}
         if TRIP_FIRST not in parts or UNTRIED not in parts:
             continue
@@ -465,7 +465,7 @@ def trip_windows(runs: Sequence[Run], fractions: Sequence[float] = (0.25, 0.5, 1
             change = {tag: float((v[:, end] - v[:, start]).sum()) for tag, v in values.items()}
             span = float(steps[end] - steps[start]) * len(seeds)
             in_options, first = change[TRIP_STEPS], change[TRIP_FIRST]
-            first_all = -change[UNTRIED]  # every pair tried for the first time leaves the untried ones
+            first_all = 0.0 - change[UNTRIED]  # each pair tried for the first time leaves the untried (0.0: no -0.0)
             out.append(
                 TripWindow(
                     key[0], key[1], int(steps[start]), int(steps[end]), len(seeds), in_options / span,
