@@ -52,6 +52,7 @@ from hel_torch.experiments.analysis import (
     explorer_sort_key,
     explorers_of,
     mean_interval,
+    nearest_step,
 )
 from hel_torch.experiments.analysis.stats import random_stream  # the bands' random streams, one per named cell
 
@@ -120,7 +121,7 @@ def equal_step_gains(
                 common = np.intersect1d(hel.steps, other.steps)
                 if common.size == 0:
                     continue
-                targets = sorted({int(common[np.abs(common - f * common[-1]).argmin()]) for f in fractions})
+                targets = sorted({int(common[nearest_step(common, f)]) for f in fractions})
                 for step in targets:
                     a = hel.values[:, int(np.flatnonzero(hel.steps == step)[0])]
                     b = other.values[:, int(np.flatnonzero(other.steps == step)[0])]
@@ -175,7 +176,7 @@ def steps_to_limit(runs: Sequence[Run]) -> list[StepsToLimit]:
         level = None
         if oracle_kl is not None:
             mean = oracle_kl.values.mean(0)
-            level = float(mean[np.abs(oracle_kl.steps - KL_LEVEL_AT * oracle_kl.steps[-1]).argmin()])
+            level = float(mean[nearest_step(oracle_kl.steps, KL_LEVEL_AT)])
 
         def reach(explorer: str, domain: str = domain, ceiling: float = ceiling, level: float | None = level):
             """The first steps at which the explorer's mean curves reach the two limits (None: never)."""
@@ -290,6 +291,11 @@ class PairedDifference:
         return self.steps[ahead]
 
 
+def _values_at(group: CurveGroup, seeds: Sequence[int], steps: np.ndarray) -> np.ndarray:
+    """``group``'s values of ``seeds`` (rows) at ``steps`` (columns), both of which it logged."""
+    return group.values[np.ix_([group.seeds.index(s) for s in seeds], np.searchsorted(group.steps, steps))]
+
+
 def _paired(
     metric: str, first: CurveGroup, second: CurveGroup, confidence: float, n_resamples: int, seed: int
 ) -> PairedDifference | None:
@@ -297,12 +303,7 @@ def _paired(
     steps = np.intersect1d(first.steps, second.steps)
     if not seeds or not steps.size:
         return None
-
-    def rows(group: CurveGroup) -> np.ndarray:
-        by_seed = [group.seeds.index(s) for s in seeds]
-        return group.values[np.ix_(by_seed, np.searchsorted(group.steps, steps))]
-
-    a, b = rows(first), rows(second)
+    a, b = _values_at(first, seeds, steps), _values_at(second, seeds, steps)
     rng = random_stream("paired", metric, first.domain, first.explorer, second.domain, second.explorer, seed=seed)
     low, high = mean_interval(a - b, confidence=confidence, n_resamples=n_resamples, rng=rng)
     return PairedDifference(
@@ -404,7 +405,7 @@ def paired_markdown(
             for d in group:
                 cells = []
                 for fraction in fractions:
-                    i = int(np.abs(d.steps - fraction * d.steps[-1]).argmin())
+                    i = nearest_step(d.steps, fraction)
                     text = f"{scale * d.mean[i]:+.{digits}f}"
                     if not np.isnan(d.low[i]):
                         text += f" [{scale * d.low[i]:+.{digits}f}, {scale * d.high[i]:+.{digits}f}]"
@@ -456,11 +457,8 @@ def trip_windows(runs: Sequence[Run], fractions: Sequence[float] = (0.25, 0.5, 1
             steps = np.intersect1d(steps, group.steps)
         if not seeds or steps.size < 2:
             continue
-        values = {
-            tag: group.values[np.ix_([group.seeds.index(s) for s in seeds], np.searchsorted(group.steps, steps))]
-            for tag, group in parts.items()
-        }
-        ends = sorted({int(np.abs(steps - f * steps[-1]).argmin()) for f in fractions} - {0})
+        values = {tag: _values_at(group, seeds, steps) for tag, group in parts.items()}
+        ends = sorted({nearest_step(steps, f) for f in fractions} - {0})
         for start, end in zip([0, *ends[:-1]], ends):
             change = {tag: float((v[:, end] - v[:, start]).sum()) for tag, v in values.items()}
             span = float(steps[end] - steps[start]) * len(seeds)

@@ -99,6 +99,8 @@ class RandomExplorer:
         )
 
     def after_step(self, agent: ExplorationAgent, next_cell: int) -> None:
+        if self.stack:  # the step was an execution's (before the ones it ended are popped)
+            agent.trips.count(agent.last_first_try == agent.steps, self.override_running)
         ended = pop_terminated(self.stack, next_cell, agent.config.options.max_steps)
         overran = [frame for frame in self.stack if frame.steps >= frame.replan_at]
         if overran:

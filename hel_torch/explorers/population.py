@@ -342,8 +342,6 @@ class Population:
             if isinstance(member.intrinsic, Ex2Bonus):
                 member.intrinsic.observe(cell, action, next_cell)
             member.steps += 1
-            if member.explorer.stack:  # a step of an option execution (after_step below pops the ones it ends)
-                member.trips.count(first, member.explorer.override_running)
             if first:
                 member.last_first_try = member.steps
                 member.frontier.theta.rows.zero_()  # no longer stuck: V_f is planned afresh at the next stall

@@ -102,6 +102,7 @@ from hel_torch.experiments.analysis.stats import (
     curve_groups,
     mean_band,
     mean_interval,
+    nearest_step,
 )
 from hel_torch.experiments.analysis.table1 import (
     TABLE1_FIELDS,
@@ -171,6 +172,7 @@ __all__ = [
     "curve_groups",
     "mean_band",
     "mean_interval",
+    "nearest_step",
     "compute_bands",
     "BAND_FIELDS",
     "band_rows",

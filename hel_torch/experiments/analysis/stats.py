@@ -97,6 +97,13 @@ def curve_groups(runs: Sequence[Run], metric: str, *, skip_missing: bool = False
     return groups
 
 
+def nearest_step(steps: np.ndarray | Sequence[int], fraction: float) -> int:
+    """The index of the logged step nearest ``fraction`` of the last one (no interpolation; on a tie the earlier):
+    where every table reads a run's ¼, ½ and end."""
+    steps = np.asarray(steps)
+    return int(np.abs(steps - fraction * steps[-1]).argmin())
+
+
 def random_stream(*names: object, seed: int) -> np.random.Generator:
     """A random stream fixed by the analysis seed and the name of what it resamples."""
     return np.random.default_rng([seed, zlib.crc32(repr(names).encode())])

@@ -33,6 +33,7 @@ from hel_torch.experiments.analysis.stats import (
     RESAMPLES,
     Band,
     curve_groups,
+    nearest_step,
     random_stream,
     resample_batch,
 )
@@ -324,8 +325,7 @@ def curves_at_steps_markdown(
             common = sorted(set.intersection(*(set(band.steps.tolist()) for band in group)))
             if not common:
                 continue
-            # the logged step nearest each fraction of the last common step (no interpolation)
-            targets = sorted({min(common, key=lambda step: abs(step - f * common[-1])) for f in fractions})
+            targets = sorted({common[nearest_step(common, f)] for f in fractions})
             scale = 100.0 if metric == ACCURACY else 1.0  # accuracy in percent, as in Table 1
             unit = " (%)" if metric == ACCURACY else ""
             lines += ["", f"## {METRIC_LABELS[metric]}{unit}, {domain_label(domain)}", ""]
