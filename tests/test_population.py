@@ -260,6 +260,37 @@ def test_what_decisions_read_of_the_options_follows_their_updates():
     assert changed > 0  # the update moved what some decision reads
 
 
+def test_a_replan_of_some_options_forgets_what_was_looked_up_at_their_cells_only():
+    """An execution's re-plan updates the options it names (``only``): a decision then reads their new rows
+    and where they may start, at every cell of their L^o, and what it looked up elsewhere is kept."""
+    trainers = batch_of_trainers([config("surprise_hel", 0)], [None])
+    take_steps_together(trainers, 540)  # the options update every 150 steps (FAST): the last at 450
+    agent = trainers[0].agent
+    cells = [c for c in range(agent.world.n_cells) if agent.available_options(c)]
+    looked_up = {c: agent.options.rows_at(c) for c in cells}
+    name = min(agent.options.options, key=lambda n: agent.options.options[n].size)
+    replanned = agent.options.options[name]
+    before = replanned.u.rows.clone()
+    agent.population.update_options([0], [{name}])
+    assert not torch.equal(before, replanned.u.rows)  # the re-plan moved U^o
+    inside = set(replanned.cells.tolist())
+    kept = 0
+    for c in cells:
+        rows = agent.options.rows_at(c)
+        assert [o.name for o in rows.options] == [
+            o for o in agent.options.options if agent.options.options[o].available(c)
+        ]
+        local = [int(o.local[c]) for o in rows.options]
+        np.testing.assert_array_equal(rows.u, np.concatenate([o.model_row(s)[0] for o, s in zip(rows.options, local)]))
+        np.testing.assert_array_equal(rows.p, np.concatenate([o.model_row(s)[1] for o, s in zip(rows.options, local)]))
+        np.testing.assert_array_equal(rows.route_pairs, np.concatenate([o.route_pairs for o in rows.options]))
+        kept += c not in inside and rows is looked_up[c]
+    assert kept > 0
+    for option in agent.options:  # the columns where P^o has mass (kept between its updates) are its current ones
+        ends = np.flatnonzero((option.p_table().numpy() != 0).any(0))
+        assert np.array_equal(option.end_cells().numpy(), ends) and len(ends)
+
+
 def test_option_sets_updated_together_equal_each_updated_alone():
     """update_together over members with different option sets, data and ``only``: every option's
     tables, policy and where it may start equal those of its set updated on its own."""

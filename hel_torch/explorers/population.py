@@ -232,7 +232,7 @@ class Population:
         u_rows = torch.from_numpy(np.concatenate([r.u for r in rows]))
         p_rows = torch.from_numpy(np.concatenate([r.p for r in rows]))
         if self.config.options.route_reward == "mean":
-            rewards = self.rewards_at(at).mean(1)  # r_o(s) at the options' cells only
+            rewards = self.state_rewards().reshape(-1).index_select(0, at)  # r_o(s), read at the options' cells
         else:
             route = np.concatenate([r.route_pairs for r in rows])
             route = torch.from_numpy(np.where(route >= 0, route + offset * N_ACTIONS, -1))
@@ -267,8 +267,7 @@ class Population:
                 u_table, p_table = option.u_table(), option.p_table()
                 rewards = option.route_rewards(r_pairs[b]) if by_route else r_o[b, around]
                 constant.append((u_table @ rewards)[local])
-                # P^o φ(s) is 0 wherever the option cannot end (most of L^o): only those columns.
-                ends = torch.from_numpy(np.flatnonzero((p_table.numpy() != 0).any(0)))
+                ends = option.end_cells()  # P^o φ(s) is 0 wherever the option cannot end (most of L^o): those only
                 weight = p_table[:, ends][local]  # [R, E]
                 slot = torch.arange(slots, slots + len(at))[:, None].expand_as(weight)
                 entries.append((slot.flatten(), (b * n + around[ends]).repeat(len(at)), weight.flatten()))

@@ -345,6 +345,7 @@ class Option:
         # relative TD residual of U^o, P^o when it stopped, and the sweeps it took (nan, 0 before).
         self.value_residual = self.td_residual = float("nan")
         self.value_sweeps = self.td_sweeps = 0
+        self._end_cells: torch.Tensor | None = None  # :meth:`end_cells`, until P^o changes
 
     def available(self, cell: int) -> bool:
         """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
@@ -404,6 +405,18 @@ class Option:
             return self.p.rows[rows]
         return (self.features.table[rows] @ self.p.rows).clamp(0.0, 1.0)
 
+    def end_cells(self) -> torch.Tensor:
+        """The local cells where the option can end: the columns of P^o with mass at some start cell (P^o φ(s) is 0
+        in the others, most of L^o). Read by every plan (:meth:`Population._option_map`) and by the option's own TD;
+        kept until P^o changes (:meth:`p_changed`)."""
+        if self._end_cells is None:
+            self._end_cells = torch.from_numpy(np.flatnonzero((self.p_table().numpy() != 0).any(0)))
+        return self._end_cells
+
+    def p_changed(self) -> None:
+        """P^o was learned or loaded: :meth:`end_cells` is read anew."""
+        self._end_cells = None
+
     def route_rewards(self, pairs: torch.Tensor) -> torch.Tensor:
         """r_o over L^o under ``options.route_reward=policy`` (:func:`route_rewards`) from one run's rewards
         of every pair ``pairs`` (``[n_cells, 4]``): ``[|L|]``."""
@@ -452,6 +465,7 @@ class Option:
     def load_state_dict(self, state: dict) -> None:
         self.u.load_state_dict(state["u"])
         self.p.load_state_dict(state["p"])
+        self.p_changed()
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
         self.startable[:] = state["startable"]
@@ -652,10 +666,17 @@ class OptionSet:
             )
         return found
 
-    def _changed(self) -> None:
-        """Forget what was looked up per cell: the options or their policies and tables change."""
-        self._available.clear()
-        self._rows.clear()
+    def _changed(self, names: set[str] | None = None) -> None:
+        """Forget what was looked up per cell: the options or their policies and tables change (all of
+        them, or those named: what was looked up at the cells of their L^o only)."""
+        if names is None:
+            self._available.clear()
+            self._rows.clear()
+            return
+        for name in names:
+            for cell in self.options[name].cells.tolist():
+                self._available.pop(cell, None)
+                self._rows.pop(cell, None)
 
     def discover(self, cell: int) -> Option | None:
         """Create the option of the subgoal at ``cell`` on its first visit (Alg. 1 lines 5–8)."""
@@ -872,7 +893,7 @@ class OptionSet:
         # P^o is 0 in every column where the option never ends (most of L^o: the TD target there is
         # C·0 + 0), so its TD runs on the others only: where a step stops or P^o already has mass.
         if option.one_hot:
-            ends = np.flatnonzero((stops.numpy() != 0).any(0) | (option.p.rows.numpy() != 0).any(0))
+            ends = np.union1d(np.flatnonzero((stops.numpy() != 0).any(0)), option.end_cells().numpy())
         else:  # a step of compact features moves every column it has error in: all of them
             ends = np.arange(option.size)
         self._td(option, occupancy, continues, stops[:, ends], torch.from_numpy(ends))
@@ -962,6 +983,7 @@ class OptionSet:
                 option.p.sgd_step(states, p_error, lr, distinct=True)
         if option.one_hot:
             option.p.rows[:, ends] = p_block
+        option.p_changed()
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -1014,8 +1036,7 @@ def update_together(
     if first.model_learning == "replayed" and any(replay is None for replay in transitions):
         raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
     counts = [None if replay is None else _count_transitions(*replay) for replay in transitions]
-    for option_set in sets:
-        option_set._changed()
+    routes = [{name: option.route for name, option in option_set.options.items()} for option_set in sets]
     named = {name: option for option_set in sets for name, option in option_set.options.items()}
     for name in sorted(named, key=lambda name: (int(named[name].initiation.sum()), name)):
         members = [b for b, s in enumerate(sets) if name in s.options and (only[b] is None or name in only[b])]
@@ -1031,5 +1052,11 @@ def update_together(
             option.inner = [c.name for c in inner]
             first._learn_model(option, choices)
             option.learned = True
-    for option_set in sets:
+    for option_set, before, names in zip(sets, routes, only):
         resolve_routes(option_set.options)
+        if names is None:
+            option_set._changed()
+        else:  # the options updated, and those whose route went through them (an outer one calling one)
+            now = option_set.options
+            rerouted = {name for name, route in before.items() if not np.array_equal(route, now[name].route)}
+            option_set._changed(set(names) & set(now) | rerouted)
