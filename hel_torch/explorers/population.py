@@ -165,7 +165,7 @@ class Population:
         for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
             member._now = {"cell": cell, "q": q[row]}
         if members[0].explorer.measures_areas and self.config.options.area_measure == "untried":
-            untried = (self.tries[deciding] == 0).sum(2)  # each cell's untried pairs, for the override's areas
+            untried = self.untried_by_cell(deciding)  # for the override's areas
             for row, member in enumerate(members):
                 member._now["untried_cells"] = untried[row]
         with_options = [b for b in deciding if self.members[b].weighs_options]
@@ -374,6 +374,14 @@ class Population:
         outcomes = (self.seen_cells[(index * n + s) * N_ACTIONS + a] >= 0).sum(1)
         most, covered = np.full(len(s), self.most_outcomes[index]), np.repeat(self.covered([index]), len(s))
         self.reward.update_many(index * n + s, a, np.zeros(len(s)), self.tries[index][s, a], outcomes, most, covered)
+
+    def untried_by_cell(self, members: list[int]) -> np.ndarray:
+        """How many of each cell's pairs each of ``members`` never tried: ``[len(members), n_cells]`` int64."""
+        untried = (self.tries[members] == 0).view(np.uint8)  # summed action by action: 3-4x a sum over the short axis
+        counts = untried[..., 0].astype(np.int64)
+        for action in range(1, N_ACTIONS):
+            counts += untried[..., action]
+        return counts
 
     def covered(self, members) -> np.ndarray:
         """Whether each of ``members`` has tried every pair of its world (``intrinsic.covered_rule``): ``[len]``."""

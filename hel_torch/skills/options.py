@@ -314,6 +314,7 @@ class Option:
         # Where the option may start and go on: the states of I^o from which its value says the goal
         # can be reached (V_o >= min_value, see OptionSet._plan); none until it has learned.
         self.startable = np.zeros(self.size, dtype=bool)
+        self._starts_at = np.zeros(world.n_cells, dtype=bool)  # the same over the world's cells (global ids)
         # β^o over L^o: 1 at the goal, outside I^o, and (options.stop_where_lost) wherever the option
         # knows no way to its goal, where it hands the decision back; the one source of termination
         # for execution, for the option's model and for the DP check.
@@ -350,13 +351,11 @@ class Option:
     def available(self, cell: int) -> bool:
         """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
         policy knows a way to the goal from there)."""
-        local = self.local[cell]
-        return bool(local >= 0 and self.startable[local])
+        return bool(self._starts_at[cell])
 
     def available_at(self, cells: np.ndarray) -> np.ndarray:
         """:meth:`available` for many cells: a boolean mask."""
-        local = self.local[cells]
-        return (local >= 0) & self.startable[local]  # local = −1 (outside L^o) reads the last cell's, masked
+        return self._starts_at[cells]
 
     def terminates(self, cell: int) -> bool:
         """β^o(cell) = 1: at the goal, outside I^o, or where the option knows no way to its goal."""
@@ -366,6 +365,7 @@ class Option:
     def set_startable(self, startable: np.ndarray, stop_where_lost: bool) -> None:
         """Where the option may start; with ``stop_where_lost`` it also ends wherever it may not."""
         self.startable[:] = startable
+        self._starts_at[self.cells] = startable
         beta = self.outside.clone()
         if stop_where_lost:
             beta[self.states] |= torch.from_numpy(~startable[self.states.numpy()])
@@ -469,6 +469,7 @@ class Option:
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
         self.startable[:] = state["startable"]
+        self._starts_at[self.cells] = self.startable
         # Checkpoints from before options.stop_where_lost end only at the goal and outside I^o.
         self.beta = state["beta"].clone() if "beta" in state else self.outside.float()
         self.inner = list(state["inner"])
