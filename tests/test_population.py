@@ -291,6 +291,32 @@ def test_a_replan_of_some_options_forgets_what_was_looked_up_at_their_cells_only
         assert np.array_equal(option.end_cells().numpy(), ends) and len(ends)
 
 
+def test_a_run_that_has_tried_every_pair_decides_as_if_it_computed_what_it_skips(monkeypatch):
+    """Once a member has tried every pair, its decisions skip two computations whose result is known:
+    Q_f of the frontier plan (no pair to walk to, V_f = 0: it is 0) and the share of untried pairs of
+    every area (0). Both are 0 when computed, and the runs are the same to the bit without the skips."""
+
+    def run(skip: bool) -> list[Trainer]:
+        trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1)], [None, None])
+        if not skip:
+            monkeypatch.setattr(Population, "_nowhere_to_walk", lambda self, members: [False] * len(members))
+            monkeypatch.setattr(Population, "_every_area_known", lambda self, members: [False] * len(members))
+        take_steps_together(trainers, 2200)  # every pair tried by about 1,500 steps; stuck 200 steps later
+        monkeypatch.undo()
+        return trainers
+
+    skipped = run(skip=True)
+    population = skipped[0].agent.population
+    assert population.covered([0, 1]).all() and all(t.agent.stalled for t in skipped)
+    assert population._nowhere_to_walk([0, 1]) == [True, True]
+    every_cell = torch.arange(2 * population.world.n_cells)
+    assert torch.equal(population.frontier_q(every_cell), torch.zeros(len(every_cell), 4))
+    agent = skipped[0].agent
+    agent._now = {}
+    assert not agent.area_surprise(list(range(agent.world.n_cells))).any()
+    assert [fingerprint(t) for t in run(skip=False)] == [fingerprint(t) for t in skipped]
+
+
 def test_option_sets_updated_together_equal_each_updated_alone():
     """update_together over members with different option sets, data and ``only``: every option's
     tables, policy and where it may start equal those of its set updated on its own."""

@@ -166,13 +166,18 @@ class Population:
             member._now = {"cell": cell, "q": q[row]}
         if members[0].explorer.measures_areas and self.config.options.area_measure == "untried":
             untried = self.untried_by_cell(deciding)  # for the override's areas
-            for row, member in enumerate(members):
+            for row, (member, known) in enumerate(zip(members, self._every_area_known(deciding))):
                 member._now["untried_cells"] = untried[row]
+                member._now["areas_known"] = known  # every area's share of untried pairs is 0
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
         if self.config.planning.stall_frontier:
             stuck = [row for row, member in enumerate(members) if member.stalled]
+            nowhere = self._nowhere_to_walk([deciding[row] for row in stuck])
+            for row in (row for row, none in zip(stuck, nowhere) if none):
+                members[row]._now["frontier"] = torch.zeros(N_ACTIONS)  # Q_f = 0: the greedy plan decides
+            stuck = [row for row, none in zip(stuck, nowhere) if not none]
             if stuck:
                 frontier = self.frontier_q(torch.from_numpy(at[stuck]))
                 for row, q_f in zip(stuck, frontier):
@@ -494,6 +499,23 @@ class Population:
             return torch.where(targets, 1.0, gamma * (weight * v[at]).sum(-1))
 
         return q if not dense else q(self.frontier.all_values())
+
+    def _every_area_known(self, members: list[int]) -> list[bool]:
+        """Whether each of ``members`` has tried every pair: then every area's surprise under
+        ``options.area_measure=untried`` (its share of untried pairs) is 0, without counting it."""
+        return self.covered(members).tolist()
+
+    def _nowhere_to_walk(self, members: list[int]) -> list[bool]:
+        """Whether each of ``members`` has no pair its frontier plan walks to and V_f = 0 everywhere, so that
+        its Q_f is 0 at every cell without computing it: a member that has tried every pair with
+        ``planning.stall_below`` = 0 (every cell visited, no untried or little-tried pair: its targets are
+        its fallback's, :meth:`frontier_targets`), no fallback, and V_f still the 0 its last first try set."""
+        if not members or self.config.planning.stall_below:
+            return [False] * len(members)
+        values = self.frontier.all_values().view(len(self.members), -1)[members]
+        visited = (self.visits[members] > 0).all(1)  # a pair into a cell never visited is worth γ
+        none = self.covered(members) & visited & ~self.frontier_fallback[members].any((1, 2)) & ~values.any(1).numpy()
+        return none.tolist()
 
     def frontier_targets(self, members: np.ndarray | None = None) -> np.ndarray:
         """The pairs the frontier plan of each of ``members`` (all: None) walks to, ``[M, n, 4]``, at cells where it
