@@ -298,6 +298,14 @@ class OptionsConfig:
         "robot there",
     )
     area_samples: int = field_range(2048, ge=1, help="replayed transitions that measure each area's surprise")
+    override_rank: Literal["surprise", "per_step"] = field_range(
+        "surprise",
+        help="which candidate the override sends the robot to (Alg. 2 l. 4): surprise, the one whose goal area the "
+        "model knows worst (the paper); per_step, the one whose area holds the most surprise per step of the trip "
+        "there (the area's surprise times its cells over the steps the option's value expects from the robot's "
+        "cell, log V_o / log gamma): a near area with a little less to learn before a far one. Either way it is sent "
+        "only where its area is more surprising than the current choice's",
+    )
     in_greedy: bool = field_range(
         True,
         help="the greedy choice (Alg. 2 l. 2) and the exploration plan weigh the available options beside the "

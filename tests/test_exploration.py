@@ -580,6 +580,37 @@ def test_override_takes_the_option_whose_goal_area_is_least_known(house):
     assert isinstance(explorer.decide(agent, cell), int)
 
 
+def test_the_per_step_rank_sends_the_robot_to_a_near_area_before_a_far_one_a_little_richer(house):
+    """options.override_rank=per_step: the candidate whose goal area holds the most surprise per step of the trip
+    (share of untried pairs x its cells / the steps V_o expects from here), by hand. g2's area a quarter untried,
+    9-10 steps away; nine cells of D1's area, about 5 steps away, one pair each: the paper's rank takes g2 (the
+    least known area), the per-step rank the nearer one."""
+    from hel_torch.skills.options import expected_steps
+
+    agent = learned_agent(house, "surprise_hel")
+    cell = house.cell(1, 2)
+    own = agent.population.area_set(cell)
+    options = {o.name: o for o in agent.available_options(cell)}
+    agent.tries[:] = 1
+    g2, d1 = agent.population.area(options["g2"].goal), agent.population.area(options["D1"].goal)
+    agent.tries[g2, :1] = 0
+    agent.tries[[c for c in d1.tolist() if c not in own and c not in set(g2.tolist())][:9], :1] = 0
+    assert agent.config.options.override_rank == "surprise"
+    assert agent.explorer.decide(agent, cell).name == "g2"
+    agent.explorer.sent = None
+    agent.config.options.override_rank = "per_step"
+    candidates = [o for o in options.values() if o.goal not in own]
+    shares = agent.area_surprise([o.goal for o in candidates])
+    worth = {
+        o.name: share
+        * len(agent.population.area(o.goal))
+        / max(1.0, expected_steps(o, cell, agent.config.planning.gamma))
+        for o, share in zip(candidates, shares)
+    }
+    assert max(worth, key=worth.get) != "g2" and shares[[o.name for o in candidates].index("g2")] == max(shares)
+    assert agent.explorer.decide(agent, cell).name == max(worth, key=worth.get)
+
+
 def test_an_area_is_known_below_the_threshold(house):
     """options.known_below: an option's goal area more surprising than the robot's but known is no
     reason for a trip (the reward measure here, where leftovers of r_int stay above 0)."""

@@ -224,7 +224,12 @@ class HierarchicalExplorer(GreedyExplorer):
             fresh = [i for i, o in enumerate(candidates) if surprise[1 + i] > self.measured.get(o.name, -np.inf)]
         if not fresh:
             return choice
-        best = max(fresh, key=lambda i: surprise[1 + i])
+        worth = surprise[1:]
+        if agent.config.options.override_rank == "per_step":  # the area's surprise per step of the trip there
+            gamma, area = agent.config.planning.gamma, agent.population.area
+            trips = [max(1.0, expected_steps(o, cell, gamma)) for o in candidates]
+            worth = [w * len(area(o.goal)) / steps for w, o, steps in zip(worth, candidates, trips)]
+        best = max(fresh, key=lambda i: worth[i])
         # A known area (surprise below options.known_below) is not worth a trip, however it compares:
         # once everything within an option's reach is known, the greedy plan over the whole map decides.
         if surprise[1 + best] <= max(surprise[0], agent.config.options.known_below):
