@@ -304,7 +304,10 @@ class OptionsConfig:
         "model knows worst (the paper); per_step, the one whose area holds the most surprise per step of the trip "
         "there (the area's surprise times its cells over the steps the option's value expects from the robot's "
         "cell, log V_o / log gamma): a near area with a little less to learn before a far one. Either way it is sent "
-        "only where its area is more surprising than the current choice's",
+        "only where its area is more surprising than the current choice's. per_step measured paired against surprise "
+        "(session 27): household 10x10 (25 seeds) and DeadEnds (20) level at every step; household 20x20 (10 seeds) "
+        "behind at 33 of 40 logged steps, +0.053 nats at 10k, clear at 7k and 24k-29k, 132 fewer cells visited at 10k: "
+        "far areas the near ones outweigh are what a large map needs",
     )
     in_greedy: bool = field_range(
         True,
