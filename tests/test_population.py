@@ -19,6 +19,7 @@ from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.experiments.sweep import SweepConfig, batches, execute, plan_runs
 from hel_torch.experiments.train import Trainer, batch_of_trainers, take_steps_together
+from hel_torch.explorers.agent import ExplorationAgent
 from hel_torch.explorers.population import Population
 from hel_torch.skills.options import update_together
 
@@ -289,6 +290,11 @@ def test_a_replan_of_some_options_forgets_what_was_looked_up_at_their_cells_only
     for option in agent.options:  # the columns where P^o has mass (kept between its updates) are its current ones
         ends = np.flatnonzero((option.p_table().numpy() != 0).any(0))
         assert np.array_equal(option.end_cells().numpy(), ends) and len(ends)
+    before = replanned.end_cells().numpy()
+    never = int(np.setdiff1d(np.arange(replanned.size), before)[0])  # a column where it cannot end
+    with torch.no_grad():  # written by hand, not by an update: found again too
+        replanned.p.rows[:, never] = 0.5
+    assert never in replanned.end_cells().tolist() and never not in before
 
 
 def test_a_run_that_has_tried_every_pair_decides_as_if_it_computed_what_it_skips(monkeypatch):
@@ -300,7 +306,13 @@ def test_a_run_that_has_tried_every_pair_decides_as_if_it_computed_what_it_skips
         trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1)], [None, None])
         if not skip:
             monkeypatch.setattr(Population, "_nowhere_to_walk", lambda self, members: [False] * len(members))
-            monkeypatch.setattr(Population, "_every_area_known", lambda self, members: [False] * len(members))
+            counted = ExplorationAgent.area_surprise
+
+            def counted_anew(self, cells):  # from the tries at the areas' cells, not the decision's counts
+                self._now.pop("untried_cells", None)
+                return counted(self, cells)
+
+            monkeypatch.setattr(ExplorationAgent, "area_surprise", counted_anew)
         take_steps_together(trainers, 2200)  # every pair tried by about 1,500 steps; stuck 200 steps later
         monkeypatch.undo()
         return trainers

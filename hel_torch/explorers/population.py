@@ -166,21 +166,21 @@ class Population:
             member._now = {"cell": cell, "q": q[row]}
         if members[0].explorer.measures_areas and self.config.options.area_measure == "untried":
             untried = self.untried_by_cell(deciding)  # for the override's areas
-            for row, (member, known) in enumerate(zip(members, self._every_area_known(deciding))):
+            for row, member in enumerate(members):
                 member._now["untried_cells"] = untried[row]
-                member._now["areas_known"] = known  # every area's share of untried pairs is 0
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
         if self.config.planning.stall_frontier:
             stuck = [row for row, member in enumerate(members) if member.stalled]
-            nowhere = self._nowhere_to_walk([deciding[row] for row in stuck])
-            for row in (row for row, none in zip(stuck, nowhere) if none):
-                members[row]._now["frontier"] = torch.zeros(N_ACTIONS)  # Q_f = 0: the greedy plan decides
-            stuck = [row for row, none in zip(stuck, nowhere) if not none]
-            if stuck:
-                frontier = self.frontier_q(torch.from_numpy(at[stuck]))
-                for row, q_f in zip(stuck, frontier):
+            walking = []
+            for row, nowhere in zip(stuck, self._nowhere_to_walk([deciding[row] for row in stuck])):
+                if nowhere:
+                    members[row]._now["frontier"] = torch.zeros(N_ACTIONS)  # Q_f = 0: the greedy plan decides
+                else:
+                    walking.append(row)
+            if walking:
+                for row, q_f in zip(walking, self.frontier_q(torch.from_numpy(at[walking]))):
                     members[row]._now["frontier"] = q_f
 
     def _back_up_decision_cells(self, deciding: list[int], cells: np.ndarray) -> None:
@@ -499,11 +499,6 @@ class Population:
             return torch.where(targets, 1.0, gamma * (weight * v[at]).sum(-1))
 
         return q if not dense else q(self.frontier.all_values())
-
-    def _every_area_known(self, members: list[int]) -> list[bool]:
-        """Whether each of ``members`` has tried every pair: then every area's surprise under
-        ``options.area_measure=untried`` (its share of untried pairs) is 0, without counting it."""
-        return self.covered(members).tolist()
 
     def _nowhere_to_walk(self, members: list[int]) -> list[bool]:
         """Whether each of ``members`` has no pair its frontier plan walks to and V_f = 0 everywhere, so that

@@ -313,8 +313,7 @@ class Option:
         self.states = torch.from_numpy(np.flatnonzero(~terminal))  # local cells where o acts: I^o minus the goal
         # Where the option may start and go on: the states of I^o from which its value says the goal
         # can be reached (V_o >= min_value, see OptionSet._plan); none until it has learned.
-        self.startable = np.zeros(self.size, dtype=bool)
-        self._starts_at = np.zeros(world.n_cells, dtype=bool)  # the same over the world's cells (global ids)
+        self._starts_at = np.zeros(world.n_cells, dtype=bool)  # over the world's cells (global ids): one read a cell
         # β^o over L^o: 1 at the goal, outside I^o, and (options.stop_where_lost) wherever the option
         # knows no way to its goal, where it hands the decision back; the one source of termination
         # for execution, for the option's model and for the DP check.
@@ -346,7 +345,12 @@ class Option:
         # relative TD residual of U^o, P^o when it stopped, and the sweeps it took (nan, 0 before).
         self.value_residual = self.td_residual = float("nan")
         self.value_sweeps = self.td_sweeps = 0
-        self._end_cells: torch.Tensor | None = None  # :meth:`end_cells`, until P^o changes
+        self._end_cells: tuple[torch.Tensor, int, torch.Tensor] | None = None  # :meth:`end_cells` of P^o's version
+
+    @property
+    def startable(self) -> np.ndarray:
+        """Where the option may start, over L^o (a copy; :meth:`set_startable` sets it)."""
+        return self._starts_at[self.cells]
 
     def available(self, cell: int) -> bool:
         """May the option start at ``cell``? (inside I^o, not at its goal, and its learned
@@ -364,7 +368,6 @@ class Option:
 
     def set_startable(self, startable: np.ndarray, stop_where_lost: bool) -> None:
         """Where the option may start; with ``stop_where_lost`` it also ends wherever it may not."""
-        self.startable[:] = startable
         self._starts_at[self.cells] = startable
         beta = self.outside.clone()
         if stop_where_lost:
@@ -408,14 +411,12 @@ class Option:
     def end_cells(self) -> torch.Tensor:
         """The local cells where the option can end: the columns of P^o with mass at some start cell (P^o φ(s) is 0
         in the others, most of L^o). Read by every plan (:meth:`Population._option_map`) and by the option's own TD;
-        kept until P^o changes (:meth:`p_changed`)."""
-        if self._end_cells is None:
-            self._end_cells = torch.from_numpy(np.flatnonzero((self.p_table().numpy() != 0).any(0)))
-        return self._end_cells
-
-    def p_changed(self) -> None:
-        """P^o was learned or loaded: :meth:`end_cells` is read anew."""
-        self._end_cells = None
+        found again only when P^o's table has changed since (torch counts every in-place write to a tensor)."""
+        rows = self.p.rows
+        if self._end_cells is None or self._end_cells[0] is not rows or self._end_cells[1] != rows._version:
+            ends = torch.from_numpy(np.flatnonzero((self.p_table().numpy() != 0).any(0)))
+            self._end_cells = rows, rows._version, ends
+        return self._end_cells[2]
 
     def route_rewards(self, pairs: torch.Tensor) -> torch.Tensor:
         """r_o over L^o under ``options.route_reward=policy`` (:func:`route_rewards`) from one run's rewards
@@ -454,7 +455,7 @@ class Option:
             "p": self.p.state_dict(),
             "values": self.values.state_dict(),
             "policy": self.policy.copy(),
-            "startable": self.startable.copy(),
+            "startable": self.startable,
             "beta": self.beta.clone(),
             "inner": list(self.inner),
             "learned": self.learned,
@@ -465,11 +466,9 @@ class Option:
     def load_state_dict(self, state: dict) -> None:
         self.u.load_state_dict(state["u"])
         self.p.load_state_dict(state["p"])
-        self.p_changed()
         self.values.load_state_dict(state["values"])
         self.policy[:] = state["policy"]
-        self.startable[:] = state["startable"]
-        self._starts_at[self.cells] = self.startable
+        self._starts_at[self.cells] = state["startable"]
         # Checkpoints from before options.stop_where_lost end only at the goal and outside I^o.
         self.beta = state["beta"].clone() if "beta" in state else self.outside.float()
         self.inner = list(state["inner"])
@@ -984,7 +983,6 @@ class OptionSet:
                 option.p.sgd_step(states, p_error, lr, distinct=True)
         if option.one_hot:
             option.p.rows[:, ends] = p_block
-        option.p_changed()
 
     # -- checkpoints ---------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -1037,7 +1035,8 @@ def update_together(
     if first.model_learning == "replayed" and any(replay is None for replay in transitions):
         raise ValueError("options.model_learning=replayed: OptionSet.update needs the replayed transitions")
     counts = [None if replay is None else _count_transitions(*replay) for replay in transitions]
-    routes = [{name: option.route for name, option in option_set.options.items()} for option_set in sets]
+    # the routes before a partial update (``only``), to find the options rerouted through the ones it updates
+    routes = [None if names is None else {n: o.route for n, o in s.options.items()} for s, names in zip(sets, only)]
     named = {name: option for option_set in sets for name, option in option_set.options.items()}
     for name in sorted(named, key=lambda name: (int(named[name].initiation.sum()), name)):
         members = [b for b, s in enumerate(sets) if name in s.options and (only[b] is None or name in only[b])]
@@ -1055,7 +1054,7 @@ def update_together(
             option.learned = True
     for option_set, before, names in zip(sets, routes, only):
         resolve_routes(option_set.options)
-        if names is None:
+        if before is None:
             option_set._changed()
         else:  # the options updated, and those whose route went through them (an outer one calling one)
             now = option_set.options
