@@ -230,6 +230,13 @@ class OptionsConfig:
         "start its P^o is 3x and its E[gamma^k] 4-5x closer to the true ones, U^o 1.3x (household 10x10, 5 seeds; "
         "2-6x on 2x2; benchmarks/compare_option_learning.py); the model's backups lose ~2% of the mass a step",
     )
+    model_solver: Literal["td", "lstd"] = field_range(
+        "td",
+        help="how U^o and P^o reach the fixed point of their TD (Eqs. 19-20) under the option's policy at each "
+        "update: td, semi-gradient TD sweeps warm-started until the residual is at most options.model_tolerance (the "
+        "paper's rule, swept); lstd, least-squares TD: where the residual is above the tolerance, the same fixed point "
+        "solved at once by a sparse LU (exact to rounding; needs one-hot option features, options.features=tables)",
+    )
     lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
     min_value: float = field_range(
         0.05, ge=0.0, lt=1.0, help="an option starts only where its value V_o (discounted success) is at least this"

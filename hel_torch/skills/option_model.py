@@ -20,11 +20,18 @@ batch of steps are matrix products with the rows of U and P:
     C = Σ_{s'} w(s') (1 − β(s')) φ(s')ᵀ  (going on from s'),   B = Σ_{s'} w(s') β(s') φ(s')ᵀ  (stopping there),
 
 one row per step; C has a few non-zeros per row, so it may be a sparse tensor.
+
+Swept with η = 1 over all the acting states at once, these targets are Jacobi steps of a linear
+system, and :func:`uom_fixed_point` solves it directly: least-squares TD (LSTD, Bradtke & Barto
+1996; Boyan 2002), which for tables is the fixed point of the same updates.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy import sparse
+from scipy.sparse.linalg import splu
 
 
 def uom_targets(
@@ -60,3 +67,36 @@ def uom_targets(
     u_target = torch.addmm(occupancy, continues, u_rows, out=u_out)  # occupancy + C U, in one pass
     p_target = torch.addmm(stops, continues, p_rows)
     return u_target.detach(), p_target.detach()
+
+
+def uom_fixed_point(
+    occupancy: torch.Tensor,
+    continues: torch.Tensor,
+    stops: torch.Tensor,
+    acting: torch.Tensor,
+    u_rows: torch.Tensor,
+    p_rows: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The tables' rows at the acting states where :func:`uom_targets` equals the current value,
+    ``U φ(s) = occupancy + C U`` and ``P φ(s) = C P + B`` (one-hot features: row b of the
+    batch is the step from the local cell ``acting[b]``, all distinct): ``[B, d]`` and ``[B, e]``.
+
+    The rows of cells not in ``acting`` are the fixed ones of ``u_rows``, ``p_rows``. With X the
+    unknown rows, (I − C_AA) X = [occupancy | B] + C_AO [U_O | P_O], solved by a sparse LU in float64.
+    It has one solution: a row of C sums to at most γ < 1 (a step's successors carry γ, or an inner
+    option's γᵏ), so I − C_AA is strictly diagonally dominant.
+    """
+    n, d = occupancy.shape
+    c = (continues if continues.is_sparse else continues.to_sparse()).coalesce()
+    row, col = c.indices().numpy()
+    weight = c.values().double().numpy()
+    unknown = np.full(d, -1)
+    unknown[acting.numpy()] = np.arange(n)
+    inner = unknown[col] >= 0
+    going_on = sparse.csc_matrix((weight[inner], (row[inner], unknown[col[inner]])), shape=(n, n))
+    rhs = np.hstack([occupancy.double().numpy(), stops.double().numpy()])
+    if not inner.all():  # steps that go on from a cell with a fixed row
+        fixed = sparse.csr_matrix((weight[~inner], (row[~inner], col[~inner])), shape=(n, d))
+        rhs += fixed @ np.hstack([u_rows.double().numpy(), p_rows.double().numpy()])
+    x = torch.from_numpy(splu(sparse.identity(n, format="csc") - going_on).solve(rhs)).to(occupancy.dtype)
+    return x[:, :d], x[:, d:]

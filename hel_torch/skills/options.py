@@ -70,10 +70,11 @@ import torch
 from torch import nn
 
 from hel_torch.config import OptionsConfig
+from hel_torch.configtools import ConfigError
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.learning.features import FeatureLinear, make_features
 from hel_torch.learning.transition_model import TransitionModel
-from hel_torch.skills.option_model import uom_targets
+from hel_torch.skills.option_model import uom_fixed_point, uom_targets
 
 # States per batch in an option's backups: bounds the transient memory on large initiation sets.
 _CHUNK = 512
@@ -600,9 +601,14 @@ class OptionSet:
         features: str = "onehot",
         untried_hope: float = OptionsConfig.untried_hope,
         hope_visits: float = OptionsConfig.hope_visits,
+        model_solver: str = OptionsConfig.model_solver,
     ):
         if model_learning not in ("replayed", "simulated"):
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
+        if model_solver not in ("td", "lstd"):
+            raise ValueError(f"model_solver must be td or lstd, got {model_solver!r}")
+        if model_solver == "lstd" and features != "onehot":
+            raise ValueError("options.model_solver=lstd solves tables: it needs one-hot option features")
         self.world = world
         self.radius = radius
         self.gamma = gamma
@@ -616,6 +622,7 @@ class OptionSet:
         self.value_tolerance = value_tolerance
         self.model_tolerance = model_tolerance
         self.model_learning = model_learning
+        self.model_solver = model_solver
         self.features = features  # φ of the options' local cells (model.features)
         self.call_within = call_within
         self.untried_hope = untried_hope
@@ -629,10 +636,15 @@ class OptionSet:
         """``features``: the explorer's model.features, which the options take with options.features=explorer."""
         c = config
         features = features if c.features == "explorer" else "onehot"
+        if c.model_solver == "lstd" and features != "onehot":
+            raise ConfigError(
+                f"options.model_solver=lstd solves the options' tables: it needs options.features=tables "
+                f"(or model.features=onehot), got options.features=explorer with model.features={features}"
+            )
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
-            features, c.untried_hope, c.hope_visits,
+            features, c.untried_hope, c.hope_visits, c.model_solver,
         )  # fmt: skip
 
     def __len__(self) -> int:
@@ -949,7 +961,11 @@ class OptionSet:
         the largest |target| entry, is at most ``model_tolerance`` for both U^o and P^o (or
         ``model_iterations`` sweeps). With η = 1 a sweep is one Jacobi step of the linear system
         that option_check solves, so the error left is at most residual / (1 − ρ), ρ < 1 the
-        discounted chance of going on; ``option.td_residual`` says where it stopped."""
+        discounted chance of going on; ``option.td_residual`` says where it stopped.
+
+        ``model_solver="lstd"``: where the residual of the tables is above the tolerance, they are
+        set to the sweeps' fixed point at once (:func:`uom_fixed_point`, one-hot tables only) and
+        the residual is measured again (``td_sweeps`` 1; 0 where the tables were within it)."""
         states = option.states
 
         def largest(t: torch.Tensor) -> float:
@@ -966,6 +982,7 @@ class OptionSet:
         # FeatureLinear.sgd_step at distinct states, x + (−η·error)) and written back after the sweeps.
         p_block = option.p.rows[:, ends] if option.one_hot else None
         lr = self.lr / option.features.active  # compact: 3 features share a state's step
+        solved = False
         for sweep in range(self.model_iterations + 1):
             u_table = option.u_table()
             p_table = p_block if option.one_hot else option.p_table()[:, ends]
@@ -974,8 +991,14 @@ class OptionSet:
             p_error = p_table[states] - p_target
             option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
-            if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
+            if option.td_residual <= self.model_tolerance or sweep == self.model_iterations or solved:
                 break
+            if self.model_solver == "lstd":  # the fixed point at once; the next pass measures its residual
+                option.u.rows[states], p_block[states] = uom_fixed_point(
+                    occupancy, continues, stops, states, option.u.rows, p_block
+                )
+                solved = True
+                continue
             option.u.sgd_step(states, u_error, lr, distinct=True)
             if option.one_hot:
                 p_block.index_add_(0, states, p_error * -lr)
