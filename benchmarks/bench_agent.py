@@ -46,8 +46,8 @@ TARGETS = {
 OPTION_RULES = {
     "default": [],
     "old": [
-        "options.model_learning=simulated", "options.model_iterations=5", "options.model_tolerance=0",
-        "options.iterations=30", "options.value_tolerance=0",
+        "options.model_learning=simulated", "options.model_solver=td", "options.model_iterations=5",
+        "options.model_tolerance=0", "options.iterations=30", "options.value_tolerance=0",
     ],
     "simulated": ["options.model_learning=simulated"],
     "replayed": ["options.model_learning=replayed"],

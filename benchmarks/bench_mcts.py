@@ -37,7 +37,9 @@ from hel_torch.skills.options import OptionSet  # noqa: E402
 def true_model_options(world: World) -> list:
     """Every subgoal option, learned by OptionSet.update from the true transition model."""
     model = TransitionModel.exact(world)
-    options = OptionSet(world, 6, 0.99, successors=6, iterations=60, model_iterations=1, lr=1.0, min_value=0.05)
+    options = OptionSet(
+        world, 6, 0.99, successors=6, iterations=60, model_iterations=1, lr=1.0, min_value=0.05, model_solver="td"
+    )
     options.discover_all().update(model)
     return list(options)
 

@@ -7,6 +7,8 @@ runs of a sweep (seeds 0..B-1, copies of their directories from their last check
 steps, with every option discovered, the replay full and option updates every T steps among them.
 The memory of a late run without one: ``--all-options --sizes 20x20 --agents surprise_hel --batches 20 30
 --warmup 0 --steps 1000`` (every member discovers every option first; step 1,000 updates them all).
+Settings side by side: ``--variants "" "options.model_solver=lstd"`` measures each (world, explorer, B) once
+per variant (config overrides, space-separated; "" the defaults), one after the other.
 
 Each (world, explorer, B) runs in a fresh subprocess pinned to one core with one torch thread,
 so its peak RSS is its own: B runs of seeds 0..B-1 take ``--warmup`` steps (not timed: the start
@@ -36,7 +38,9 @@ AGENTS = ("surprise_hel", "surprise", "count_hel", "count", "ex2", "random", "or
 SHARED = ["env.slip=0.2", "planning.every=100", "options.every=1000", "eval.images=false", "run.progress=false"]
 
 
-def measure(size: str, agent: str, batch: int, warmup: int, steps: int, all_options: bool = False) -> dict:
+def measure(
+    size: str, agent: str, batch: int, warmup: int, steps: int, all_options: bool = False, overrides: tuple = ()
+) -> dict:
     """One configuration, in this process: aggregate steps/s and peak RSS. ``all_options``: every member
     discovers every option first, so its tables exist from the start, as late in a run (the memory bound)."""
     import torch
@@ -47,7 +51,9 @@ def measure(size: str, agent: str, batch: int, warmup: int, steps: int, all_opti
 
     torch.set_num_threads(1)
     configs = [
-        load_config(TrainConfig, None, [f"env.id={ENV_IDS[size]}", f"agent={agent}", f"seed={seed}", *SHARED])
+        load_config(
+            TrainConfig, None, [f"env.id={ENV_IDS[size]}", f"agent={agent}", f"seed={seed}", *SHARED, *overrides]
+        )
         for seed in range(batch)
     ]
     trainers = batch_of_trainers(configs, [None] * batch)
@@ -79,7 +85,7 @@ def _time_option_updates(population) -> list[float]:
     return spent
 
 
-def measure_late(runs: str, size: str, agent: str, batch: int, steps: int) -> dict:
+def measure_late(runs: str, size: str, agent: str, batch: int, steps: int, overrides: tuple = ()) -> dict:
     """``steps`` more steps of the finished runs of seeds 0..B-1 of a sweep (copies), in this process."""
     import shutil
     import tempfile
@@ -100,7 +106,7 @@ def measure_late(runs: str, size: str, agent: str, batch: int, steps: int) -> di
             shutil.copytree(source / f"seed_{seed}", run_dir)
             (run_dir / "final_metrics.json").unlink()
             dirs.append(run_dir)
-        configs = [load_config(TrainConfig, d / "config.yaml", ["run.progress=false"]) for d in dirs]
+        configs = [load_config(TrainConfig, d / "config.yaml", ["run.progress=false", *overrides]) for d in dirs]
         for config in configs:
             config.run.total_steps += steps
         (trainers,) = open_runs(configs, dirs)
@@ -126,43 +132,56 @@ def main() -> int:
     parser.add_argument(
         "--all-options", action="store_true", help="every option discovered from the start: the memory of a late run"
     )
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=[""],
+        metavar="OVERRIDES",
+        help='settings to measure side by side, each a space-separated list of config overrides ("": the defaults)',
+    )
     parser.add_argument("--one", nargs=3, metavar=("SIZE", "AGENT", "B"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one is not None:  # a child: one measurement, printed as JSON
         size, agent, batch = args.one
+        overrides = tuple(args.variants[0].split())
         if args.from_runs:
-            print(json.dumps(measure_late(args.from_runs, size, agent, int(batch), args.steps)))
+            print(json.dumps(measure_late(args.from_runs, size, agent, int(batch), args.steps, overrides)))
         else:
-            print(json.dumps(measure(size, agent, int(batch), args.warmup, args.steps, args.all_options)))
+            row = measure(size, agent, int(batch), args.warmup, args.steps, args.all_options, overrides)
+            print(json.dumps(row))
         return 0
     clock = time.perf_counter()
     if args.from_runs:
         print(f"{args.steps} timed steps continuing the runs of {args.from_runs}; one core, one torch thread")
     else:
         print(f"warm-up {args.warmup} steps, then {args.steps} timed steps; one core, one torch thread")
-    print(f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9} {'options':>8}")
+    variant_column = len(args.variants) > 1 or args.variants[0] != ""
+    header = f"{'world':>6} {'explorer':>13} {'B':>4} {'steps/s':>9} {'x B=1':>6} {'peak MiB':>9} {'options':>8}"
+    print(header + ("  variant" if variant_column else ""))
     for size in args.sizes:
         for agent in args.agents:
-            base = None
+            base = {}
             for batch in args.batches:
-                child = [sys.executable, __file__, "--one", size, agent, str(batch)]
-                child += ["--warmup", str(args.warmup), "--steps", str(args.steps)]
-                child += ["--from-runs", args.from_runs] if args.from_runs else []
-                child += ["--all-options"] if args.all_options else []
-                out = subprocess.run(
-                    ["taskset", "-c", str(args.cpu), *child], capture_output=True, text=True, check=False
-                )
-                if out.returncode != 0:
-                    print(f"{size:>6} {agent:>13} {batch:>4} failed: {out.stderr.strip().splitlines()[-1:]}")
-                    continue
-                row = json.loads(out.stdout.strip().splitlines()[-1])
-                base = row["sps"] if batch == 1 else base
-                ratio = f"{row['sps'] / base:.1f}" if base else "-"
-                print(
-                    f"{size:>6} {agent:>13} {batch:>4} {row['sps']:>9,.0f} {ratio:>6} {row['peak_mib']:>9,.0f}"
-                    f" {row['options_share']:>8.0%}",
-                    flush=True,
-                )
+                for variant in args.variants:
+                    child = [sys.executable, __file__, "--one", size, agent, str(batch)]
+                    child += ["--warmup", str(args.warmup), "--steps", str(args.steps), "--variants", variant]
+                    child += ["--from-runs", args.from_runs] if args.from_runs else []
+                    child += ["--all-options"] if args.all_options else []
+                    out = subprocess.run(
+                        ["taskset", "-c", str(args.cpu), *child], capture_output=True, text=True, check=False
+                    )
+                    if out.returncode != 0:
+                        print(f"{size:>6} {agent:>13} {batch:>4} failed: {out.stderr.strip().splitlines()[-1:]}")
+                        continue
+                    row = json.loads(out.stdout.strip().splitlines()[-1])
+                    if batch == 1:
+                        base[variant] = row["sps"]
+                    ratio = f"{row['sps'] / base[variant]:.1f}" if variant in base else "-"
+                    print(
+                        f"{size:>6} {agent:>13} {batch:>4} {row['sps']:>9,.0f} {ratio:>6} {row['peak_mib']:>9,.0f}"
+                        f" {row['options_share']:>8.0%}" + (f"  {variant or 'defaults'}" if variant_column else ""),
+                        flush=True,
+                    )
     print("options: the share of the timed steps spent in option updates (every member's policies and models)")
     print(f"total wall time: {(time.perf_counter() - clock) / 60:.1f} min")
     return 0

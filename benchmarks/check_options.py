@@ -41,9 +41,11 @@ def main() -> None:
     c = OptionsConfig()
     if args.old:
         c.iterations, c.model_iterations, c.value_tolerance, c.model_tolerance = 30, 5, 0.0, 0.0
+        c.model_solver = "td"
     options = OptionSet(
         world, 6, 0.99, successors=6, iterations=c.iterations, model_iterations=c.model_iterations, lr=1.0,
         min_value=0.05, value_tolerance=c.value_tolerance, model_tolerance=c.model_tolerance,
+        model_solver=c.model_solver,
     ).discover_all()  # fmt: skip
     model = TransitionModel.exact(world)
     print(f"{args.map} (slip {args.slip}): {len(options)} options; worst / median over options")

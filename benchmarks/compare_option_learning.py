@@ -32,7 +32,10 @@ from hel_torch.configtools import load_config  # noqa: E402
 from hel_torch.experiments.option_check import check_options, exact_option_model  # noqa: E402
 from hel_torch.experiments.train import Trainer  # noqa: E402
 
-OLD = ["options.model_iterations=5", "options.model_tolerance=0", "options.iterations=30", "options.value_tolerance=0"]
+OLD = [
+    "options.model_solver=td", "options.model_iterations=5", "options.model_tolerance=0", "options.iterations=30",
+    "options.value_tolerance=0",
+]  # fmt: skip
 SETTINGS = {
     "simulated, 5 sweeps (old)": ["options.model_learning=simulated", *OLD],
     "replayed, 5 sweeps": ["options.model_learning=replayed", *OLD],

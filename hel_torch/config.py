@@ -202,13 +202,14 @@ class OptionsConfig:
         300,
         ge=1,
         help="cap on the TD sweeps of an option's model (Eqs. 19-20) per update (warm-started from the last "
-        "update); it stops earlier once the TD residual is at most options.model_tolerance",
+        "update; options.model_solver=td); it stops earlier once the TD residual is at most options.model_tolerance",
     )
     model_tolerance: float = field_range(
         1e-4,
         ge=0.0,
         help="the TD sweeps of U^o and P^o stop when max |target - current| over the option's acting states, "
-        "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations",
+        "divided by the largest |target| entry, is at most this, for both; 0 runs all options.model_iterations "
+        "(options.model_solver=lstd solves where the residual is above it, and always with 0)",
     )
     # "explorer" is issue 13's reading (the options on the explorer's features); it is not the default
     # because it does not work yet: in the default 10x10 run with model.features=compact, at 40k steps
@@ -230,14 +231,20 @@ class OptionsConfig:
         "start its P^o is 3x and its E[gamma^k] 4-5x closer to the true ones, U^o 1.3x (household 10x10, 5 seeds; "
         "2-6x on 2x2; benchmarks/compare_option_learning.py); the model's backups lose ~2% of the mass a step",
     )
-    model_solver: Literal["td", "lstd"] = field_range(
-        "td",
+    model_solver: Literal["lstd", "td"] = field_range(
+        "lstd",
         help="how U^o and P^o reach the fixed point of their TD (Eqs. 19-20) under the option's policy at each "
-        "update: td, semi-gradient TD sweeps warm-started until the residual is at most options.model_tolerance (the "
-        "paper's rule, swept); lstd, least-squares TD: where the residual is above the tolerance, the same fixed point "
-        "solved at once by a sparse LU (exact to rounding; needs one-hot option features, options.features=tables)",
+        "update: lstd (least-squares TD, default since session 28), where the residual of the tables is above "
+        "options.model_tolerance, the fixed point solved at once by a sparse LU (exact to rounding; compact option "
+        "features, options.features=explorer, are swept as with td: their clipped targets are not a linear "
+        "system); td, the paper's semi-gradient TD steps (η = options.lr), swept warm-started until the residual "
+        "is at most the tolerance (before session 28). The runs of both were the same to the bit in every metric "
+        "but the residuals (household 10x10 25 seeds, DeadEnds 20, 20x20 10), lstd 1.4x faster on 20x20 (B = 5, "
+        "steps 5k-7k)",
     )
-    lr: float = field_range(1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20) and of θ_o")
+    lr: float = field_range(
+        1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20; options.model_solver=td) and of θ_o"
+    )
     min_value: float = field_range(
         0.05, ge=0.0, lt=1.0, help="an option starts only where its value V_o (discounted success) is at least this"
     )

@@ -17,6 +17,7 @@ from hel_torch.envs import World, parse_map
 from hel_torch.experiments.option_check import ReplayDynamics, check_options
 from hel_torch.experiments.train import Trainer
 from hel_torch.learning.transition_model import TransitionModel
+from hel_torch.skills.option_model import uom_fixed_point, uom_targets
 from hel_torch.skills.options import OptionSet
 
 GAMMA = 0.99
@@ -49,10 +50,11 @@ def test_one_update_in_the_true_model_matches_dynamic_programming(house, sweeps,
     """household_2x2, the true model, one update from scratch: with the tolerance rule every
     option's U^o and P^o (goal options calling door options included) match the exact model of
     its policy, and the update says it converged (residuals at most the tolerances, fewer sweeps
-    than the cap); 5 TD sweeps and 5 value sweeps do not."""
+    than the cap); 5 TD sweeps and 5 value sweeps do not (the paper's TD steps, options.model_solver=td)."""
     options = option_set(
-        house, iterations=sweeps, model_iterations=sweeps, value_tolerance=tolerance, model_tolerance=tolerance
-    )
+        house, iterations=sweeps, model_iterations=sweeps, value_tolerance=tolerance, model_tolerance=tolerance,
+        model_solver="td",
+    )  # fmt: skip
     options.update(TransitionModel.exact(house))
     checks = check_options(options)
     assert len(checks) == 8 and any(o.policy.max() >= 4 for o in options)  # some option calls another
@@ -66,16 +68,75 @@ def test_one_update_in_the_true_model_matches_dynamic_programming(house, sweeps,
         assert min(residuals) > 1e-3 and all(o.td_sweeps == o.value_sweeps == sweeps for o in options)
 
 
-def test_a_second_update_with_nothing_new_needs_no_sweep(house):
+def test_lstd_reaches_the_fixed_point_the_sweeps_approach(house):
+    """``model_solver="lstd"``, the same update as above: every option's U^o and P^o (calls of
+    inner options composed from their own solved models) equal the exact model of its policy to
+    float32 rounding, a thousand times closer than the swept TD's tolerance allows, in one solve."""
+    errors = {}
+    for solver in ("td", "lstd"):
+        options = option_set(house, iterations=300, model_iterations=300, model_solver=solver)
+        options.update(TransitionModel.exact(house))
+        checks = check_options(options)
+        errors[solver] = max(worst(checks, m) for m in ("u_rel_l1", "p_rel_l1", "gamma_k_error"))
+    assert errors["lstd"] <= 1e-6 < 1e-5 <= errors["td"] <= TOLERANCE, errors
+    assert all(o.td_sweeps == 1 and o.td_residual <= 1e-6 for o in options)
+
+
+@pytest.mark.parametrize("solver", ["td", "lstd"])
+def test_a_second_update_with_nothing_new_needs_no_sweep(house, solver):
     """Warm start: the same model again, the policy does not change, and the models are already
-    within tolerance, so the update costs no sweep (what makes converging cheap in a run)."""
-    options = option_set(house, iterations=300, model_iterations=300)
+    within tolerance, so the update costs no sweep (what makes converging cheap in a run), and
+    no solve either."""
+    options = option_set(house, iterations=300, model_iterations=300, model_solver=solver)
     model = TransitionModel.exact(house)
     options.update(model)
     before = {o.name: o.u.rows.clone() for o in options}
     options.update(model)
     assert all(o.td_sweeps == 0 and o.value_sweeps == 0 for o in options)
     assert all(torch.equal(o.u.rows, before[o.name]) for o in options)
+
+
+def test_the_fixed_point_by_hand():
+    """uom_fixed_point on three local cells, γ = 0.9: cell 0 steps to cell 1 (weight γ); cell 1
+    slips back onto itself half the time and reaches the goal, cell 2, the other half (γ/2 each);
+    the goal's row is fixed and never read (β = 1 there). By hand, with x = γ/2 = 0.45:
+
+    * U φ(1) = φ1 + x U φ(1), so U φ(1) = φ1 / (1 − x) = [0, 1/0.55, 0];
+      U φ(0) = φ0 + γ U φ(1) = [1, 0.9/0.55, 0];
+    * P φ(1) = x P φ(1) + x e2, so P φ(1) = x/(1 − x) e2 = 0.45/0.55 e2;
+      P φ(0) = γ P φ(1) = 0.9 · 0.45/0.55 e2.
+
+    The same system by TD sweeps converges there too."""
+    gamma, x = 0.9, 0.45
+    acting = torch.tensor([0, 1])
+    occupancy = torch.eye(3)[acting]
+    continues = torch.tensor([[0.0, gamma, 0.0], [0.0, x, 0.0]])
+    stops = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, x]])
+    u_rows, p_rows = torch.zeros(3, 3), torch.zeros(3, 3)
+    u_rows[2] = p_rows[2] = torch.tensor([7.0, 7.0, 7.0])  # the goal's row: not read
+    u, p = uom_fixed_point(occupancy, continues.to_sparse(), stops, acting, u_rows, p_rows)
+    torch.testing.assert_close(u, torch.tensor([[1.0, 0.9 / 0.55, 0.0], [0.0, 1 / 0.55, 0.0]]))
+    torch.testing.assert_close(p, torch.tensor([[0.0, 0.0, 0.9 * x / 0.55], [0.0, 0.0, x / 0.55]]))
+    for _ in range(200):  # Jacobi sweeps of the same targets, η = 1
+        u_target, p_target = uom_targets(occupancy, continues, stops, u_rows, p_rows)
+        u_rows[acting], p_rows[acting] = u_target, p_target
+    torch.testing.assert_close(u_rows[acting], u)
+    torch.testing.assert_close(p_rows[acting], p)
+
+
+def test_a_step_onto_a_cell_with_a_fixed_row_reads_that_row():
+    """A successor that goes on from a cell outside ``acting`` (not one of an option's own TD, where β = 1
+    wherever it does not act, but the solver's contract): its row is the given one, a constant of the system.
+    Cell 0 acts and steps to cell 1 with weight 0.5; cell 1's rows are fixed: U φ(1) = [0, 2, 0],
+    P φ(1) = [0, 0, 0.8]."""
+    acting = torch.tensor([0])
+    u_rows = torch.tensor([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 0.0]])
+    p_rows = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.8], [0.0, 0.0, 0.0]])
+    u, p = uom_fixed_point(
+        torch.eye(3)[acting], torch.tensor([[0.0, 0.5, 0.0]]).to_sparse(), torch.zeros(1, 3), acting, u_rows, p_rows
+    )
+    torch.testing.assert_close(u, torch.tensor([[1.0, 1.0, 0.0]]))
+    torch.testing.assert_close(p, torch.tensor([[0.0, 0.0, 0.4]]))
 
 
 # -- the replayed rule by hand -----------------------------------------------------------------
@@ -100,7 +161,7 @@ def test_replayed_td_step_by_hand():
     world = World(parse_map(CORRIDOR, name="corridor.txt"))
     options = OptionSet(
         world, 1, 0.9, successors=6, iterations=300, model_iterations=1, lr=0.5, min_value=0.05,
-        model_tolerance=0.0, model_learning="replayed",
+        model_tolerance=0.0, model_learning="replayed", model_solver="td",
     )  # fmt: skip
     option = options.discover(world.subgoals["g1"])
     cells = [world.cell(1, c) for c in (2, 3, 4, 5)]

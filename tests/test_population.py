@@ -52,16 +52,21 @@ def fingerprint(trainer: Trainer) -> str:
     return hashlib.sha256(b"".join(np.ascontiguousarray(p).tobytes() for p in parts)).hexdigest()
 
 
-@pytest.mark.parametrize("agent", ["surprise_hel", "count", "ex2", "oracle", "random", "surprise"])
-def test_a_population_gives_each_run_its_own_numbers(agent):
+@pytest.mark.parametrize(
+    "agent, extra",
+    [(agent, ()) for agent in ["surprise_hel", "count", "ex2", "oracle", "random", "surprise"]]
+    + [("surprise_hel", ("options.model_solver=lstd",))],
+    ids=lambda v: v if isinstance(v, str) else "-".join(v),
+)
+def test_a_population_gives_each_run_its_own_numbers(agent, extra):
     seeds = [0, 1, 2]
     alone, measured = [], []
     for seed in seeds:
-        trainer = Trainer(config(agent, seed))
+        trainer = Trainer(config(agent, seed, *extra))
         trainer.take_steps(400)
         alone.append(fingerprint(trainer))
         measured.append(trainer.evaluator(trainer.agent.model))
-    together = batch_of_trainers([config(agent, seed) for seed in seeds], [None] * len(seeds))
+    together = batch_of_trainers([config(agent, seed, *extra) for seed in seeds], [None] * len(seeds))
     take_steps_together(together, 400)
     assert [fingerprint(t) for t in together] == alone
     # What is measured of a member's model (its KL and the part on next states it never showed, read through the

@@ -70,7 +70,6 @@ import torch
 from torch import nn
 
 from hel_torch.config import OptionsConfig
-from hel_torch.configtools import ConfigError
 from hel_torch.envs.world import N_ACTIONS, World
 from hel_torch.learning.features import FeatureLinear, make_features
 from hel_torch.learning.transition_model import TransitionModel
@@ -607,8 +606,6 @@ class OptionSet:
             raise ValueError(f"model_learning must be replayed or simulated, got {model_learning!r}")
         if model_solver not in ("td", "lstd"):
             raise ValueError(f"model_solver must be td or lstd, got {model_solver!r}")
-        if model_solver == "lstd" and features != "onehot":
-            raise ValueError("options.model_solver=lstd solves tables: it needs one-hot option features")
         self.world = world
         self.radius = radius
         self.gamma = gamma
@@ -636,11 +633,6 @@ class OptionSet:
         """``features``: the explorer's model.features, which the options take with options.features=explorer."""
         c = config
         features = features if c.features == "explorer" else "onehot"
-        if c.model_solver == "lstd" and features != "onehot":
-            raise ConfigError(
-                f"options.model_solver=lstd solves the options' tables: it needs options.features=tables "
-                f"(or model.features=onehot), got options.features=explorer with model.features={features}"
-            )
         return cls(
             world, c.radius, gamma, c.successors, c.iterations, c.model_iterations, c.lr, c.min_value,
             c.stop_where_lost, c.trust_visits, c.value_tolerance, c.model_tolerance, c.model_learning, c.call_within,
@@ -963,9 +955,11 @@ class OptionSet:
         that option_check solves, so the error left is at most residual / (1 − ρ), ρ < 1 the
         discounted chance of going on; ``option.td_residual`` says where it stopped.
 
-        ``model_solver="lstd"``: where the residual of the tables is above the tolerance, they are
-        set to the sweeps' fixed point at once (:func:`uom_fixed_point`, one-hot tables only) and
-        the residual is measured again (``td_sweeps`` 1; 0 where the tables were within it)."""
+        ``model_solver="lstd"`` (the default): where the residual of the tables is above the
+        tolerance, they are set to the sweeps' fixed point at once (:func:`uom_fixed_point`) and
+        the residual is measured again (``td_sweeps`` 1; 0 where the tables were within it).
+        Compact features are swept either way: their targets are clipped (:meth:`Option.u_table`),
+        so their fixed point is not that of a linear system."""
         states = option.states
 
         def largest(t: torch.Tensor) -> float:
@@ -993,7 +987,7 @@ class OptionSet:
             option.td_sweeps = sweep
             if option.td_residual <= self.model_tolerance or sweep == self.model_iterations or solved:
                 break
-            if self.model_solver == "lstd":  # the fixed point at once; the next pass measures its residual
+            if self.model_solver == "lstd" and option.one_hot:  # the fixed point at once; the next pass measures it
                 option.u.rows[states], p_block[states] = uom_fixed_point(
                     occupancy, continues, stops, states, option.u.rows, p_block
                 )
