@@ -16,6 +16,7 @@ from hel_torch.configtools import load_config
 from hel_torch.envs import World, parse_map
 from hel_torch.experiments.option_check import ReplayDynamics, check_options
 from hel_torch.experiments.train import Trainer
+from hel_torch.learning.features import OneHotFeatures
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.skills.option_model import uom_fixed_point, uom_targets
 from hel_torch.skills.options import OptionSet
@@ -332,3 +333,27 @@ def test_an_inner_option_is_called_where_it_is_nearly_as_good(house):
     )
     assert options._choose(q).tolist() == [4, 0, 5, 5, 1]
     assert options._choose(q[:, :4]).tolist() == [0, 0, 0, 0, 1]  # no inner options at all
+
+
+def test_a_one_hot_models_successors_are_the_cells_each_pair_has_shown(house):
+    """The simulated backups read a one-hot model on each pair's support, most likely first: a pair that
+    has shown two next cells offers those two with their P (γ·P: not renormalised, the model's share off
+    them is spread over every other cell and none of it is kept); with one successor kept, the likelier
+    alone; a pair never tried offers nothing (its P is 1/n everywhere: which n-th a top-k of the dense row
+    would keep is arbitrary)."""
+    model = TransitionModel(OneHotFeatures(house.n_cells), house.n_cells, 4, lr=1.0)
+    options = option_set(house, iterations=30, model_iterations=30)
+    option = next(o for o in options if len(o.states) > 1)
+    s = int(option.states[0])
+    cell = int(option.cells[s])
+    inside = [int(c) for c in option.cells[option.states[1:3].numpy()]]  # two cells of L^o
+    for _ in range(20):  # action 1 at the cell: 3 samples to one cell for each to the other
+        model.learn(*(torch.tensor(v) for v in ([cell] * 4, [1] * 4, [inside[0]] * 3 + [inside[1]])))
+    probs = model.probs(torch.tensor([cell]), torch.tensor([1]))[0]
+    assert probs[inside[0]] > probs[inside[1]] and 0.5 < probs[inside].sum() < 1.0  # most of P, not all of it
+    for k, shown in ((6, inside), (1, inside[:1])):
+        options.k = k
+        untried, tried = options._primitive_successors(option, model)[:2]
+        assert option.cells[tried.cells[s, : len(shown)].numpy()].tolist() == shown
+        torch.testing.assert_close(tried.weights[s, : len(shown)], GAMMA * probs[shown])
+        assert (tried.weights[s, len(shown) :] == 0).all() and (untried.weights[s] == 0).all()

@@ -173,6 +173,12 @@ class TransitionModel(nn.Module):
         per_other = np.exp(z_other - log_normaliser)
         return index, on_support, p, per_other, off_support
 
+    def support_probs(self, cells: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One-hot: P(s'|s, a) of a batch of pairs on the next cells each has shown (its support): the
+        cells ``[B, k]`` (−1 padded; a pair never tried has none) and P there (0 where padded)."""
+        index, on_support, p, _, _ = self._on_support(cells * self.n_actions + actions)
+        return np.where(on_support, index, -1), p
+
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""
         if self.features.one_hot:

@@ -764,7 +764,11 @@ class OptionSet:
         the pairs (action, acting state) where ``need`` (``[4, S]`` bool; all if None; the others get no successors).
 
         Not renormalised: what the model puts elsewhere, or outside L^o, is mass the option
-        cannot count on, so an untrained pair (P near uniform) is worth almost nothing to it.
+        cannot count on. A one-hot model's successors are the next cells each pair has shown (its
+        support, most likely first): its mass off them is spread evenly over every other cell (a
+        pair never tried: all of it, 1/n a cell), and which of those equal shares a cut of the
+        dense row would keep is arbitrary, so none is kept; an untried pair is worth nothing here
+        (``untried_hope`` values it). Other features: the top of the dense row.
         """
         n_states = len(option.states)
         need = np.ones((N_ACTIONS, n_states), dtype=bool) if need is None else need
@@ -774,12 +778,21 @@ class OptionSet:
         k = min(self.k, self.world.n_cells)
         cells = torch.zeros(N_ACTIONS, n_states, k, dtype=torch.int64)
         weights = torch.zeros(N_ACTIONS, n_states, k)
-        for start in range(0, len(where), N_ACTIONS * _CHUNK):  # P's rows of the pairs asked only, a chunk at a time
-            chunk = slice(start, start + N_ACTIONS * _CHUNK)
-            top = model.probs(global_states[chunk], actions[chunk]).topk(k, dim=-1)  # [c, n] -> [c, k]
-            idx = local[top.indices]
-            cells[actions[chunk], where[chunk]] = idx.clamp(min=0)
-            weights[actions[chunk], where[chunk]] = top.values.masked_fill(idx < 0, 0.0)
+        if model.features.one_hot and len(where):
+            support, probs = model.support_probs(global_states.numpy(), actions.numpy())  # [c, w], −1 padded
+            order = np.argsort(-probs, axis=1, kind="stable")[:, :k]
+            top = torch.from_numpy(np.take_along_axis(support, order, 1))
+            idx = torch.where(top >= 0, local[top.clamp(min=0)], -1)
+            weight = torch.from_numpy(np.take_along_axis(probs, order, 1)).float()
+            cells[actions, where, : idx.shape[1]] = idx.clamp(min=0)
+            weights[actions, where, : idx.shape[1]] = weight.masked_fill(idx < 0, 0.0)
+        elif len(where):
+            for start in range(0, len(where), N_ACTIONS * _CHUNK):  # P's rows of the pairs asked, a chunk at a time
+                chunk = slice(start, start + N_ACTIONS * _CHUNK)
+                top = model.probs(global_states[chunk], actions[chunk]).topk(k, dim=-1)  # [c, n] -> [c, k]
+                idx = local[top.indices]
+                cells[actions[chunk], where[chunk]] = idx.clamp(min=0)
+                weights[actions[chunk], where[chunk]] = top.values.masked_fill(idx < 0, 0.0)
         everywhere = torch.ones(n_states, dtype=torch.bool)
         return [Successors(cells[a], self.gamma * weights[a], everywhere) for a in range(N_ACTIONS)]
 
