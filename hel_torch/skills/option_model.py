@@ -94,7 +94,8 @@ def uom_fixed_point(
     unknown[acting.numpy()] = np.arange(n)
     inner = unknown[col] >= 0
     going_on = sparse.csc_matrix((weight[inner], (row[inner], unknown[col[inner]])), shape=(n, n))
-    rhs = np.hstack([occupancy.double().numpy(), stops.double().numpy()])
+    rhs = np.empty((n, d + stops.shape[1]))  # [occupancy | B] in float64, cast in the copy
+    rhs[:, :d], rhs[:, d:] = occupancy.numpy(), stops.numpy()
     if not inner.all():  # steps that go on from a cell with a fixed row
         fixed = sparse.csr_matrix((weight[~inner], (row[~inner], col[~inner])), shape=(n, d))
         rhs += fixed @ np.hstack([u_rows.double().numpy(), p_rows.double().numpy()])

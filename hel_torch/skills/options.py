@@ -50,13 +50,16 @@ options are current when outer ones use them):
    the mass outside its top successors (its uniform remainder over unseen next states), about 2%
    a step on household 10x10 at 20k steps, so U^o falls short on long options.
 
-Both sweeps are warm-started from the last update and repeated until converged: the value
-iteration until max |backup − V_o| ≤ ``value_tolerance``, the TD until its residual max |target −
-current| (relative to the largest target entry) ≤ ``model_tolerance``, for U^o and P^o, each with
-a cap (``iterations``, ``model_iterations``); ``Option.value_residual`` and ``td_residual`` say
-where they stopped. A fixed few sweeps an update would leave the models far from the policy they
-describe (issue 13: after one update of 5 sweeps in the true model, P^o was off by 80–90% on
-household 10x10), and the policy changes between updates, so they would never catch up.
+Both are warm-started from the last update and converged: the value iteration swept until max
+|backup − V_o| ≤ ``value_tolerance``, the TD's residual max |target − current| (relative to the
+largest target entry) brought to ≤ ``model_tolerance`` for U^o and P^o: by default
+(``model_solver="lstd"``) the tables, where their residual is above it, are set to the TD's fixed
+point at once (least-squares TD, a sparse solve: :func:`~hel_torch.skills.option_model.uom_fixed_point`);
+with ``"td"`` the paper's TD steps are swept until it holds. Sweeps have caps (``iterations``,
+``model_iterations``); ``Option.value_residual`` and ``td_residual`` say where they stopped. A
+fixed few sweeps an update would leave the models far from the policy they describe (issue 13:
+after one update of 5 sweeps in the true model, P^o was off by 80–90% on household 10x10), and
+the policy changes between updates, so they would never catch up.
 """
 
 from __future__ import annotations
