@@ -231,16 +231,17 @@ class OptionsConfig:
         "start its P^o is 3x and its E[gamma^k] 4-5x closer to the true ones, U^o 1.3x (household 10x10, 5 seeds; "
         "2-6x on 2x2; benchmarks/compare_option_learning.py); the model's backups lose ~2% of the mass a step",
     )
-    model_solver: Literal["lstd", "td"] = field_range(
-        "lstd",
+    model_solver: Literal["td", "lstd"] = field_range(
+        "td",
         help="how U^o and P^o reach the fixed point of their TD (Eqs. 19-20) under the option's policy at each "
-        "update: lstd (least-squares TD, default since session 28), where the residual of the tables is above "
-        "options.model_tolerance, the fixed point solved at once by a sparse LU (exact to rounding; compact option "
-        "features, options.features=explorer, are swept as with td: their clipped targets are not a linear "
-        "system); td, the paper's semi-gradient TD steps (η = options.lr), swept warm-started until the residual "
-        "is at most the tolerance (before session 28). The runs of both were the same to the bit in every metric "
-        "but the residuals (household 10x10 25 seeds, DeadEnds 20, 20x20 10), lstd 1.4x faster on 20x20 (B = 5, "
-        "steps 5k-7k)",
+        "update: td (the default), the paper's semi-gradient TD steps (η = options.lr), swept warm-started until the "
+        "residual is at most options.model_tolerance; lstd (least-squares TD, session 28), where the residual of the "
+        "tables is above the tolerance, the fixed point solved at once by a sparse LU (exact to rounding; compact "
+        "option features, options.features=explorer, are swept as with td: their clipped targets are not a linear "
+        "system). Surprise-HEL's runs were the same to the bit with either in every metric but the residuals "
+        "(household 10x10 25 seeds, DeadEnds 20, 20x20 10), lstd 1.4x faster on 20x20; count's were not (ties "
+        "between options and primitives; 100 seeds paired: KL +0.054 [+0.014, +0.098] at 10k, level late), so "
+        "not the default",
     )
     lr: float = field_range(
         1.0, gt=0.0, le=1.0, help="η of the option TD updates (Eqs. 19-20; options.model_solver=td) and of θ_o"
@@ -290,7 +291,12 @@ class OptionsConfig:
         help="an option's policy calls an inner option instead of the best primitive where the call is worth at "
         "least (1 - this) of the best choice (§4.4 step 5; in an exact model a call is never worth more)",
     )
-    successors: int = field_range(6, ge=1, help="most likely successors kept in an option's simulated backups")
+    successors: int = field_range(
+        6,
+        ge=1,
+        help="most likely successors kept in an option's simulated backups (a one-hot model's: of the next cells each "
+        "pair has shown; the rest of its mass is spread evenly over every other cell and none of it is kept)",
+    )
     radius: int = field_range(6, ge=1, help="initiation set on a map without rooms: cells within this distance")
     area_radius: int = field_range(3, ge=0, help="the area around a goal or the robot: cells within this distance")
     area_rooms: bool = field_range(

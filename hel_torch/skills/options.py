@@ -53,9 +53,9 @@ options are current when outer ones use them):
 Both are warm-started from the last update and converged: the value iteration swept until max
 |backup − V_o| ≤ ``value_tolerance``, the TD's residual max |target − current| (relative to the
 largest target entry) brought to ≤ ``model_tolerance`` for U^o and P^o: by default
-(``model_solver="lstd"``) the tables, where their residual is above it, are set to the TD's fixed
-point at once (least-squares TD, a sparse solve: :func:`~hel_torch.skills.option_model.uom_fixed_point`);
-with ``"td"`` the paper's TD steps are swept until it holds. Sweeps have caps (``iterations``,
+(``model_solver="td"``) the paper's TD steps are swept until it holds; with ``"lstd"`` the tables,
+where their residual is above it, are set to the TD's fixed point at once (least-squares TD, a
+sparse solve: :func:`~hel_torch.skills.option_model.uom_fixed_point`). Sweeps have caps (``iterations``,
 ``model_iterations``); ``Option.value_residual`` and ``td_residual`` say where they stopped. A
 fixed few sweeps an update would leave the models far from the policy they describe (issue 13:
 after one update of 5 sweeps in the true model, P^o was off by 80–90% on household 10x10), and
@@ -971,7 +971,7 @@ class OptionSet:
         that option_check solves, so the error left is at most residual / (1 − ρ), ρ < 1 the
         discounted chance of going on; ``option.td_residual`` says where it stopped.
 
-        ``model_solver="lstd"`` (the default): where the residual of the tables is above the
+        ``model_solver="lstd"``: where the residual of the tables is above the
         tolerance, they are set to the sweeps' fixed point at once (:func:`uom_fixed_point`) and
         the residual is measured again (``td_sweeps`` 1; 0 where the tables were within it).
         Compact features are swept either way: their targets are clipped (:meth:`Option.u_table`),
