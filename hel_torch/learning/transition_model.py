@@ -34,6 +34,7 @@ from hel_torch.learning.features import FeatureLinear, Features, OneHotFeatures
 
 # Below this many cells next_values() multiplies the dense rows: fewer operations than the support path.
 _DENSE_BELOW = 16
+_ROWS = 2048  # pairs whose dense rows of P are made at once in most_likely (bounds the transient memory)
 
 
 def _logsumexp(x: np.ndarray) -> np.ndarray:
@@ -173,11 +174,22 @@ class TransitionModel(nn.Module):
         per_other = np.exp(z_other - log_normaliser)
         return index, on_support, p, per_other, off_support
 
-    def support_probs(self, cells: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One-hot: P(s'|s, a) of a batch of pairs on the next cells each has shown (its support): the
-        cells ``[B, k]`` (−1 padded; a pair never tried has none) and P there (0 where padded)."""
-        index, on_support, p, _, _ = self._on_support(cells * self.n_actions + actions)
-        return np.where(on_support, index, -1), p
+    def most_likely(self, cells: torch.Tensor, actions: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``k`` most likely next cells of each pair of a batch and P there: ``[B, ≤ k]`` each, cells −1
+        (and P 0) where a pair has fewer. One-hot: of the cells the pair has shown (its support, read
+        from it), since P is even over all the others (a pair never tried: 1/n everywhere) and which of
+        those equal shares a cut of the dense row keeps is arbitrary, so none is. Other features: the top
+        of the dense row, a chunk of pairs at a time."""
+        if not len(cells):
+            return torch.zeros(0, 0, dtype=torch.int64), torch.zeros(0, 0)
+        if self.features.one_hot:
+            index, on_support, p, _, _ = self._on_support(cells.numpy() * self.n_actions + actions.numpy())
+            order = np.argsort(-p, axis=1, kind="stable")[:, :k]
+            top = np.take_along_axis(np.where(on_support, index, -1), order, 1)
+            return torch.from_numpy(top), torch.from_numpy(np.take_along_axis(p, order, 1)).float()
+        chunks = range(0, len(cells), _ROWS)
+        tops = [self.probs(cells[i : i + _ROWS], actions[i : i + _ROWS]).topk(k, -1) for i in chunks]
+        return torch.cat([t.indices for t in tops]), torch.cat([t.values for t in tops])
 
     def _block_logits(self, cells: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits of P(·|s, a) for a batch of pairs: ``[B, n_cells]``."""

@@ -88,15 +88,16 @@ def uom_fixed_point(
     """
     n, d = occupancy.shape
     c = (continues if continues.is_sparse else continues.to_sparse()).coalesce()
-    row, col = c.indices().numpy()
-    weight = c.values().double().numpy()
+    going = c.values() != 0  # a step that stops (β = 1) has weight 0 in C: not part of the system
+    row, col = c.indices()[:, going].numpy()
+    weight = c.values()[going].double().numpy()
     unknown = np.full(d, -1)
     unknown[acting.numpy()] = np.arange(n)
     inner = unknown[col] >= 0
     going_on = sparse.csc_matrix((weight[inner], (row[inner], unknown[col[inner]])), shape=(n, n))
     rhs = np.empty((n, d + stops.shape[1]))  # [occupancy | B] in float64, cast in the copy
     rhs[:, :d], rhs[:, d:] = occupancy.numpy(), stops.numpy()
-    if not inner.all():  # steps that go on from a cell with a fixed row
+    if not inner.all():  # steps that go on from a cell with a fixed row (none in an option's own TD)
         fixed = sparse.csr_matrix((weight[~inner], (row[~inner], col[~inner])), shape=(n, d))
         rhs += fixed @ np.hstack([u_rows.double().numpy(), p_rows.double().numpy()])
     x = torch.from_numpy(splu(sparse.identity(n, format="csc") - going_on).solve(rhs)).to(occupancy.dtype)

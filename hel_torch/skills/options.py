@@ -78,9 +78,6 @@ from hel_torch.learning.features import FeatureLinear, make_features
 from hel_torch.learning.transition_model import TransitionModel
 from hel_torch.skills.option_model import uom_fixed_point, uom_targets
 
-# States per batch in an option's backups: bounds the transient memory on large initiation sets.
-_CHUNK = 512
-
 
 def initiation_set(world: World, name: str, radius: int) -> np.ndarray:
     """I^o as a boolean mask over cells, for the option whose goal is subgoal ``name``."""
@@ -763,39 +760,25 @@ class OptionSet:
     def _primitive_successors(
         self, option: Option, model: TransitionModel, need: np.ndarray | None = None
     ) -> list[Successors]:
-        """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells, at
-        the pairs (action, acting state) where ``need`` (``[4, S]`` bool; all if None; the others get no successors).
+        """γ·P(s'|s, a) for each primitive a: the model's ``successors`` most likely next cells
+        (:meth:`TransitionModel.most_likely`: a one-hot model's of those each pair has shown, so an
+        untried pair offers none and ``untried_hope`` values it), at the pairs (action, acting state)
+        where ``need`` (``[4, S]`` bool; all if None; the others get no successors).
 
         Not renormalised: what the model puts elsewhere, or outside L^o, is mass the option
-        cannot count on. A one-hot model's successors are the next cells each pair has shown (its
-        support, most likely first): its mass off them is spread evenly over every other cell (a
-        pair never tried: all of it, 1/n a cell), and which of those equal shares a cut of the
-        dense row would keep is arbitrary, so none is kept; an untried pair is worth nothing here
-        (``untried_hope`` values it). Other features: the top of the dense row.
+        cannot count on.
         """
         n_states = len(option.states)
         need = np.ones((N_ACTIONS, n_states), dtype=bool) if need is None else need
         actions, where = (torch.from_numpy(a) for a in np.nonzero(need))
         global_states = torch.from_numpy(option.cells[option.states.numpy()])[where]
-        local = torch.from_numpy(option.local)
         k = min(self.k, self.world.n_cells)
         cells = torch.zeros(N_ACTIONS, n_states, k, dtype=torch.int64)
         weights = torch.zeros(N_ACTIONS, n_states, k)
-        if model.features.one_hot and len(where):
-            support, probs = model.support_probs(global_states.numpy(), actions.numpy())  # [c, w], −1 padded
-            order = np.argsort(-probs, axis=1, kind="stable")[:, :k]
-            top = torch.from_numpy(np.take_along_axis(support, order, 1))
-            idx = torch.where(top >= 0, local[top.clamp(min=0)], -1)
-            weight = torch.from_numpy(np.take_along_axis(probs, order, 1)).float()
-            cells[actions, where, : idx.shape[1]] = idx.clamp(min=0)
-            weights[actions, where, : idx.shape[1]] = weight.masked_fill(idx < 0, 0.0)
-        elif len(where):
-            for start in range(0, len(where), N_ACTIONS * _CHUNK):  # P's rows of the pairs asked, a chunk at a time
-                chunk = slice(start, start + N_ACTIONS * _CHUNK)
-                top = model.probs(global_states[chunk], actions[chunk]).topk(k, dim=-1)  # [c, n] -> [c, k]
-                idx = local[top.indices]
-                cells[actions[chunk], where[chunk]] = idx.clamp(min=0)
-                weights[actions[chunk], where[chunk]] = top.values.masked_fill(idx < 0, 0.0)
+        top, probs = model.most_likely(global_states, actions, k)  # [c, ≤ k], −1 where none
+        idx = torch.where(top >= 0, torch.from_numpy(option.local)[top.clamp(min=0)], -1)  # −1 also outside L^o
+        cells[actions, where, : idx.shape[1]] = idx.clamp(min=0)
+        weights[actions, where, : idx.shape[1]] = probs.masked_fill(idx < 0, 0.0)
         everywhere = torch.ones(n_states, dtype=torch.bool)
         return [Successors(cells[a], self.gamma * weights[a], everywhere) for a in range(N_ACTIONS)]
 
@@ -992,8 +975,10 @@ class OptionSet:
         # FeatureLinear.sgd_step at distinct states, x + (−η·error)) and written back after the sweeps.
         p_block = option.p.rows[:, ends] if option.one_hot else None
         lr = self.lr / option.features.active  # compact: 3 features share a state's step
-        solved = False
-        for sweep in range(self.model_iterations + 1):
+
+        def measure(sweep: int) -> torch.Tensor:
+            """The TD errors of the tables now (U's in ``u_error``; P's returned); the residual is the option's."""
+            nonlocal u_target
             u_table = option.u_table()
             p_table = p_block if option.one_hot else option.p_table()[:, ends]
             u_target, p_target = uom_targets(occupancy, continues, stops, u_table, p_table, u_out=u_target)
@@ -1001,19 +986,25 @@ class OptionSet:
             p_error = p_table[states] - p_target
             option.td_residual = max(relative(u_error, u_target), relative(p_error, p_target))
             option.td_sweeps = sweep
-            if option.td_residual <= self.model_tolerance or sweep == self.model_iterations or solved:
-                break
-            if self.model_solver == "lstd" and option.one_hot:  # the fixed point at once; the next pass measures it
+            return p_error
+
+        if self.model_solver == "lstd" and option.one_hot:  # the fixed point at once, then its residual
+            measure(0)
+            if option.td_residual > self.model_tolerance:
                 option.u.rows[states], p_block[states] = uom_fixed_point(
                     occupancy, continues, stops, states, option.u.rows, p_block
                 )
-                solved = True
-                continue
-            option.u.sgd_step(states, u_error, lr, distinct=True)
-            if option.one_hot:
-                p_block.index_add_(0, states, p_error * -lr)
-            else:
-                option.p.sgd_step(states, p_error, lr, distinct=True)
+                measure(1)
+        else:
+            for sweep in range(self.model_iterations + 1):
+                p_error = measure(sweep)
+                if option.td_residual <= self.model_tolerance or sweep == self.model_iterations:
+                    break
+                option.u.sgd_step(states, u_error, lr, distinct=True)
+                if option.one_hot:
+                    p_block.index_add_(0, states, p_error * -lr)
+                else:
+                    option.p.sgd_step(states, p_error, lr, distinct=True)
         if option.one_hot:
             option.p.rows[:, ends] = p_block
 
