@@ -203,20 +203,16 @@ class Population:
         n = self.world.n_cells
         if self.reward is not None:
             return self.reward.every_pair().view(-1, n, N_ACTIONS)
-        return self.rewards_at(torch.arange(len(self.members) * n)).view(-1, n, N_ACTIONS)
+        # Each member's own bonus (EX2: a table of the cells, refreshed every ex2.every steps), one copy of each.
+        none = torch.zeros(n, N_ACTIONS)
+        own = [none if m.intrinsic is None else m.intrinsic.every_pair() for m in self.members]
+        return torch.stack(own)
 
     def rewards_at(self, cells: torch.Tensor) -> torch.Tensor:
         """r(s, ·) of each member at global cells: ``[len(cells), 4]`` (:meth:`pair_rewards`' rows there)."""
         if self.reward is not None:
             return self.reward(cells)
-        n = self.world.n_cells  # each member's own (EX2)
-        member = torch.div(cells, n, rounding_mode="floor")
-        rewards = torch.zeros(len(cells), N_ACTIONS)
-        for b in torch.unique(member).tolist():
-            mine = member == b
-            if self.members[b].intrinsic is not None:
-                rewards[mine] = self.members[b].intrinsic(cells[mine] - b * n)
-        return rewards
+        return self.pair_rewards().view(-1, N_ACTIONS)[cells]
 
     def state_rewards(self) -> torch.Tensor:
         """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``."""
