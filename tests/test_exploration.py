@@ -494,6 +494,62 @@ def test_without_options_in_the_greedy_choice_only_the_override_launches_them(ho
     assert agent.explorer.decide(agent, cell).name == "g2"
 
 
+BOUND = 100.0  # initial / (1 - gamma): every choice's value where nothing around is known
+ONE_ULP_UP = float(np.nextafter(np.float32(BOUND), np.float32(np.inf)))  # 100.0000076...
+
+
+def test_greedy_ties_by_hand():
+    """options.greedy_ties: three primitives at the bound, one below it, an option one float32 step above it
+    (what the swept option TD gave count at a decision of household 10x10, seed 0, step 3,991, where the
+    exact fixed point gives the bound)."""
+    from hel_torch.config import OptionsConfig
+    from hel_torch.explorers.explorer import greedy_pick
+
+    q = np.array([BOUND, BOUND, BOUND, 99.997887, 99.42, ONE_ULP_UP])
+    draws = [np.random.default_rng(i).random(len(q)) for i in range(200)]
+    exact = {greedy_pick(q, d, OptionsConfig(greedy_ties="exact")) for d in draws}
+    assert exact == {5}  # the float that rounded up wins every time
+    ties = {greedy_pick(q, d, OptionsConfig(greedy_ties="random")) for d in draws}
+    assert ties == {0, 1, 2, 5}  # the tied ones, each some of the time; never 99.9979 (0.002 below: not tied)
+    q_down = q.copy()
+    q_down[5] = float(np.nextafter(np.float32(BOUND), np.float32(0)))  # one step below: exact never takes it
+    assert {greedy_pick(q_down, d, OptionsConfig(greedy_ties="exact")) for d in draws} == {0, 1, 2}
+    assert {greedy_pick(q_down, d, OptionsConfig(greedy_ties="options")) for d in draws} == {5}
+    two = np.append(q_down, BOUND)  # two tied options: either
+    by_options = OptionsConfig(greedy_ties="options")
+    assert {greedy_pick(two, np.random.default_rng(i).random(7), by_options) for i in range(200)} == {5, 6}
+    clear = q.copy()
+    clear[0] = BOUND + 0.01  # a primitive better by more than the tolerance (1e-5 x 100 = 1e-3): it, under every rule
+    for rule in ("exact", "options", "random"):
+        assert {greedy_pick(clear, d, OptionsConfig(greedy_ties=rule)) for d in draws} == {0}
+    loose = OptionsConfig(greedy_ties="options", greedy_tie_tolerance=1e-3)  # 0.1 at the bound: 99.9979 is tied too
+    for values, chosen in (([BOUND, 99.95, 99.0], {0, 1}), ([99.95, BOUND, 99.95, 99.0, 99.95], {4})):
+        picks = {greedy_pick(np.array(values), np.random.default_rng(i).random(len(values)), loose) for i in range(200)}
+        assert picks == chosen  # primitives only: the two tied; with a tied option: it
+
+
+@pytest.mark.parametrize("ties", ["exact", "options"])
+def test_an_option_tied_with_the_primitives_at_the_bound(house, ties):
+    """In an agent: every pair untried (count bonus 1) and every value the bound, so every primitive and
+    every available option is worth initial/(1 − γ) = 100 up to float32 rounding (the options' models solved
+    exactly: Q = r_oᵀ U^o 1 + (P^o)ᵀ 100 with Σ U^o = (1 − Σ P^o)/(1 − γ)). greedy_ties=options takes an
+    option at every decision; exact takes whichever value rounded highest, the same one every time."""
+    cell = house.cell(1, 2)
+    agent = learned_agent(house, "count", greedy_ties=ties, model_solver="lstd")
+    options = agent.available_options(cell)
+    assert len(options) >= 2
+    agent.values.theta.rows[:] = BOUND
+    q = agent.q_values(torch.tensor([cell]))[0].tolist() + agent.option_values_at(cell, options)
+    assert np.allclose(q, BOUND, rtol=1e-6, atol=0)  # all within 1e-6 (float32 sums up to 10 steps below), so tied
+    picks = [agent.explorer.greedy(agent, cell, options) for _ in range(40)]
+    chosen = {p if isinstance(p, int) else N_ACTIONS + options.index(p) for p in picks}
+    best = set(np.flatnonzero(np.array(q) == max(q)).tolist())
+    if ties == "options":
+        assert chosen <= set(range(N_ACTIONS, len(q))) and chosen  # options only
+    else:
+        assert chosen == best if len(best) == 1 else chosen <= best  # the float maximum, whatever it is
+
+
 def hand_route(option, options) -> np.ndarray:
     """The primitive an execution of ``option`` deciding at each local cell takes there, by walking
     the calls one by one (-1 where it does not act)."""

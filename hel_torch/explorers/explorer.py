@@ -38,10 +38,27 @@ from hel_torch.skills.options import (
 )
 
 if TYPE_CHECKING:
+    from hel_torch.config import OptionsConfig
     from hel_torch.explorers.agent import ExplorationAgent
 
 # Ties in Q (common early, when many pairs are unvisited) are broken by noise this small.
 TIE_BREAK_NOISE = 1e-9
+
+
+def greedy_pick(q: np.ndarray, draws: np.ndarray, config: OptionsConfig) -> int:
+    """The index of the greedy choice among ``q`` (the primitives' Q, then the options'), ties broken by the
+    uniform ``draws`` (one per choice) as ``options.greedy_ties`` says. ``exact``: the largest Q as computed.
+    Otherwise the choices within ``greedy_tie_tolerance`` · |max Q| of the best are tied, and ``options``
+    takes an option among them where there is one: where every choice is at the optimistic bound, which of
+    an option's and a primitive's values rounds higher in float32 says nothing about either."""
+    noise = TIE_BREAK_NOISE * draws
+    if config.greedy_ties == "exact":
+        return int(np.argmax(q + noise))
+    top = q.max()
+    tied = q >= top - config.greedy_tie_tolerance * abs(top)
+    if config.greedy_ties == "options" and tied[N_ACTIONS:].any():
+        tied[:N_ACTIONS] = False
+    return int(np.argmax(np.where(tied, noise, -np.inf)))
 
 
 class RandomExplorer:
@@ -152,7 +169,7 @@ class GreedyExplorer(RandomExplorer):
         q = agent.q_at(cell).tolist()
         if options:
             q += agent.option_values_at(cell, options)
-        best = int(np.argmax(np.array(q) + TIE_BREAK_NOISE * agent.rng.random(len(q))))
+        best = greedy_pick(np.array(q), agent.rng.random(len(q)), agent.config.options)
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
