@@ -511,6 +511,8 @@ def test_greedy_ties_by_hand():
     assert exact == {5}  # the float that rounded up wins every time
     ties = {greedy_pick(q, d, OptionsConfig(greedy_ties="random")) for d in draws}
     assert ties == {0, 1, 2, 5}  # the tied ones, each some of the time; never 99.9979 (0.002 below: not tied)
+    assert {greedy_pick(q, d, OptionsConfig(greedy_ties="primitives")) for d in draws} == {0, 1, 2}
+    assert {greedy_pick(q, d, OptionsConfig(greedy_ties="options")) for d in draws} == {5}
     q_down = q.copy()
     q_down[5] = float(np.nextafter(np.float32(BOUND), np.float32(0)))  # one step below: exact never takes it
     assert {greedy_pick(q_down, d, OptionsConfig(greedy_ties="exact")) for d in draws} == {0, 1, 2}
@@ -520,20 +522,22 @@ def test_greedy_ties_by_hand():
     assert {greedy_pick(two, np.random.default_rng(i).random(7), by_options) for i in range(200)} == {5, 6}
     clear = q.copy()
     clear[0] = BOUND + 0.01  # a primitive better by more than the tolerance (1e-5 x 100 = 1e-3): it, under every rule
-    for rule in ("exact", "options", "random"):
+    for rule in ("exact", "primitives", "options", "random"):
         assert {greedy_pick(clear, d, OptionsConfig(greedy_ties=rule)) for d in draws} == {0}
+    alone = np.array([99.0, 98.0, 97.0, 96.0, BOUND, ONE_ULP_UP])  # no primitive tied: the options, under every rule
+    assert {greedy_pick(alone, d, OptionsConfig(greedy_ties="primitives")) for d in draws} == {4, 5}
     loose = OptionsConfig(greedy_ties="options", greedy_tie_tolerance=1e-3)  # 0.1 at the bound: 99.9979 is tied too
     for values, chosen in (([BOUND, 99.95, 99.0], {0, 1}), ([99.95, BOUND, 99.95, 99.0, 99.95], {4})):
         picks = {greedy_pick(np.array(values), np.random.default_rng(i).random(len(values)), loose) for i in range(200)}
         assert picks == chosen  # primitives only: the two tied; with a tied option: it
 
 
-@pytest.mark.parametrize("ties", ["exact", "options"])
+@pytest.mark.parametrize("ties", ["exact", "primitives", "options"])
 def test_an_option_tied_with_the_primitives_at_the_bound(house, ties):
     """In an agent: every pair untried (count bonus 1) and every value the bound, so every primitive and
     every available option is worth initial/(1 − γ) = 100 up to float32 rounding (the options' models solved
     exactly: Q = r_oᵀ U^o 1 + (P^o)ᵀ 100 with Σ U^o = (1 − Σ P^o)/(1 − γ)). greedy_ties=options takes an
-    option at every decision; exact takes whichever value rounded highest, the same one every time."""
+    option at every decision, primitives a primitive; exact takes whichever value rounded highest."""
     cell = house.cell(1, 2)
     agent = learned_agent(house, "count", greedy_ties=ties, model_solver="lstd")
     options = agent.available_options(cell)
@@ -546,6 +550,8 @@ def test_an_option_tied_with_the_primitives_at_the_bound(house, ties):
     best = set(np.flatnonzero(np.array(q) == max(q)).tolist())
     if ties == "options":
         assert chosen <= set(range(N_ACTIONS, len(q))) and chosen  # options only
+    elif ties == "primitives":
+        assert chosen <= set(range(N_ACTIONS)) and chosen  # primitives only
     else:
         assert chosen == best if len(best) == 1 else chosen <= best  # the float maximum, whatever it is
 

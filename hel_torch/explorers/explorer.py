@@ -48,15 +48,18 @@ TIE_BREAK_NOISE = 1e-9
 def greedy_pick(q: np.ndarray, draws: np.ndarray, config: OptionsConfig) -> int:
     """The index of the greedy choice among ``q`` (the primitives' Q, then the options'), ties broken by the
     uniform ``draws`` (one per choice) as ``options.greedy_ties`` says. ``exact``: the largest Q as computed.
-    Otherwise the choices within ``greedy_tie_tolerance`` · |max Q| of the best are tied, and ``options``
-    takes an option among them where there is one: where every choice is at the optimistic bound, which of
-    an option's and a primitive's values rounds higher in float32 says nothing about either."""
+    Otherwise the choices within ``greedy_tie_tolerance`` · |max Q| of the best are tied, and ``primitives``
+    takes a primitive among them where there is one, ``options`` an option: where every choice is at the
+    optimistic bound, which of an option's and a primitive's values rounds higher in float32 says nothing
+    about either."""
     noise = TIE_BREAK_NOISE * draws
     if config.greedy_ties == "exact":
         return int(np.argmax(q + noise))
     top = q.max()
     tied = q >= top - config.greedy_tie_tolerance * abs(top)
-    if config.greedy_ties == "options" and tied[N_ACTIONS:].any():
+    if config.greedy_ties == "primitives" and tied[:N_ACTIONS].any():
+        tied[N_ACTIONS:] = False
+    elif config.greedy_ties == "options" and tied[N_ACTIONS:].any():
         tied[:N_ACTIONS] = False
     return int(np.argmax(np.where(tied, noise, -np.inf)))
 
