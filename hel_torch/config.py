@@ -334,20 +334,19 @@ class OptionsConfig:
         help="the greedy choice (Alg. 2 l. 2) and the exploration plan weigh the available options beside the "
         "primitives (the paper); false: over primitives only, so options run only when the override sends them",
     )
-    greedy_ties: Literal["exact", "primitives", "options", "random"] = field_range(
+    greedy_ties: Literal["exact", "primitives", "options"] = field_range(
         "exact",
-        help="how the greedy choice (Alg. 2 l. 2) breaks ties between primitives and options: exact, the largest "
-        "Q as computed, ties only where equal to the bit (sessions 1-29); where every choice is at the optimistic "
-        "bound initial/(1 - gamma) the float32 rounding of each sum then decides; primitives, among the choices "
-        "within greedy_tie_tolerance of the best a primitive if there is one; options, an option if there is one; "
-        "random, any of them",
+        help="how the greedy choice (Alg. 2 l. 2) weighs the best option against the best primitive: exact, the "
+        "larger Q as computed (sessions 1-29): where every choice is at the optimistic bound initial/(1 - gamma), "
+        "the float32 rounding of each sum then decides; primitives, the option only where it is better by more "
+        "than greedy_tie_tolerance; options, the option wherever it is no worse by more than that",
     )
     greedy_tie_tolerance: float = field_range(
         1e-5,
         ge=0.0,
-        help="greedy_ties primitives, options and random: the choices whose Q is within this share of |max Q| of the "
-        "best are tied (1e-5: 0.001 at the bound 100, about 130 float32 steps; the float32 sum of an option's value "
-        "over its local cells lands up to 10 steps off it, a pair tried once 0.002 below it)",
+        help="greedy_ties primitives and options: the share of |Q| of the best primitive within which an option "
+        "and it are tied (1e-5: 0.001 at the bound 100, about 130 float32 steps; the float32 sum of an option's "
+        "value over its local cells lands up to 10 steps off it, a pair tried once 0.002 below it)",
     )
     route_reward: Literal["mean", "policy"] = field_range(
         "mean",

@@ -496,40 +496,37 @@ def test_without_options_in_the_greedy_choice_only_the_override_launches_them(ho
 
 BOUND = 100.0  # initial / (1 - gamma): every choice's value where nothing around is known
 ONE_ULP_UP = float(np.nextafter(np.float32(BOUND), np.float32(np.inf)))  # 100.0000076...
+ONE_ULP_DOWN = float(np.nextafter(np.float32(BOUND), np.float32(0)))
 
 
 def test_greedy_ties_by_hand():
-    """options.greedy_ties: three primitives at the bound, one below it, an option one float32 step above it
-    (what the swept option TD gave count at a decision of household 10x10, seed 0, step 3,991, where the
-    exact fixed point gives the bound)."""
+    """options.greedy_ties: three primitives at the bound, one below it, and options below it and one float32 step
+    above it (what the swept option TD gave count at a decision of household 10x10, seed 0, step 3,991, where
+    the exact fixed point gives the bound)."""
     from hel_torch.config import OptionsConfig
     from hel_torch.explorers.explorer import greedy_pick
 
-    q = np.array([BOUND, BOUND, BOUND, 99.997887, 99.42, ONE_ULP_UP])
-    draws = [np.random.default_rng(i).random(len(q)) for i in range(200)]
-    exact = {greedy_pick(q, d, OptionsConfig(greedy_ties="exact")) for d in draws}
-    assert exact == {5}  # the float that rounded up wins every time
-    ties = {greedy_pick(q, d, OptionsConfig(greedy_ties="random")) for d in draws}
-    assert ties == {0, 1, 2, 5}  # the tied ones, each some of the time; never 99.9979 (0.002 below: not tied)
-    assert {greedy_pick(q, d, OptionsConfig(greedy_ties="primitives")) for d in draws} == {0, 1, 2}
-    assert {greedy_pick(q, d, OptionsConfig(greedy_ties="options")) for d in draws} == {5}
-    q_down = q.copy()
-    q_down[5] = float(np.nextafter(np.float32(BOUND), np.float32(0)))  # one step below: exact never takes it
-    assert {greedy_pick(q_down, d, OptionsConfig(greedy_ties="exact")) for d in draws} == {0, 1, 2}
-    assert {greedy_pick(q_down, d, OptionsConfig(greedy_ties="options")) for d in draws} == {5}
-    two = np.append(q_down, BOUND)  # two tied options: either
-    by_options = OptionsConfig(greedy_ties="options")
-    assert {greedy_pick(two, np.random.default_rng(i).random(7), by_options) for i in range(200)} == {5, 6}
-    clear = q.copy()
-    clear[0] = BOUND + 0.01  # a primitive better by more than the tolerance (1e-5 x 100 = 1e-3): it, under every rule
-    for rule in ("exact", "primitives", "options", "random"):
-        assert {greedy_pick(clear, d, OptionsConfig(greedy_ties=rule)) for d in draws} == {0}
-    alone = np.array([99.0, 98.0, 97.0, 96.0, BOUND, ONE_ULP_UP])  # no primitive tied: the options, under every rule
-    assert {greedy_pick(alone, d, OptionsConfig(greedy_ties="primitives")) for d in draws} == {4, 5}
-    loose = OptionsConfig(greedy_ties="options", greedy_tie_tolerance=1e-3)  # 0.1 at the bound: 99.9979 is tied too
-    for values, chosen in (([BOUND, 99.95, 99.0], {0, 1}), ([99.95, BOUND, 99.95, 99.0, 99.95], {4})):
-        picks = {greedy_pick(np.array(values), np.random.default_rng(i).random(len(values)), loose) for i in range(200)}
-        assert picks == chosen  # primitives only: the two tied; with a tied option: it
+    def picks(q, rule, **settings):
+        config = OptionsConfig(greedy_ties=rule, **settings)
+        return {greedy_pick(np.array(q), np.random.default_rng(i).random(len(q)), config) for i in range(200)}
+
+    q = [BOUND, BOUND, BOUND, 99.997887, 99.42, ONE_ULP_UP]
+    assert picks(q, "exact") == {5}  # the float that rounded up wins every time
+    assert picks(q, "primitives") == {0, 1, 2}  # tied: the primitives, each of the three at the bound
+    assert picks(q, "options") == {5}
+    down = [BOUND, BOUND, BOUND, 99.997887, 99.42, ONE_ULP_DOWN]
+    assert picks(down, "exact") == {0, 1, 2}  # one step below: exact never takes it
+    assert picks(down, "options") == {5}
+    assert picks(down + [BOUND], "options") == {6}  # the best option of those tied
+    assert picks([BOUND, BOUND, BOUND, BOUND, BOUND, BOUND], "options") == {4, 5}  # equal options: either
+    better = [BOUND, BOUND, BOUND, 99.0, BOUND + 0.01]  # an option better by more than 1e-5 x 100 = 1e-3
+    worse = [BOUND, BOUND, BOUND, 99.0, BOUND - 0.01]
+    for rule in ("exact", "primitives", "options"):
+        assert picks(better, rule) == {4} and picks(worse, rule) == {0, 1, 2}
+        assert picks([99.0, 99.5, 98.0, 99.99999], rule) == {3}  # no option: the largest Q, however close
+    loose = {"greedy_tie_tolerance": 1e-3}  # 0.1 at the bound: an option 0.05 above is tied, so not taken
+    assert picks([BOUND, 99.0, 98.0, 97.0, BOUND + 0.05], "primitives", **loose) == {0}
+    assert picks([BOUND, 99.0, 98.0, 97.0, BOUND - 0.05], "options", **loose) == {4}
 
 
 @pytest.mark.parametrize("ties", ["exact", "primitives", "options"])
@@ -547,13 +544,13 @@ def test_an_option_tied_with_the_primitives_at_the_bound(house, ties):
     assert np.allclose(q, BOUND, rtol=1e-6, atol=0)  # all within 1e-6 (float32 sums up to 10 steps below), so tied
     picks = [agent.explorer.greedy(agent, cell, options) for _ in range(40)]
     chosen = {p if isinstance(p, int) else N_ACTIONS + options.index(p) for p in picks}
-    best = set(np.flatnonzero(np.array(q) == max(q)).tolist())
-    if ties == "options":
-        assert chosen <= set(range(N_ACTIONS, len(q))) and chosen  # options only
-    elif ties == "primitives":
-        assert chosen <= set(range(N_ACTIONS)) and chosen  # primitives only
-    else:
-        assert chosen == best if len(best) == 1 else chosen <= best  # the float maximum, whatever it is
+
+    def largest(among: range) -> set[int]:
+        return {i for i in among if q[i] == max(q[j] for j in among)}
+
+    everything, primitives, options_ = range(len(q)), range(N_ACTIONS), range(N_ACTIONS, len(q))
+    expected = {"exact": largest(everything), "primitives": largest(primitives), "options": largest(options_)}[ties]
+    assert chosen and chosen <= expected  # exact: the float maximum, whichever it is
 
 
 def hand_route(option, options) -> np.ndarray:

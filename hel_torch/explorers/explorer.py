@@ -47,21 +47,20 @@ TIE_BREAK_NOISE = 1e-9
 
 def greedy_pick(q: np.ndarray, draws: np.ndarray, config: OptionsConfig) -> int:
     """The index of the greedy choice among ``q`` (the primitives' Q, then the options'), ties broken by the
-    uniform ``draws`` (one per choice) as ``options.greedy_ties`` says. ``exact``: the largest Q as computed.
-    Otherwise the choices within ``greedy_tie_tolerance`` · |max Q| of the best are tied, and ``primitives``
-    takes a primitive among them where there is one, ``options`` an option: where every choice is at the
-    optimistic bound, which of an option's and a primitive's values rounds higher in float32 says nothing
-    about either."""
-    noise = TIE_BREAK_NOISE * draws
-    if config.greedy_ties == "exact":
-        return int(np.argmax(q + noise))
-    top = q.max()
-    tied = q >= top - config.greedy_tie_tolerance * abs(top)
-    if config.greedy_ties == "primitives" and tied[:N_ACTIONS].any():
-        tied[N_ACTIONS:] = False
-    elif config.greedy_ties == "options" and tied[N_ACTIONS:].any():
-        tied[:N_ACTIONS] = False
-    return int(np.argmax(np.where(tied, noise, -np.inf)))
+    uniform ``draws`` (one per choice). ``options.greedy_ties`` says how the best option and the best primitive
+    compare. ``exact``: the largest Q as computed. ``primitives``: the best option only where it is above the
+    best primitive by more than ``greedy_tie_tolerance`` · |Q|; ``options``: the best option wherever it is no
+    further below. Where every choice is at the optimistic bound, which of an option's and a primitive's values
+    rounds higher in float32 says nothing about either; within each group the largest Q as computed."""
+    noisy = q + TIE_BREAK_NOISE * draws
+    if config.greedy_ties == "exact" or len(q) <= N_ACTIONS:
+        return int(np.argmax(noisy))
+    primitive = int(np.argmax(noisy[:N_ACTIONS]))
+    option = N_ACTIONS + int(np.argmax(noisy[N_ACTIONS:]))
+    margin = config.greedy_tie_tolerance * abs(q[primitive])
+    if config.greedy_ties == "primitives":
+        return option if q[option] > q[primitive] + margin else primitive
+    return option if q[option] >= q[primitive] - margin else primitive
 
 
 class RandomExplorer:
