@@ -21,16 +21,6 @@ BUCKETS = [(0, 0), (1, 1), (2, 2), (3, 3), (4, 5), (6, 9), (10, None)]
 SETTINGS = ["env.slip=0.2", "planning.every=100", "options.every=1000", "eval.images=false", "run.progress=false"]
 
 
-def pair_kl(evaluator, model) -> tuple[np.ndarray, np.ndarray]:
-    """The exact KL(Q‖P) of every pair, ``[n, 4]``, and whether it has shown every next state it can have."""
-    n = evaluator.world.n_cells
-    with torch.no_grad():
-        log_p = model.log_probs_all_actions(torch.arange(n)).double()
-    terms = evaluator.q_probs * (evaluator.q_log - log_p.gather(2, evaluator.q_next))
-    shown = evaluator._seen_outcomes(model) | (evaluator.q_probs == 0)
-    return terms.sum(-1).numpy(), shown.all(-1).numpy()
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agent", default="surprise_hel")
@@ -53,7 +43,7 @@ def main() -> None:
     for step in sorted(args.steps):
         take_steps_together(trainers, step - done)
         done = step
-        kls, shown, tries = zip(*(pair_kl(evaluator, t.agent.model) + (t.agent.tries,) for t in trainers))
+        kls, shown, tries = zip(*(evaluator.pair_kl(t.agent.model) + (t.agent.tries,) for t in trainers))
         kl, shown, tries = np.stack(kls), np.stack(shown), np.stack(tries)
         print(f"{args.agent}, {args.batch} seeds, step {step}: mean KL {kl.mean():.4f}")
         print("  tries | share of pairs | KL a pair | part of the mean | not every next state shown")

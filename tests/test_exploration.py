@@ -530,27 +530,35 @@ def test_greedy_ties_by_hand():
 
 
 @pytest.mark.parametrize("ties", ["exact", "primitives", "options"])
-def test_an_option_tied_with_the_primitives_at_the_bound(house, ties):
-    """In an agent: every pair untried (count bonus 1) and every value the bound, so every primitive and
-    every available option is worth initial/(1 − γ) = 100 up to float32 rounding (the options' models solved
-    exactly: Q = r_oᵀ U^o 1 + (P^o)ᵀ 100 with Σ U^o = (1 − Σ P^o)/(1 − γ)). greedy_ties=options takes an
-    option at every decision, primitives a primitive; exact takes whichever value rounded highest."""
+@pytest.mark.parametrize("nudge", [-2e-4, +2e-4, +0.5])
+def test_an_option_tied_with_the_primitives_at_the_bound(house, ties, nudge):
+    """In an agent: every pair untried (count bonus 1, each primitive's next state doubted to the bound) and every
+    value the bound initial/(1 − γ) = 100, so every primitive is worth 100 and every available option about 100
+    (its models solved exactly: r_oᵀ U^o 1 + (P^o)ᵀ 100 with Σ U^o = (1 − Σ P^o)/(1 − γ), up to float32 rounding).
+    Then V at the options' goals is nudged: the options' values move by about P^o(goal)·nudge, the primitives'
+    not. ±2e-4 leaves the best option within the tolerance of the bound (1e-5 · 100 = 1e-3), above it or below:
+    exact takes the larger float, primitives a primitive, options the option. 0.5 is a clear gap: the option
+    under every rule."""
     cell = house.cell(1, 2)
     agent = learned_agent(house, "count", greedy_ties=ties, model_solver="lstd")
     options = agent.available_options(cell)
     assert len(options) >= 2
     agent.values.theta.rows[:] = BOUND
-    q = agent.q_values(torch.tensor([cell]))[0].tolist() + agent.option_values_at(cell, options)
-    assert np.allclose(q, BOUND, rtol=1e-6, atol=0)  # all within 1e-6 (float32 sums up to 10 steps below), so tied
+    agent.values.theta.rows[[o.goal for o in options]] += nudge
+    primitives = agent.q_values(torch.tensor([cell]))[0].numpy()
+    values = np.array(agent.option_values_at(cell, options))
+    assert np.all(primitives == BOUND)
+    gap = values.max() - BOUND
+    assert (gap > 0) == (nudge > 0) and (abs(gap) < 1e-3) == (nudge != 0.5)  # the case is what it says
     picks = [agent.explorer.greedy(agent, cell, options) for _ in range(40)]
-    chosen = {p if isinstance(p, int) else N_ACTIONS + options.index(p) for p in picks}
-
-    def largest(among: range) -> set[int]:
-        return {i for i in among if q[i] == max(q[j] for j in among)}
-
-    everything, primitives, options_ = range(len(q)), range(N_ACTIONS), range(N_ACTIONS, len(q))
-    expected = {"exact": largest(everything), "primitives": largest(primitives), "options": largest(options_)}[ties]
-    assert chosen and chosen <= expected  # exact: the float maximum, whichever it is
+    launched = {p.name for p in picks if not isinstance(p, int)}
+    stepped = len(picks) - sum(not isinstance(p, int) for p in picks)
+    best = {options[i].name for i in np.flatnonzero(values == values.max())}
+    takes_option = {"exact": gap > 0, "primitives": gap >= 1e-3, "options": True}[ties] or nudge == 0.5
+    if takes_option:
+        assert stepped == 0 and launched <= best
+    else:
+        assert not launched
 
 
 def hand_route(option, options) -> np.ndarray:

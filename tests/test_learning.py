@@ -177,15 +177,23 @@ def test_the_evaluator_splits_the_kl_at_the_next_states_never_seen(fourrooms):
     drawn = set(zip(cells.tolist(), actions.tolist(), nexts.tolist()))
     log_p = model.log_probs_all_actions(torch.arange(n)).double().numpy()
     total = unseen = 0.0
+    by_pair = np.zeros((n, 4))
+    all_shown = np.ones((n, 4), dtype=bool)
     for s in range(n):
         for a in range(4):
             for k in np.flatnonzero(probs[s, a] > 0):
                 term = probs[s, a, k] * (q_log[s, a, k] - log_p[s, a, next_cells[s, a, k]])
                 total += term
-                unseen += term if (s, a, int(next_cells[s, a, k])) not in drawn else 0.0
+                by_pair[s, a] += term
+                shown = (s, a, int(next_cells[s, a, k])) in drawn
+                unseen += term if not shown else 0.0
+                all_shown[s, a] &= shown
     trained = evaluate(model)
     assert trained["kl"] == pytest.approx(total / (4 * n), rel=1e-5)
     assert trained["kl_unseen"] == pytest.approx(unseen / (4 * n), rel=1e-5)
+    pair_kl, pair_shown = evaluate.pair_kl(model)  # the same, pair by pair (benchmarks/kl_by_tries.py)
+    np.testing.assert_allclose(pair_kl, by_pair, rtol=1e-5, atol=1e-9)
+    assert np.array_equal(pair_shown, all_shown) and 0 < all_shown.sum() < all_shown.size
     assert trained["kl_unseen"] > 0.1 * trained["kl"]  # no law: the seen outcomes' part may be negative too
 
     every = np.argwhere(probs > 0)  # every (s, a, k) with Q > 0, once

@@ -204,8 +204,7 @@ class Population:
         if self.reward is not None:
             return self.reward.every_pair().view(-1, n, N_ACTIONS)
         # Each member's own bonus (EX2: a table of the cells, refreshed every ex2.every steps), one copy of each.
-        none = torch.zeros(n, N_ACTIONS)
-        own = [none if m.intrinsic is None else m.intrinsic.every_pair() for m in self.members]
+        own = [torch.zeros(n, N_ACTIONS) if m.intrinsic is None else m.intrinsic.every_pair() for m in self.members]
         return torch.stack(own)
 
     def rewards_at(self, cells: torch.Tensor) -> torch.Tensor:

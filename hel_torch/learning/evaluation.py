@@ -53,14 +53,10 @@ class ModelEvaluator:
         kl_unseen = 0.0
         # Whether each true next state was ever a pair's training target (the one-hot model's support).
         seen = self._seen_outcomes(model) if model.features.one_hot else None
-        for start in range(0, n, self.chunk):
-            cells = torch.arange(start, min(start + self.chunk, n))
-            log_p = model.log_probs_all_actions(cells).double()  # [c, A, n]
+        for cells, log_p, terms in self._chunks(model):
             at_eval = log_p.gather(2, self.eval_next[cells])
             log_lik += float(at_eval.sum())
             lik += float(at_eval.exp().sum())
-            at_q = log_p.gather(2, self.q_next[cells])
-            terms = self.q_probs[cells] * (self.q_log[cells] - at_q)  # [c, A, 3]: each true next state's share
             kl += float(terms.sum())
             if seen is not None:
                 kl_unseen += float(terms[~seen[cells]].sum())
@@ -74,6 +70,24 @@ class ModelEvaluator:
         if seen is not None:
             metrics["kl_unseen"] = kl_unseen / (n * N_ACTIONS)
         return metrics
+
+    def _chunks(self, model: TransitionModel):
+        """The cells a chunk at a time, with log P(·|s, a) there ``[c, A, n]`` and each true next state's share
+        of KL(Q‖P) ``[c, A, 3]``."""
+        n = self.world.n_cells
+        for start in range(0, n, self.chunk):
+            cells = torch.arange(start, min(start + self.chunk, n))
+            log_p = model.log_probs_all_actions(cells).double()
+            yield cells, log_p, self.q_probs[cells] * (self.q_log[cells] - log_p.gather(2, self.q_next[cells]))
+
+    @torch.no_grad()
+    def pair_kl(self, model: TransitionModel) -> tuple[np.ndarray, np.ndarray | None]:
+        """KL(Q‖P) of every pair, ``[n, A]``, and (one-hot models) whether each pair has shown every next state
+        it can have (none of its KL on next states off the support), else None."""
+        kl = torch.cat([terms.sum(-1) for _, _, terms in self._chunks(model)]).numpy()
+        if not model.features.one_hot:
+            return kl, None
+        return kl, (self._seen_outcomes(model) | (self.q_probs == 0)).all(-1).numpy()
 
     def _seen_outcomes(self, model: TransitionModel) -> torch.Tensor:
         """``[n, A, 3]``: whether each true next state of each pair is on the model's support."""
