@@ -232,7 +232,7 @@ class Population:
         u_rows = torch.from_numpy(np.concatenate([r.u for r in rows]))
         p_rows = torch.from_numpy(np.concatenate([r.p for r in rows]))
         if self.config.options.route_reward == "mean":
-            rewards = self.state_rewards().reshape(-1).index_select(0, at)  # r_o(s), read at the options' cells
+            rewards = self.rewards_at(at).mean(1)  # r_o(s), read at the options' cells only
         else:
             route = np.concatenate([r.route_pairs for r in rows])
             route = torch.from_numpy(np.where(route >= 0, route + offset * N_ACTIONS, -1))
@@ -288,7 +288,7 @@ class Population:
         tries = self.tries.reshape(-1, N_ACTIONS)[cells.numpy()]
         trusted = None
         if not self.config.planning.covered_doubt:  # one scan of the tries a call: ~30 µs at B = 25 on 10x10
-            trusted = self.covered(np.arange(len(self.members)))[cells.numpy() // n]
+            trusted = self.covered()[cells.numpy() // n]
         return explore_q(rewards, self.model.next_values(cells, dense=dense), tries, self.config, trusted)
 
     # -- learning ------------------------------------------------------------------------------
@@ -318,7 +318,7 @@ class Population:
             if self.reward.pools_support:
                 grew = np.flatnonzero(outcomes > self.most_outcomes)
                 self.most_outcomes[grew] = outcomes[grew]
-            covered = self.covered(rows) if self.reward.covered_rule != "same" else None
+            covered = self.covered() if self.reward.covered_rule != "same" else None
             self.reward.update_many(cells_g, actions, log_m, visits, outcomes, self.most_outcomes, covered)
         elif isinstance(self.reward, CountBonus):
             self.reward.observe_many(cells_g, actions, next_cells)
@@ -383,9 +383,11 @@ class Population:
             counts += untried[..., action]
         return counts
 
-    def covered(self, members) -> np.ndarray:
-        """Whether each of ``members`` has tried every pair of its world (``intrinsic.covered_rule``): ``[len]``."""
-        return ~(self.tries[members] == 0).any(axis=(1, 2))
+    def covered(self, members=None) -> np.ndarray:
+        """Whether each of ``members`` (default: all) has tried every pair of its world (``intrinsic.covered_rule``):
+        ``[len]``."""
+        tries = self.tries.reshape(len(self.members), -1)
+        return (tries if members is None else tries[members]).min(1) > 0
 
     def _see(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
         """Count s' as seen from each (distinct) global pair."""
