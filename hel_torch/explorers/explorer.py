@@ -38,6 +38,8 @@ from hel_torch.skills.options import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from hel_torch.config import OptionsConfig
     from hel_torch.explorers.agent import ExplorationAgent
 
@@ -45,18 +47,20 @@ if TYPE_CHECKING:
 TIE_BREAK_NOISE = 1e-9
 
 
-def greedy_pick(q: np.ndarray, draws: np.ndarray, config: OptionsConfig) -> int:
+def greedy_pick(q: Sequence[float], draws: Sequence[float], config: OptionsConfig) -> int:
     """The index of the greedy choice among ``q`` (the primitives' Q, then the options'), ties broken by the
     uniform ``draws`` (one per choice). ``options.greedy_ties`` says how the best option and the best primitive
     compare. ``exact``: the largest Q as computed. ``primitives``: the best option only where it is above the
     best primitive by more than ``greedy_tie_tolerance`` · |Q|; ``options``: the best option wherever it is no
     further below. Where every choice is at the optimistic bound, which of an option's and a primitive's values
-    rounds higher in float32 says nothing about either; within each group the largest Q as computed."""
-    noisy = q + TIE_BREAK_NOISE * draws
+    rounds higher in float32 says nothing about either; within each group the largest Q as computed.
+    In Python floats (float64, the first of equal maxima, as np.argmax): a decision weighs a handful of choices."""
+    q, draws = list(map(float, q)), list(map(float, draws))
+    noisy = [value + TIE_BREAK_NOISE * draw for value, draw in zip(q, draws)]
     if config.greedy_ties == "exact" or len(q) <= N_ACTIONS:
-        return int(np.argmax(noisy))
-    primitive = int(np.argmax(noisy[:N_ACTIONS]))
-    option = N_ACTIONS + int(np.argmax(noisy[N_ACTIONS:]))
+        return max(range(len(noisy)), key=noisy.__getitem__)
+    primitive = max(range(N_ACTIONS), key=noisy.__getitem__)
+    option = max(range(N_ACTIONS, len(noisy)), key=noisy.__getitem__)
     margin = config.greedy_tie_tolerance * abs(q[primitive])
     if config.greedy_ties == "primitives":
         return option if q[option] > q[primitive] + margin else primitive
@@ -171,7 +175,7 @@ class GreedyExplorer(RandomExplorer):
         q = agent.q_at(cell).tolist()
         if options:
             q += agent.option_values_at(cell, options)
-        best = greedy_pick(np.array(q), agent.rng.random(len(q)), agent.config.options)
+        best = greedy_pick(q, agent.rng.random(len(q)).tolist(), agent.config.options)
         return best if best < N_ACTIONS else options[best - N_ACTIONS]
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
