@@ -79,14 +79,6 @@ class IntrinsicConfig:
         "-0.0165 [-0.0226, -0.0103] at 20k; same without the doubt +0.025). Read by the rules that set r_int from "
         "counts (expected, unseen, gain); the stepping rules (paper, visits, root) keep their own throughout",
     )
-    unseen_weight: float = field_range(
-        1.0,
-        ge=0.0,
-        help="covered_rule=left: the weight w of its first part, w (K - distinct seen) / (visits + K) + (distinct seen "
-        "- 1) / (2 visits): the chance of a next state not yet shown is a probability, the error on the seen ones "
-        "in nats, and a next state shown for the first time takes off about 0.8 nats (household 10x10: the model "
-        "gives one a pair never showed about e^-10.7). 1: session 23's left",
-    )
     prior_counts: float = field_range(
         0.0,
         ge=0.0,

@@ -194,21 +194,6 @@ def test_covered_rule_by_hand():
             after
         )
     assert left.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(1 / 10)  # not covered: capped
-    # intrinsic.unseen_weight w: w · 2/8 + 0, w · 1/8 + 1/10, 0 + 2/10 (the chance weighted, not the error), at most 1
-    for weight, cases in (
-        (2.0, ((1, 4 / 8), (2, 2 / 8 + 1 / 10), (3, 2 / 10))),
-        (10.0, ((1, 1.0), (2, 1.0), (3, 2 / 10))),
-    ):
-        weighted = IntrinsicReward(
-            OneHotFeatures(3), 4, rule="expected", support="capped", covered_rule="left", unseen_weight=weight
-        )
-        assert weighted.member(0, OneHotFeatures(3)).unseen_weight == weight
-        for outcomes, after in cases:
-            new = weighted.update(0, 1, visits=5, outcomes=outcomes, most_outcomes=3, covered=True)[0]
-            assert new == pytest.approx(after)
-        assert weighted.update(0, 1, visits=5, outcomes=1, most_outcomes=3)[0] == pytest.approx(
-            1 / 10
-        )  # rule: not weighted
     stepping = IntrinsicReward(OneHotFeatures(3), 4, rule="visits", decay=0.5, covered_rule="left")
     assert stepping.covered_rule == "same"  # a stepping rule keeps its own fixed point: r ← (1 − δ) r at m = 1
     assert stepping.update(0, 1, 0.0, visits=5, outcomes=1, most_outcomes=3, covered=True)[0] == pytest.approx(0.5)

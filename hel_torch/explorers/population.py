@@ -86,7 +86,7 @@ class Population:
             return IntrinsicReward(
                 self.features, N_ACTIONS, ic.initial, ic.alpha, ic.threshold, ic.shrink, ic.floor, ic.decay,
                 members=b, rule=ic.rule, support=ic.support, prior_counts=ic.prior_counts,
-                covered_rule=ic.covered_rule, unseen_weight=ic.unseen_weight,
+                covered_rule=ic.covered_rule,
             )  # fmt: skip
         if kind == "count":
             return CountBonus(b * n, N_ACTIONS, self.config.count.beta)

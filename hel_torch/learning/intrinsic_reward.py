@@ -109,10 +109,6 @@ maximum-likelihood estimate over k̂ outcomes is (k̂ − 1)/(2k) (``expected``'
 
     r_int(s, a) = min(initial, (K_run − k̂)/(k + K_run) + (k̂ − 1)/(2k))      (Eq. 6, left; every pair tried)
 
-``intrinsic.unseen_weight`` w (1) multiplies the first part, w · (K_run − k̂)/(k + K_run): the chance is a
-probability, the error in nats, and a next state shown for the first time takes off far more than what the
-chance says (the model gives a next state a pair never showed about e^−10.7, so one of chance 0.1 carries
-0.1 · (10.7 + log 0.1) ≈ 0.84 nats until it is seen);
 so a pair that has shown one next state is paid for the ones it may still show, and one that has shown all of
 them for its few tries (at k = 3 with K_run = 3 every k̂ reads 1/3; at k = 8, k̂ = 1 0.18, 2 0.15, 3 0.125).
 ``left`` is the default (session 23), with the plan's doubt of little-tried pairs ending at the same moment
@@ -172,7 +168,6 @@ class IntrinsicReward(nn.Module):
         support: str = "pair",
         prior_counts: float = 0.0,
         covered_rule: str = "same",
-        unseen_weight: float = 1.0,
     ):
         super().__init__()
         if members > 1 and not features.one_hot:
@@ -193,7 +188,6 @@ class IntrinsicReward(nn.Module):
         # the reading once a run has tried every pair (module docstring), of the rules that set r_int from counts;
         # the stepping rules (paper, visits, root) keep their own fixed point throughout
         self.covered_rule = covered_rule if self.sets_values else "same"
-        self.unseen_weight = unseen_weight  # ``left``: the weight of its chance of a next state not shown
         self.table = FeatureLinear(self.features, n_actions, bias=True, init=initial)
 
     def member(self, b: int, features: Features) -> IntrinsicReward:
@@ -202,8 +196,7 @@ class IntrinsicReward(nn.Module):
             return self
         one = IntrinsicReward(features, self.n_actions, self.initial, self.alpha, self.threshold, self.shrink,
                               self.floor, self.decay, rule=self.rule, support=self.support,
-                              prior_counts=self.prior_counts, covered_rule=self.covered_rule,
-                              unseen_weight=self.unseen_weight)  # fmt: skip
+                              prior_counts=self.prior_counts, covered_rule=self.covered_rule)  # fmt: skip
         n = features.dim
         one.table = FeatureLinear(
             features, self.n_actions, bias=True, init=self.initial, rows=self.table.rows[b * n : (b + 1) * n]
@@ -311,8 +304,8 @@ class IntrinsicReward(nn.Module):
                 # Every pair of the run tried: the chance of a next state never seen, K pooled over the run ...
                 pooled = np.maximum(most_outcomes, outcomes)
                 late = (pooled - outcomes) / (visits + pooled)
-                if self.covered_rule == "left":  # ... (weighted) plus the error left on the ones seen: (k̂ − 1) / (2k)
-                    late = self.unseen_weight * late + (outcomes - 1) / (2.0 * visits)
+                if self.covered_rule == "left":  # ... plus the error left on the ones seen: (k̂ − 1) / (2k)
+                    late = late + (outcomes - 1) / (2.0 * visits)
                 new = np.where(covered, np.clip(late, self.floor, self.initial), new)
         else:  # Eq. 10, and for visits and root (1 − δ)(r + α log m)
             a = alpha_rules(r, log_m, self.alpha, self.threshold, self.shrink)
