@@ -213,10 +213,6 @@ class Population:
             return self.reward(cells)
         return self.pair_rewards().view(-1, N_ACTIONS)[cells]
 
-    def state_rewards(self) -> torch.Tensor:
-        """r_o(s) of every member at every cell, r_int(s, ·) averaged over actions: ``[B, n_cells]``."""
-        return self.pair_rewards().mean(2)
-
     def option_values_now(self, members: list[int], cells: np.ndarray) -> list[dict[str, float]]:
         """Q_int(s, o) = r_oᵀ U^o φ(s) + (P^o φ(s))ᵀ θ_int (SPEC item 5) of every option available at member
         b's cell, for each of ``members`` ({option name: value}): one sum per (member, option) over its
@@ -383,7 +379,7 @@ class Population:
             counts += untried[..., action]
         return counts
 
-    def covered(self, members=None) -> np.ndarray:
+    def covered(self, members: np.ndarray | list[int] | None = None) -> np.ndarray:
         """Whether each of ``members`` (default: all) has tried every pair of its world (``intrinsic.covered_rule``):
         ``[len]``."""
         tries = self.tries.reshape(len(self.members), -1)
