@@ -261,15 +261,16 @@ class OptionsConfig:
         "median 11 percent more steps than the optimal ones, against 2.7 with 0)",
     )
     hope_visits: float = field_range(
-        0.0,
+        1.0,
         ge=0.0,
         help="κ_h: with options.untried_hope, a primitive tried n times at a state of I^o also hopes, with the weight "
-        "κ_h/(n + κ_h): its value is Q + κ_h/(n + κ_h) max(0, hope - Q), Q its backup in the replayed frequencies "
-        "(household 10x10 Surprise-HEL seed 4: doorway D7's one try of the direct move slipped, and its policy cycled "
-        "between two cells hoping for a slip for 90 steps, re-plans included: they add data on the cycle, never on "
-        "the direct move); 0: only untried pairs hope (the default). κ_h = 1 on household 10x10, 25 seeds paired: "
-        "Surprise-HEL's KL level (-0.028 [-0.058, -0.004] at 3k, +0.000 [-0.007, +0.008] at 20k), random's -0.078 "
-        "[-0.154, -0.017] at 20k: not adopted on that evidence",
+        "κ_h/(n + κ_h): its value is Q + κ_h/(n + κ_h) max(0, hope - Q), Q its backup in the replayed frequencies, "
+        "so one slipped try does not make the direct move worthless (household 10x10, the count-driven hierarchy's "
+        "seed 43 at κ_h = 0: door option D9's one try of the direct move into its goal had slipped, its policy took "
+        "a move that had once slipped in and cycled for 400 steps, re-plans adding data on the cycle only); 0: only "
+        "untried pairs hope. κ_h = 1 on household 10x10, 25 seeds each paired against 0 at 20k: Surprise-HEL "
+        "+0.003 [-0.002, +0.008], count +0.003 [+0.000, +0.009], the count-driven hierarchy -0.004 [-0.011, +0.003], "
+        "no capped step (session 30); the default from session 31",
     )
     untried_hope: float = field_range(
         0.9,
