@@ -18,6 +18,7 @@ from tensorboard.backend.event_processing.event_file_loader import EventFileLoad
 from tensorboard.util import tensor_util
 from torch.utils.tensorboard import SummaryWriter
 
+from hel_torch.config import OptionsConfig
 from hel_torch.configtools import load_config
 from hel_torch.experiments import analysis
 from hel_torch.experiments import plan as plan_module
@@ -485,6 +486,51 @@ def test_a_setting_the_explorer_never_reads_makes_no_other_group(sweep, tmp_path
         ("FourRooms-v0 [intrinsic.decay=0.03]", "surprise_hel"),
         ("FourRooms-v0 [intrinsic.decay=0.5]", "random"),
         ("FourRooms-v0 [intrinsic.decay=0.03]", "random"),
+    }
+
+
+def test_the_skills_settings_split_only_the_explorers_that_run_options(sweep, tmp_path):
+    """How the options plan and learn (``analysis.SKILL_SETTINGS``, e.g. ``options.hope_visits``) splits the runs of
+    the explorers that run options, not those of a flat one, which never builds a skill: flat surprise's runs from
+    before a change of that default are still one experiment with the others. An ``options.*`` key a flat explorer
+    does read (``stall_steps``, for its frontier plan) still splits them."""
+    runs_dir = tmp_path / "runs"
+    for explorer in EXPLORERS:
+        for seed in SEEDS:
+            copy_run(sweep, "FourRooms-v0", explorer, seed, runs_dir / explorer)
+
+    def edit(explorer: str, seed: int, **changes) -> None:
+        path = runs_dir / explorer / f"seed_{seed}" / "config.yaml"
+        config = yaml.safe_load(path.read_text())
+        for key, value in changes.items():
+            section, _, name = key.partition("__")
+            if name:
+                config[section][name] = value
+            else:
+                config[key] = value
+        path.write_text(yaml.safe_dump(config, sort_keys=False))
+
+    for seed in SEEDS:  # the random runs relabelled as flat surprise's: only their identity is read here
+        edit("random", seed, agent="surprise")
+    assert "options.hope_visits" in analysis.SKILL_SETTINGS and "options.stall_steps" not in analysis.SKILL_SETTINGS
+    edit("random", 1, options__hope_visits=0.0)
+    assert analysis.group_sizes(analysis.load_runs(runs_dir)) == {
+        ("FourRooms-v0", "surprise_hel"): 2,
+        ("FourRooms-v0", "surprise"): 2,
+    }
+    edit("surprise_hel", 1, options__hope_visits=0.0)
+    assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
+        ("FourRooms-v0 [options.hope_visits=1.0]", "surprise_hel"),
+        ("FourRooms-v0 [options.hope_visits=0.0]", "surprise_hel"),
+        ("FourRooms-v0 [options.hope_visits=1.0]", "surprise"),
+        ("FourRooms-v0 [options.hope_visits=0.0]", "surprise"),
+    }
+    edit("surprise_hel", 1, options__hope_visits=1.0)
+    edit("random", 1, options__hope_visits=1.0, options__stall_steps=7)
+    assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
+        ("FourRooms-v0 [options.stall_steps=7]", "surprise"),
+        (f"FourRooms-v0 [options.stall_steps={OptionsConfig.stall_steps}]", "surprise"),
+        (f"FourRooms-v0 [options.stall_steps={OptionsConfig.stall_steps}]", "surprise_hel"),
     }
 
 

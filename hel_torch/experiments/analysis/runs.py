@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import inspect
 import logging
 import os
 import re
@@ -24,6 +25,7 @@ from hel_torch.experiments.runfiles import CONFIG as CONFIG_FILE
 from hel_torch.experiments.runfiles import FINAL_METRICS as FINAL_METRICS_FILE
 from hel_torch.experiments.runfiles import read_final_metrics, read_map_digest
 from hel_torch.explorers.explorer import EXPLORERS
+from hel_torch.skills.options import OptionSet
 
 EVENTS_GLOB = "events.out.tfevents.*"
 
@@ -308,9 +310,26 @@ def _reads_r_int(explorer: str) -> bool:
     return explorer not in EXPLORERS or EXPLORERS[explorer]().reward == "surprise"
 
 
+def _runs_options(explorer: str) -> bool:
+    """Whether the explorer discovers and runs options: the flat ones and the oracle never read the skills' settings."""
+    return explorer not in EXPLORERS or EXPLORERS[explorer]().uses_options
+
+
+# How the options learn and plan (the settings OptionSet is built from): read by an explorer that runs options
+# only. Other ``options.*`` keys are not here: a flat explorer reads some of them (``stall_steps``, the areas').
+SKILL_SETTINGS = frozenset(
+    f"options.{name}"
+    for name in inspect.signature(OptionSet.__init__).parameters
+    if name not in ("self", "world", "gamma")
+)
+
+
 def _unread(run: Run, key: str) -> bool:
-    """A setting the run's explorer never reads: r_int's (``intrinsic.*``) for an explorer with another reward."""
-    return key.startswith("intrinsic.") and not _reads_r_int(run.explorer)
+    """A setting the run's explorer never reads: r_int's (``intrinsic.*``) for an explorer with another reward, the
+    skills' (:data:`SKILL_SETTINGS`) for one without options."""
+    if key.startswith("intrinsic."):
+        return not _reads_r_int(run.explorer)
+    return key in SKILL_SETTINGS and not _runs_options(run.explorer)
 
 
 def _settings(run: Run) -> dict[str, object]:
