@@ -309,6 +309,19 @@ def test_bad_directories_are_one_line_and_exit_2(case, tmp_path, capsys):
         analysis.load_runs(target[case])
 
 
+def edit_config(run_dir: Path, changes: dict[str, object]) -> None:
+    """Set keys of a run's config.yaml, dotted (``options.hope_visits``) or top-level (``agent``)."""
+    path = run_dir / "config.yaml"
+    config = yaml.safe_load(path.read_text())
+    for key, value in changes.items():
+        *sections, name = key.split(".")
+        node = config
+        for section in sections:
+            node = node[section]
+        node[name] = value
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+
+
 def copy_run(sweep: Path, domain: str, explorer: str, seed: int, to: Path) -> Path:
     source = sweep / domain / explorer / f"seed_{seed}"
     return Path(shutil.copytree(source, to / source.name, ignore=shutil.ignore_patterns("checkpoint.pt")))
@@ -469,18 +482,12 @@ def test_a_setting_the_explorer_never_reads_makes_no_other_group(sweep, tmp_path
         for seed in SEEDS:
             copy_run(sweep, "FourRooms-v0", explorer, seed, runs_dir / explorer)
 
-    def set_decay(explorer: str, seed: int, decay: float) -> None:
-        path = runs_dir / explorer / f"seed_{seed}" / "config.yaml"
-        config = yaml.safe_load(path.read_text())
-        config["intrinsic"]["decay"] = decay
-        path.write_text(yaml.safe_dump(config, sort_keys=False))
-
-    set_decay("random", 1, 0.03)
+    edit_config(runs_dir / "random" / "seed_1", {"intrinsic.decay": 0.03})
     assert analysis.group_sizes(analysis.load_runs(runs_dir)) == {
         ("FourRooms-v0", "surprise_hel"): 2,
         ("FourRooms-v0", "random"): 2,
     }
-    set_decay("surprise_hel", 1, 0.03)
+    edit_config(runs_dir / "surprise_hel" / "seed_1", {"intrinsic.decay": 0.03})
     assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
         ("FourRooms-v0 [intrinsic.decay=0.5]", "surprise_hel"),
         ("FourRooms-v0 [intrinsic.decay=0.03]", "surprise_hel"),
@@ -499,34 +506,26 @@ def test_the_skills_settings_split_only_the_explorers_that_run_options(sweep, tm
         for seed in SEEDS:
             copy_run(sweep, "FourRooms-v0", explorer, seed, runs_dir / explorer)
 
-    def edit(explorer: str, seed: int, **changes) -> None:
-        path = runs_dir / explorer / f"seed_{seed}" / "config.yaml"
-        config = yaml.safe_load(path.read_text())
-        for key, value in changes.items():
-            section, _, name = key.partition("__")
-            if name:
-                config[section][name] = value
-            else:
-                config[key] = value
-        path.write_text(yaml.safe_dump(config, sort_keys=False))
+    def edit(explorer: str, seed: int, changes: dict[str, object]) -> None:
+        edit_config(runs_dir / explorer / f"seed_{seed}", changes)
 
     for seed in SEEDS:  # the random runs relabelled as flat surprise's: only their identity is read here
-        edit("random", seed, agent="surprise")
+        edit("random", seed, {"agent": "surprise"})
     assert "options.hope_visits" in analysis.SKILL_SETTINGS and "options.stall_steps" not in analysis.SKILL_SETTINGS
-    edit("random", 1, options__hope_visits=0.0)
+    edit("random", 1, {"options.hope_visits": 0.0})
     assert analysis.group_sizes(analysis.load_runs(runs_dir)) == {
         ("FourRooms-v0", "surprise_hel"): 2,
         ("FourRooms-v0", "surprise"): 2,
     }
-    edit("surprise_hel", 1, options__hope_visits=0.0)
+    edit("surprise_hel", 1, {"options.hope_visits": 0.0})
     assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
         ("FourRooms-v0 [options.hope_visits=1.0]", "surprise_hel"),
         ("FourRooms-v0 [options.hope_visits=0.0]", "surprise_hel"),
         ("FourRooms-v0 [options.hope_visits=1.0]", "surprise"),
         ("FourRooms-v0 [options.hope_visits=0.0]", "surprise"),
     }
-    edit("surprise_hel", 1, options__hope_visits=1.0)
-    edit("random", 1, options__hope_visits=1.0, options__stall_steps=7)
+    edit("surprise_hel", 1, {"options.hope_visits": 1.0})
+    edit("random", 1, {"options.hope_visits": 1.0, "options.stall_steps": 7})
     assert set(analysis.group_sizes(analysis.load_runs(runs_dir))) == {
         ("FourRooms-v0 [options.stall_steps=7]", "surprise"),
         (f"FourRooms-v0 [options.stall_steps={OptionsConfig.stall_steps}]", "surprise"),

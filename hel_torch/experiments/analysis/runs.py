@@ -304,17 +304,6 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, object]:
     return flat
 
 
-@functools.cache  # one explorer built per name, not one per run and setting
-def _reads_r_int(explorer: str) -> bool:
-    """Whether the explorer is driven by r_int (Eqs. 9–11): the others never read ``intrinsic.*``."""
-    return explorer not in EXPLORERS or EXPLORERS[explorer]().reward == "surprise"
-
-
-def _runs_options(explorer: str) -> bool:
-    """Whether the explorer discovers and runs options: the flat ones and the oracle never read the skills' settings."""
-    return explorer not in EXPLORERS or EXPLORERS[explorer]().uses_options
-
-
 # How the options learn and plan (the settings OptionSet is built from): read by an explorer that runs options
 # only. Other ``options.*`` keys are not here: a flat explorer reads some of them (``stall_steps``, the areas').
 SKILL_SETTINGS = frozenset(
@@ -324,12 +313,19 @@ SKILL_SETTINGS = frozenset(
 )
 
 
+@functools.cache  # one explorer built per name, not one per run and setting
+def _explorer(name: str):
+    return EXPLORERS[name]()
+
+
 def _unread(run: Run, key: str) -> bool:
-    """A setting the run's explorer never reads: r_int's (``intrinsic.*``) for an explorer with another reward, the
-    skills' (:data:`SKILL_SETTINGS`) for one without options."""
-    if key.startswith("intrinsic."):
-        return not _reads_r_int(run.explorer)
-    return key in SKILL_SETTINGS and not _runs_options(run.explorer)
+    """A setting the run's explorer never reads: r_int's (``intrinsic.*``) for an explorer with another reward than
+    surprise (Eqs. 9–11), the skills' (:data:`SKILL_SETTINGS`) for one without options. An explorer this code does
+    not know reads everything."""
+    if run.explorer not in EXPLORERS or not (key.startswith("intrinsic.") or key in SKILL_SETTINGS):
+        return False
+    explorer = _explorer(run.explorer)
+    return explorer.reward != "surprise" if key.startswith("intrinsic.") else not explorer.uses_options
 
 
 def _settings(run: Run) -> dict[str, object]:
