@@ -28,7 +28,7 @@ import numpy as np
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
-from hel_torch.envs import ENV_IDS
+from hel_torch.envs import ENV_IDS, env_world
 from hel_torch.envs.world import World
 from hel_torch.experiments.train import load_checkpoint
 
@@ -38,7 +38,7 @@ TRAVEL_TRIES = 10
 
 def world_of_run(run_dir: Path) -> World:
     config = load_config(TrainConfig, run_dir / "config.yaml", [])
-    return World.from_map(config.env.map_file or ENV_IDS[config.env.id][1], slip=config.env.slip)
+    return env_world(config.env.id, config.env.map_file, slip=config.env.slip)
 
 
 def unseen_mass(q: np.ndarray, tries: np.ndarray) -> float:
@@ -106,7 +106,7 @@ def expected_fall(q: np.ndarray, counts: np.ndarray, tries: np.ndarray) -> np.nd
 
 
 def sample(env_id: str, total: int, switch: int, seeds: int, rules: list[str], every: int) -> None:
-    world = World.from_map(ENV_IDS[env_id][1], slip=0.2)
+    world = env_world(env_id, slip=0.2)
     full = world.transition_matrix().reshape(world.n_cells * 4, world.n_cells)
     width = int((full > 0).sum(1).max())  # K: the most next states of any pair
     q = np.zeros((len(full), width))  # each pair's next-state probabilities, packed

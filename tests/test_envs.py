@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import hel_torch
-from hel_torch.envs import ENV_IDS
+from hel_torch.envs import ENV_IDS, env_world, world_name
 
 ALL_IDS = sorted(ENV_IDS)
 
@@ -16,6 +16,24 @@ def test_registered_and_checked_by_gymnasium(env_id):
     env = gym.make(env_id)
     check_env(env.unwrapped)
     env.close()
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_env_world_is_the_world_the_env_runs_on(env_id):
+    """What sweeps, hel-plan and the benchmarks rebuild from a run's config is the dynamics gymnasium.make steps:
+    the id's own map, or the map file in its place (and the name follows the map that was run)."""
+    for map_file in (None, "household_2x2"):
+        kwargs = {"slip": 0.1} | ({"map_file": map_file} if map_file else {})
+        env = gym.make(env_id, **kwargs)
+        world = env_world(env_id, map_file, slip=0.1)
+        assert np.array_equal(world.transition_matrix(), env.unwrapped.world.transition_matrix())
+        assert world_name(env_id, map_file) == (map_file or env_id.split("/")[1])
+        env.close()
+
+
+def test_env_world_refuses_an_unknown_id_by_name():
+    with pytest.raises(ValueError, match="unknown env id 'hel_torch/Nowhere-v0'"):
+        env_world("hel_torch/Nowhere-v0", slip=0.2)
 
 
 @pytest.mark.parametrize("env_id", ALL_IDS)

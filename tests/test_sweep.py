@@ -16,7 +16,7 @@ from filelock import FileLock
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, from_dict, load_config
-from hel_torch.envs import ENV_IDS, World
+from hel_torch.envs import ENV_IDS, env_world
 from hel_torch.experiments import preflight
 from hel_torch.experiments.sweep import (
     EXPLORER_NAMES,
@@ -244,7 +244,7 @@ def test_a_sweep_whose_checkpoints_cannot_fit_on_the_disk_is_refused_before_any_
     )
     (run, *_) = plan_runs(config)
     train = from_dict(TrainConfig, run.config)
-    each = preflight.checkpoint_bytes(train, World.from_map(ENV_IDS[run.domain][1], slip=train.env.slip))
+    each = preflight.checkpoint_bytes(train, env_world(run.domain, train.env.map_file, slip=train.env.slip))
     need = (4 + 2) * each if keep else 2 * 2 * each
     real = shutil.disk_usage
 

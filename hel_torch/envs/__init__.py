@@ -38,6 +38,14 @@ def world_name(env_id: str, map_file: str | None = None) -> str:
     return env_id.split("/")[-1]
 
 
+def env_world(env_id: str, map_file: str | None = None, *, slip: float) -> World:
+    """The world an env runs on, read as :func:`world_name` names it: the map file when one is given, else the id's
+    own map. An id that is not a hel_torch world (and no map file) is a ``ValueError`` naming the ids there are."""
+    if map_file is None and env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r} (one of {', '.join(ENV_IDS)})")
+    return World.from_map(map_file or ENV_IDS[env_id][1], slip=slip)
+
+
 for _env_id, (_cls, _map) in ENV_IDS.items():
     if _env_id not in registry:
         register(id=_env_id, entry_point=f"hel_torch.envs.household:{_cls}", kwargs={"map_file": _map})
@@ -56,6 +64,7 @@ __all__ = [
     "PickPlaceEnv",
     "PickPlaceSimulator",
     "World",
+    "env_world",
     "load_map",
     "parse_map",
     "pickplace_rule",

@@ -39,7 +39,7 @@ import yaml
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
-from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlaceSimulator, World
+from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlaceSimulator, World, env_world
 from hel_torch.experiments.runfiles import RunFileError
 from hel_torch.experiments.train import fresh_directory, load_checkpoint
 from hel_torch.planning.mcts import MCTS
@@ -136,11 +136,9 @@ def make_task_env(config: PlanConfig) -> PickPlaceEnv:
 
 def _run_world(run_config: TrainConfig, where: str) -> World:
     """The world a hel-train run explored (its map and slip)."""
-    if run_config.env.map_file is not None:
-        return World.from_map(run_config.env.map_file, slip=run_config.env.slip)
-    if run_config.env.id not in ENV_IDS:
+    if run_config.env.map_file is None and run_config.env.id not in ENV_IDS:
         raise ConfigError(f"{where}: unknown env.id {run_config.env.id!r} in the run's config")
-    return World.from_map(ENV_IDS[run_config.env.id][1], slip=run_config.env.slip)
+    return env_world(run_config.env.id, run_config.env.map_file, slip=run_config.env.slip)
 
 
 def load_option_set(

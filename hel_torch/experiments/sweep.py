@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from hel_torch.config import EXPLORER_NAMES, Explorer, TrainConfig
 from hel_torch.configtools import ConfigError, field_range, from_dict, load_config, to_dict
-from hel_torch.envs import ENV_IDS, MapError, World, world_name
+from hel_torch.envs import MapError, World, env_world, world_name
 from hel_torch.experiments.runfiles import (
     CHECKPOINT,
     CONFIG,
@@ -443,7 +443,7 @@ def check_checkpoint_space(config: SweepConfig, todo: list[RunSpec], out: Path) 
         if (run.domain, run.explorer) not in sizes:
             train = from_dict(TrainConfig, run.config)
             if run.domain not in worlds:
-                worlds[run.domain] = World.from_map(train.env.map_file or ENV_IDS[run.domain][1], slip=train.env.slip)
+                worlds[run.domain] = env_world(run.domain, train.env.map_file, slip=train.env.slip)
             sizes[run.domain, run.explorer] = checkpoint_bytes(train, worlds[run.domain])
     each = [sizes[run.domain, run.explorer] for run in todo]
     at_once = min(len(todo), config.sweep.workers * config.sweep.batch)
@@ -474,7 +474,7 @@ def check_sweep(config: SweepConfig) -> None:
         if name in names:
             raise ConfigError(f"sweep.domains[{index}]: {domain!r} runs on the same world as {names[name]!r} ({name})")
         names[name] = domain
-        world = World.from_map(base.env.map_file or ENV_IDS[domain][1], slip=base.env.slip)
+        world = env_world(domain, base.env.map_file, slip=base.env.slip)
         if spec.engine == "local" or spec.ray_address is None:
             for explorer in spec.explorers:
                 members = min(spec.batch, spec.seeds)  # a batch holds its runs' memory at once
