@@ -28,8 +28,7 @@ import numpy as np
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
-from hel_torch.envs import ENV_IDS, env_world
-from hel_torch.envs.world import World
+from hel_torch.envs import ENV_IDS, World, env_world
 from hel_torch.experiments.train import load_checkpoint
 
 UNSHOWN = np.exp(-10.7)  # what a one-hot model gives a next state it has never seen (session 22)
