@@ -12,10 +12,12 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from hel_torch.configtools import load_config
 from hel_torch.envs import HELD, NOT_HELD, PickPlaceEnv, PickPlaceSimulator, World, pickplace_rule
@@ -439,3 +441,13 @@ def test_bad_options_run_is_one_line_and_exit_2(options_run, tmp_path, capsys):
     assert main(["--options", str(options_run), f"experiment.out_dir={tmp_path / 'out'}"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "its options were learned on map" in err, err
+
+
+def test_an_options_run_on_an_unknown_env_id_is_one_line_and_exit_2(options_run, tmp_path, capsys):
+    run = Path(shutil.copytree(options_run, tmp_path / "run"))
+    config = yaml.safe_load((run / "config.yaml").read_text())
+    config["env"] |= {"id": "CartPole-v1", "map_file": None}
+    (run / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    assert main(["--options", str(run), f"experiment.out_dir={tmp_path / 'out'}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the run's env.id: 'CartPole-v1' is not a hel_torch world" in err, err

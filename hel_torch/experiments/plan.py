@@ -39,7 +39,8 @@ import yaml
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import ConfigError, load_config, to_dict
-from hel_torch.envs import ENV_IDS, N_ACTIONS, MapError, PickPlaceEnv, PickPlaceSimulator, World, env_world
+from hel_torch.envs import N_ACTIONS, MapError, PickPlaceEnv, PickPlaceSimulator, World, env_world
+from hel_torch.experiments.preflight import check_env_id
 from hel_torch.experiments.runfiles import RunFileError
 from hel_torch.experiments.train import fresh_directory, load_checkpoint
 from hel_torch.planning.mcts import MCTS
@@ -136,8 +137,8 @@ def make_task_env(config: PlanConfig) -> PickPlaceEnv:
 
 def _run_world(run_config: TrainConfig, where: str) -> World:
     """The world a hel-train run explored (its map and slip)."""
-    if run_config.env.map_file is None and run_config.env.id not in ENV_IDS:
-        raise ConfigError(f"{where}: unknown env.id {run_config.env.id!r} in the run's config")
+    if run_config.env.map_file is None:  # the id's own map: one hel_torch names
+        check_env_id(run_config.env.id, f"{where}: the run's env.id")
     return env_world(run_config.env.id, run_config.env.map_file, slip=run_config.env.slip)
 
 
