@@ -127,6 +127,14 @@ class PlanningConfig:
         "model knows doubts in proportion to what r_int says it still has to learn; household 10x10, 25 seeds paired: "
         "Surprise-HEL's KL +0.65 at 10k and +0.10 at 20k, count's -0.16 at 10k and +0.019 at 20k, so not the default)",
     )
+    covered_plan: Literal["values", "nearest"] = field_range(
+        "values",
+        help="what the greedy choice of an explorer that plans follows once its run has tried every pair. values: the "
+        "plan of Alg. 2 (Q_int: a route's discounted sum of r_int). nearest (our addition; the paper is silent): the "
+        "way to the pair best worth its distance, Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a) V_n(s')), V_n(x) = "
+        "max_c γ^d(x, c) max_a r(c, a), d the fewest moves the run's experience knows from x to c and r read at each "
+        "step: a try is weighed against the steps to it, not summed along a route",
+    )
     decision_backup: bool = field_range(
         True,
         help="at each decision the value of the robot's cell is backed up, V(s) <- max over its choices of Q_int with "

@@ -449,3 +449,45 @@ def test_a_killed_batch_resumes_exactly_even_with_its_members_at_different_steps
     assert final_metrics(runs) == expected
     starts = {name: start for name, start, _ in seen}
     assert starts == {runs[0].name: 200, runs[1].name: 0, runs[2].name: 200}
+
+
+def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance():
+    """planning.covered_plan=nearest by hand: a member that has tried every pair of FourRooms, each seen to go only
+    where the world's move goes, with r at the floor everywhere but one pair (0.5): its discounts are γ^d, d the
+    fewest moves between cells (breadth-first on world.move), Q_n(s, a) is γ^(1 + d(s', target)) · 0.5 for the
+    cell s' a move leads to, the greedy choice steps along a shortest way, and once the pair is tried its pull is
+    gone at once (Q_n reads r of now)."""
+    trainers = batch_of_trainers([config("surprise", 0, "planning.covered_plan=nearest")], [None])
+    population = trainers[0].agent.population
+    world, gamma, floor = population.world, population.config.planning.gamma, population.config.intrinsic.floor
+    n = world.n_cells
+    population.visits[:], population.tries[:] = 1, 1
+    population.seen_cells[:], population.seen_counts[:] = -1, 0
+    population.seen_cells[:, 0], population.seen_counts[:, 0] = world.move.reshape(-1), 1
+    population.discounts[0] = None  # the tables were set by hand
+    target, action = 40, int(np.flatnonzero(world.move[40] != 40)[0])  # a move out of the target cell
+    table = population.reward.table
+    bias = table.linear.bias.detach()
+    with torch.no_grad():
+        table.rows[:] = floor - bias
+        table.rows[target, action] = 0.5 - bias[action]
+    distance = np.full(n, n)  # the fewest moves from each cell to the target
+    distance[target] = 0
+    for _ in range(n):
+        distance = np.minimum(distance, distance[world.move].min(1) + 1)
+    np.testing.assert_allclose(population.move_discounts(0)[:, target], gamma**distance, rtol=1e-5)
+    far = int(np.argmax(distance))
+    q = population.nearest_q(np.array([far]))[0].numpy()
+    np.testing.assert_allclose(q, 0.5 * gamma ** (1 + distance[world.move[far]]), rtol=1e-5)
+    step = int(population.act(np.array([far]))[0])
+    assert distance[world.move[far, step]] == distance[far] - 1
+    assert int(population.act(np.array([target]))[0]) == action
+    after = int(world.move[target, action])
+    population.observe(np.array([target]), np.array([action]), np.array([after]))
+    assert population.discounts[0] is not None  # a move it knew: no new way, the discounts stand
+    population.count_seen(0, np.array([far]), np.array([step]), np.array([far]))  # a bump: no new way either
+    assert population.discounts[0] is not None
+    population.count_seen(0, np.array([far]), np.array([step]), np.array([target]))  # a way it did not know
+    assert population.discounts[0] is None and population.move_discounts(0)[far, target] == pytest.approx(gamma)
+    assert float(population.reward.every_pair()[target, action]) < 0.5
+    assert float(population.nearest_q(np.array([after])).max()) < 0.5 * gamma**2 * 0.01

@@ -166,6 +166,12 @@ class GreedyExplorer(RandomExplorer):
         self.reward, self.uses_options = reward, uses_options
 
     def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
+        # planning.covered_plan=nearest, once every pair is tried: the way to the pair best worth its distance (what
+        # Population.act computed for the members that decide; one whose option ended within its step plans by Q_int)
+        q_nearest = agent.this_step("nearest", cell)
+        if q_nearest is not None:
+            noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
+            return int(np.argmax(q_nearest.numpy() + noise))
         if agent.config.planning.stall_frontier and agent.stalled:
             # Stuck (planning.stall_frontier): the way to the nearest untried pair, where one is known.
             q_frontier = agent.frontier_q(cell).numpy()

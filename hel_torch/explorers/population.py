@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import to_flat_dict
@@ -56,6 +58,10 @@ class Population:
         # The pairs a stuck member's frontier plan walks to where it can reach none of its targets
         # (planning.stall_unreachable), set at its plans.
         self.frontier_fallback = np.zeros((b, n, N_ACTIONS), dtype=bool)
+        # planning.covered_plan=nearest: γ^d(s, c), d the fewest moves each member's experience knows from s to c
+        # (built when first needed, and again after the member saw a move it did not know; not checkpointed: the
+        # seen next states it is built from are).
+        self.discounts: list[np.ndarray | None] = [None] * b
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
         self.replay = ReplayTable(config.replay.capacity, [c.seed + 1 for c in configs])  # every member's replay
@@ -182,6 +188,11 @@ class Population:
             if walking:
                 for row, q_f in zip(walking, self.frontier_q(torch.from_numpy(at[walking]))):
                     members[row]._now["frontier"] = q_f
+        if self.config.planning.covered_plan == "nearest":
+            rows = np.flatnonzero(self.covered(deciding))
+            if len(rows):
+                for row, q_n in zip(rows.tolist(), self.nearest_q(at[rows])):
+                    members[row]._now["nearest"] = q_n
 
     def _back_up_decision_cells(self, deciding: list[int], cells: np.ndarray) -> None:
         """``planning.decision_backup`` (real-time DP between the plans): V(s) of each deciding member's
@@ -394,6 +405,12 @@ class Population:
             self._widen(2 * self.seen_cells.shape[1])
             return self._see(pairs, next_cells)
         slot = np.where(known, match.argmax(1), (rows < 0).argmax(1))
+        for pair, next_cell in zip(pairs[~known].tolist(), next_cells[~known].tolist()):
+            b = pair // (self.world.n_cells * N_ACTIONS)
+            if self.discounts[b] is not None:  # a move its experience did not know: its discounts are built again
+                cell_pairs = self.seen_cells[pair - pair % N_ACTIONS : pair - pair % N_ACTIONS + N_ACTIONS]
+                if next_cell != pair // N_ACTIONS % self.world.n_cells and not (cell_pairs == next_cell).any():
+                    self.discounts[b] = None
         self.seen_cells[pairs, slot] = next_cells
         self.seen_counts[pairs, slot] += 1
 
@@ -438,6 +455,7 @@ class Population:
             self.seen_cells[pair, : len(nexts)] = list(nexts)
             self.seen_counts[pair, : len(nexts)] = list(nexts.values())
         self.most_outcomes[index] = max(1, max(map(len, seen.values()), default=0))
+        self.discounts[index] = None
 
     @torch.no_grad()
     def plan(self, cells: np.ndarray) -> None:
@@ -476,12 +494,7 @@ class Population:
         ``[B, 4]`` (``dense=False``: as a function of V_f over all cells, for the sweeps). A pair into
         a cell never visited is worth γ: every pair there is untried."""
         n, gamma = self.world.n_cells, self.config.planning.gamma
-        pairs = cells.numpy()[:, None] * N_ACTIONS + np.arange(N_ACTIONS)  # [B, 4] global pairs
-        nexts, counts = self.seen_cells[pairs], self.seen_counts[pairs]  # [B, 4, K], −1 padded
-        total = counts.sum(-1)
-        offset = (cells.numpy() // n * n)[:, None, None]
-        at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
-        weight = torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
+        at, weight = self._experience_successors(cells)
         members = np.unique(cells.numpy() // n)  # the targets of these members only (each a scan of its tables)
         row = np.searchsorted(members, cells.numpy() // n)
         targets = torch.from_numpy(self.frontier_targets(members)[row, cells.numpy() % n])  # walked to
@@ -492,6 +505,47 @@ class Population:
             return torch.where(targets, 1.0, gamma * (weight * v[at]).sum(-1))
 
         return q if not dense else q(self.frontier.all_values())
+
+    def _experience_successors(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q̂(s'|s, a) in the frequencies of each member's experience at global cells: the global next cells
+        ``[B, 4, K]`` (0 where padded) and their weights (0 there)."""
+        n = self.world.n_cells
+        pairs = cells.numpy()[:, None] * N_ACTIONS + np.arange(N_ACTIONS)  # [B, 4] global pairs
+        nexts, counts = self.seen_cells[pairs], self.seen_counts[pairs]  # [B, 4, K], −1 padded
+        total = counts.sum(-1)
+        offset = (cells.numpy() // n * n)[:, None, None]
+        at = torch.from_numpy(np.where(nexts >= 0, nexts + offset, 0))
+        return at, torch.from_numpy(counts / np.maximum(total, 1)[..., None]).float()
+
+    def nearest_q(self, cells: np.ndarray) -> torch.Tensor:
+        """``planning.covered_plan=nearest`` at global cells, ``[B, 4]``: Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a)
+        V_n(s')), V_n(x) = max_c γ^d(x, c) max_a r(c, a), Q̂ the frequencies of the member's experience and d the
+        fewest moves its experience knows from x to c (:meth:`move_discounts`): try the pair here, or walk on to the
+        pair best worth its distance. Read with r of now, so a pair just tried loses its pull at once."""
+        n, gamma = self.world.n_cells, self.config.planning.gamma
+        at, weight = self._experience_successors(torch.from_numpy(cells))  # [B, 4, K]
+        best = self.pair_rewards().amax(2).numpy()  # [members, n]: the best pair of each cell
+        onward = np.zeros(at.shape, dtype=np.float32)
+        for row, (cell, successors) in enumerate(zip(cells.tolist(), at.numpy())):
+            b = cell // n
+            local = np.maximum(successors - b * n, 0)  # padded slots (weight 0) read cell 0
+            onward[row] = (self.move_discounts(b)[local] * best[b]).max(-1)
+        rewards = self.rewards_at(torch.from_numpy(cells)).float()
+        return torch.maximum(rewards, gamma * (weight * torch.from_numpy(onward)).sum(-1))
+
+    def move_discounts(self, b: int) -> np.ndarray:
+        """γ^d(x, c) for member ``b``, ``[n, n]`` float32: d the fewest moves from x to c over the next states its
+        experience has shown (0 where it knows no way), built again only after a pair showed a new next state."""
+        if self.discounts[b] is None:
+            n = self.world.n_cells
+            pairs = slice(b * n * N_ACTIONS, (b + 1) * n * N_ACTIONS)
+            nexts = self.seen_cells[pairs]
+            start = np.repeat(np.arange(n), N_ACTIONS)[:, None].repeat(nexts.shape[1], 1)
+            edge = (nexts >= 0) & (nexts != start)
+            graph = csr_matrix((np.ones(int(edge.sum())), (start[edge], nexts[edge])), shape=(n, n))
+            steps = shortest_path(graph, directed=True, unweighted=True)
+            self.discounts[b] = np.where(np.isfinite(steps), self.config.planning.gamma**steps, 0.0).astype(np.float32)
+        return self.discounts[b]
 
     def _nowhere_to_walk(self, members: list[int]) -> list[bool]:
         """Whether each of ``members`` has no pair its frontier plan walks to and V_f = 0 everywhere, so that
