@@ -455,8 +455,8 @@ def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance():
     """planning.covered_plan=nearest by hand: a member that has tried every pair of FourRooms, each seen to go only
     where the world's move goes, with r at the floor everywhere but one pair (0.5): its discounts are γ^d, d the
     fewest moves between cells (breadth-first on world.move), Q_n(s, a) is γ^(1 + d(s', target)) · 0.5 for the
-    cell s' a move leads to, the greedy choice steps along a shortest way, and once the pair is tried its pull is
-    gone at once (Q_n reads r of now)."""
+    cell s' a move leads to, the greedy choice steps along a shortest way from every cell, and once the pair is
+    tried its pull is gone at once (Q_n reads r of now)."""
     trainers = batch_of_trainers([config("surprise", 0, "planning.covered_plan=nearest")], [None])
     population = trainers[0].agent.population
     world, gamma, floor = population.world, population.config.planning.gamma, population.config.intrinsic.floor
@@ -479,8 +479,10 @@ def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance():
     far = int(np.argmax(distance))
     q = population.nearest_q(np.array([far]))[0].numpy()
     np.testing.assert_allclose(q, 0.5 * gamma ** (1 + distance[world.move[far]]), rtol=1e-5)
+    for cell in np.flatnonzero(distance > 0):  # from every cell, one step closer (a chance choice would stray)
+        chosen = int(population.act(np.array([cell]))[0])
+        assert distance[world.move[cell, chosen]] == distance[cell] - 1, cell
     step = int(population.act(np.array([far]))[0])
-    assert distance[world.move[far, step]] == distance[far] - 1
     assert int(population.act(np.array([target]))[0]) == action
     after = int(world.move[target, action])
     population.observe(np.array([target]), np.array([action]), np.array([after]))

@@ -156,6 +156,12 @@ class RandomExplorer:
         self.stack = [Frame(options.options[name], *rest) for name, *rest in state["stack"]]
 
 
+def _walk(agent: ExplorationAgent, q: np.ndarray) -> int:
+    """The primitive of a walking plan's Q (the frontier's, the nearest pair's) at the robot's cell, ties broken at
+    random."""
+    return int(np.argmax(q + TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)))
+
+
 class GreedyExplorer(RandomExplorer):
     """Greedy under Q_int over primitives and available options (Alg. 2 line 2)."""
 
@@ -170,14 +176,12 @@ class GreedyExplorer(RandomExplorer):
         # Population.act computed for the members that decide; one whose option ended within its step plans by Q_int)
         q_nearest = agent.this_step("nearest", cell)
         if q_nearest is not None:
-            noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
-            return int(np.argmax(q_nearest.numpy() + noise))
+            return _walk(agent, q_nearest.numpy())
         if agent.config.planning.stall_frontier and agent.stalled:
             # Stuck (planning.stall_frontier): the way to the nearest untried pair, where one is known.
             q_frontier = agent.frontier_q(cell).numpy()
             if q_frontier.max() > 0:
-                noise = TIE_BREAK_NOISE * agent.rng.random(N_ACTIONS)
-                return int(np.argmax(q_frontier + noise))
+                return _walk(agent, q_frontier)
         q = agent.q_at(cell).tolist()
         if options:
             q += agent.option_values_at(cell, options)

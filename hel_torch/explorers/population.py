@@ -405,14 +405,20 @@ class Population:
             self._widen(2 * self.seen_cells.shape[1])
             return self._see(pairs, next_cells)
         slot = np.where(known, match.argmax(1), (rows < 0).argmax(1))
-        for pair, next_cell in zip(pairs[~known].tolist(), next_cells[~known].tolist()):
-            b = pair // (self.world.n_cells * N_ACTIONS)
-            if self.discounts[b] is not None:  # a move its experience did not know: its discounts are built again
-                cell_pairs = self.seen_cells[pair - pair % N_ACTIONS : pair - pair % N_ACTIONS + N_ACTIONS]
-                if next_cell != pair // N_ACTIONS % self.world.n_cells and not (cell_pairs == next_cell).any():
-                    self.discounts[b] = None
+        if self.config.planning.covered_plan == "nearest" and not known.all():
+            self._forget_discounts(pairs[~known], next_cells[~known])
         self.seen_cells[pairs, slot] = next_cells
         self.seen_counts[pairs, slot] += 1
+
+    def _forget_discounts(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
+        """Before global ``pairs`` first show ``next_cells``: a member with :meth:`move_discounts` built forgets them
+        where that is a move its cell had not shown (a bump, or a cell another action of it reaches, is no new way)."""
+        n = self.world.n_cells
+        for pair, next_cell in zip(pairs.tolist(), next_cells.tolist()):
+            b, cell = pair // (n * N_ACTIONS), pair // N_ACTIONS
+            if self.discounts[b] is not None and next_cell != cell % n:
+                if not (self.seen_cells[cell * N_ACTIONS : (cell + 1) * N_ACTIONS] == next_cell).any():
+                    self.discounts[b] = None
 
     def _widen(self, width: int) -> None:
         extra = ((0, 0), (0, max(width - self.seen_cells.shape[1], 0)))
@@ -535,7 +541,8 @@ class Population:
 
     def move_discounts(self, b: int) -> np.ndarray:
         """γ^d(x, c) for member ``b``, ``[n, n]`` float32: d the fewest moves from x to c over the next states its
-        experience has shown (0 where it knows no way), built again only after a pair showed a new next state."""
+        experience has shown (0 where it knows no way), built again only after a cell showed a move it had not
+        (:meth:`_forget_discounts`)."""
         if self.discounts[b] is None:
             n = self.world.n_cells
             pairs = slice(b * n * N_ACTIONS, (b + 1) * n * N_ACTIONS)
