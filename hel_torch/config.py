@@ -128,12 +128,14 @@ class PlanningConfig:
         "Surprise-HEL's KL +0.65 at 10k and +0.10 at 20k, count's -0.16 at 10k and +0.019 at 20k, so not the default)",
     )
     covered_plan: Literal["values", "nearest"] = field_range(
-        "values",
-        help="what the greedy choice of an explorer that plans follows once its run has tried every pair. values: the "
-        "plan of Alg. 2 (Q_int: a route's discounted sum of r_int). nearest (our addition; the paper is silent): the "
-        "way to the pair best worth its distance, Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a) V_n(s')), V_n(x) = "
-        "max_c γ^d(x, c) max_a r(c, a), d the fewest moves the run's experience knows from x to c and r read at each "
-        "step: a try is weighed against the steps to it, not summed along a route",
+        "nearest",
+        help="what the greedy choice of an explorer that plans follows once its run has tried every pair. nearest "
+        "(session 34's default; our addition, the paper is silent): the way to the pair best worth its distance, "
+        "Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a) V_n(s')), V_n(x) = max_c γ^d(x, c) max_a r(c, a), d the fewest "
+        "moves the run's experience knows from x to c and r read at each step: a try is weighed against the steps to "
+        "it, not summed along a route (25 seeds paired, KL at 20k: Surprise-HEL -0.008 household 10x10, -0.049 "
+        "DeadEnds; count -0.010 / -0.058; flat surprise -0.003 / -0.060). values: the plan of Alg. 2 (Q_int: a "
+        "route's discounted sum of r_int), sessions 23-33",
     )
     decision_backup: bool = field_range(
         True,

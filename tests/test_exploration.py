@@ -842,6 +842,7 @@ def test_a_decision_backs_up_the_value_of_the_robots_cell(house, backup):
     config = TrainConfig(agent="surprise")
     config.planning.decision_backup = backup
     config.planning.covered_doubt = True  # every pair is tried below: the hand values keep the doubt
+    config.planning.covered_plan = "values"  # and the plan of Alg. 2 (nearest would walk by Q_n, not Q_int)
     agent = ExplorationAgent(config, house)
     with torch.no_grad():
         agent.population.model.logits.rows.copy_(TransitionModel.exact(house).logits.rows)
