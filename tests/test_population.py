@@ -493,3 +493,28 @@ def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance():
     assert population.discounts[0] is None and population.move_discounts(0)[far, target] == pytest.approx(gamma)
     assert float(population.reward.every_pair()[target, action]) < 0.5
     assert float(population.nearest_q(np.array([after])).max()) < 0.5 * gamma**2 * 0.01
+
+
+def test_each_member_walks_to_its_own_nearest_pair(monkeypatch):
+    """planning.covered_plan=nearest (the default) in a population: members that have tried every pair walk by their
+    own experience's discounts and rewards (global cells b·n + s), so two runs stepped together past the step at
+    which both tried every pair end with the numbers each has alone — and the walk really decided their steps."""
+    seeds, steps = [0, 1], 2200  # every pair tried by about 1,500 steps (the run above)
+    alone = []
+    for seed in seeds:
+        trainer = Trainer(config("surprise", seed))
+        trainer.take_steps(steps)
+        alone.append(fingerprint(trainer))
+    together = batch_of_trainers([config("surprise", seed) for seed in seeds], [None] * len(seeds))
+    walked = []
+    nearest_q = Population.nearest_q
+
+    def spied(self, cells):
+        walked.extend((np.asarray(cells) // self.world.n_cells).tolist())
+        return nearest_q(self, cells)
+
+    monkeypatch.setattr(Population, "nearest_q", spied)
+    take_steps_together(together, steps)
+    assert together[0].agent.population.covered().all()
+    assert walked.count(0) > 100 and walked.count(1) > 100  # both members' late steps went by the walk
+    assert [fingerprint(t) for t in together] == alone
