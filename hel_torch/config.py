@@ -134,8 +134,9 @@ class PlanningConfig:
         "Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a) V_n(s')), V_n(x) = max_c γ^d(x, c) max_a r(c, a), d the fewest "
         "moves the run's experience knows from x to c and r read at each step: a try is weighed against the steps to "
         "it, not summed along a route (25 seeds paired, KL at 20k: Surprise-HEL -0.008 household 10x10, -0.049 "
-        "DeadEnds; count -0.010 / -0.058; flat surprise -0.003 / -0.060). values: the plan of Alg. 2 (Q_int: a "
-        "route's discounted sum of r_int), sessions 23-33",
+        "DeadEnds; count -0.010 / -0.058; flat surprise -0.003 / -0.060). Such a run decides by Q_n alone: since "
+        "session 35 its Q_int, option values, decision backup and plans are computed no more (planning/residual stops "
+        "being logged). values: the plan of Alg. 2 (Q_int: a route's discounted sum of r_int), sessions 23-33",
     )
     decision_backup: bool = field_range(
         True,
@@ -187,7 +188,9 @@ class PlanningConfig:
         help="where the robot of a stuck explorer cannot reach any pair its frontier plan walks to by the moves it "
         "has seen (the few tries of the way back all slipped: DeadEnds Surprise-HEL seed 15 stayed out of the room "
         "it started in for 9,500 steps), the plan walks to the least-tried pairs of the cells that reach none, the "
-        "robot's among them (one of them is the way out); false: the greedy plan decides there (before session 17)",
+        "robot's among them (one of them is the way out) — with planning.stall_border only those aimed at a cell "
+        "outside them (since session 35: DeadEnds seed 27 evened out the tries of 339 cells for 7,000 steps before "
+        "its one way out got a 4th try); false: the greedy plan decides there (before session 17)",
     )
 
 

@@ -113,7 +113,7 @@ def test_greedy_baselines_plan_with_their_bonus_and_run_options(agent_name):
     """count and ex2 learn options like every explorer but the flat one and plan over them; at a
     decision an option competes under Q with the primitives (in a consistent model it can at best
     tie with them, so greedy explorers rarely start one: only Surprise-HEL's override does)."""
-    trainer = trained(agent_name, 3000)
+    trainer = trained(agent_name, 3000, "planning.covered_plan=values")  # planned to the end (every pair is tried)
     agent = trainer.agent
     assert len(agent.options) == 4 and any(o.learned for o in agent.options)
     r = agent.intrinsic_table()

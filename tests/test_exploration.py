@@ -481,6 +481,7 @@ def test_without_options_in_the_greedy_choice_only_the_override_launches_them(ho
     for in_greedy in (True, False):
         agent = learned_agent(house, "surprise_hel", in_greedy=in_greedy)
         agent.tries[:] = 1  # everything known alike: no override
+        agent.config.planning.covered_plan = "values"  # Q_int decides (the late walk would, every pair tried)
         options = agent.available_options(cell)
         assert options
         set_r_int(agent, np.arange(house.n_cells), 1e-6)
@@ -993,6 +994,51 @@ def test_a_stalled_explorer_cut_off_from_its_targets_walks_to_the_least_tried_pa
     assert walk_while_stuck(agent, world, start, distance[start]) in doors
 
 
+@pytest.mark.parametrize("border", [True, False])
+def test_a_cut_off_explorer_walks_to_the_least_tried_move_out_of_where_it_is(border):
+    """``planning.stall_unreachable`` with ``stall_border``: as above, but both moves in from the top-left room's
+    doorways were tried twice (recorded as staying put: slipped), and a bump into a wall in the bottom-right room
+    once; every other pair three times. The least-tried pair of the cells that reach nothing is the bump, which
+    cannot lead anywhere; with the floor plan the fallback takes only the pairs aimed at a cell outside those cells,
+    the two doorway moves (V_f γ^d to the nearer doorway, by hand, and the stuck robot walks there). Without
+    ``stall_border`` it walks to the bump (DeadEnds seed 27's trap: 7,000 steps of evening out 339 cells' tries)."""
+    world = World.from_map("household_2x2", slip=0.0)
+    config = TrainConfig(agent="surprise_hel")
+    config.planning.stall_border = border
+    agent = ExplorationAgent(config, world)
+    population, gamma = agent.population, config.planning.gamma
+    untried, room = world.cell(1, 1), world.cell_room[world.cell(1, 1)]
+    cut = [(c, a) for c in range(world.n_cells) for a in range(4)
+           if world.cell_room[c] != room and world.cell_room[world.move[c, a]] == room]  # fmt: skip
+    bump_cell = world.cell(9, 9)
+    bump = (bump_cell, int(np.flatnonzero(world.neighbours[bump_cell] < 0)[0]))
+    recorded = world.move.copy()
+    for c, a in cut:
+        recorded[c, a] = c
+    tries = np.full((world.n_cells, 4), 3)
+    tries[untried, 0] = 0
+    for c, a in cut:
+        tries[c, a] = 2
+    tries[bump] = 1
+    for c in range(world.n_cells):
+        for a in range(4):
+            for _ in range(tries[c, a]):
+                population.count_seen(0, np.array([c]), np.array([a]), np.array([recorded[c, a]]))
+    agent.tries[:] = tries
+    agent.visits[:] = 3
+    outside = world.cell_room != room
+    outside[[c for c, _ in cut]] = True  # the doorways reach nothing either
+    population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([bump_cell]))
+    values = population.frontier.all_values().numpy()
+    chosen = [tuple(pair) for pair in np.argwhere(population.frontier_fallback[0]).tolist()]
+    targets = sorted({c for c, _ in cut}) if border else [bump_cell]
+    assert sorted(chosen) == (sorted(cut) if border else [bump])
+    distance = np.min([walking_distance(world, target, recorded) for target in targets], axis=0)
+    np.testing.assert_allclose(values[outside], gamma ** distance[outside], rtol=1e-4)
+    start = np.flatnonzero(outside)[int(np.argmax(distance[outside]))]
+    assert walk_while_stuck(agent, world, start, distance[start]) in targets
+
+
 @pytest.mark.parametrize("explorer", ["surprise_hel", "count"])
 def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
     """``planning.stall_frontier``: every pair of a slip-free 2x2 house tried once but one; the frontier
@@ -1025,6 +1071,7 @@ def test_a_stalled_explorer_walks_to_the_nearest_little_tried_pair(stall_below):
     world = World.from_map("household_2x2", slip=0.0)
     config = TrainConfig(agent="surprise_hel")
     config.planning.stall_below = stall_below
+    config.planning.covered_plan = "values"  # every pair tried: the late walk would decide instead
     agent = ExplorationAgent(config, world)
     target, population, gamma = world.cell(1, 1), agent.population, config.planning.gamma
     cells, actions = (grid.flatten() for grid in np.meshgrid(np.arange(world.n_cells), np.arange(4), indexing="ij"))

@@ -518,3 +518,49 @@ def test_each_member_walks_to_its_own_nearest_pair(monkeypatch):
     assert together[0].agent.population.covered().all()
     assert walked.count(0) > 100 and walked.count(1) > 100  # both members' late steps went by the walk
     assert [fingerprint(t) for t in together] == alone
+
+
+def test_a_member_that_walks_to_the_nearest_pair_is_planned_no_more(monkeypatch):
+    """planning.covered_plan=nearest: once a member has tried every pair it decides by Q_n alone, so a population's
+    decisions compute Q_int, option values and the decision backup only for the members that have not (member 1 of
+    two, here), and its plans sweep only their values: member 0's V stays as it was (its residual reads NaN: no plan),
+    member 1's moves. A covered member whose option ended within its step (no decision prepared) walks by Q_n too."""
+    trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1)], [None, None])
+    take_steps_together(trainers, 60)
+    population = trainers[0].agent.population
+    world, n = population.world, population.world.n_cells
+    population.visits[0], population.tries[0] = 1, 1  # member 0 has tried every pair (by hand)
+    pairs = slice(0, n * 4)
+    population.seen_cells[pairs], population.seen_counts[pairs] = -1, 0
+    population.seen_cells[pairs, 0], population.seen_counts[pairs, 0] = world.move.reshape(-1), 1
+    assert population.walks_nearest().tolist() == [True, False]
+    read_q, read_options = [], []
+    primitive_q, option_values_now = Population.primitive_q, Population.option_values_now
+
+    def spied_q(self, cells, dense=True):
+        read_q.extend(np.unique(cells.numpy() // n).tolist())
+        return primitive_q(self, cells, dense)
+
+    def spied_options(self, members, cells):
+        read_options.extend(members)
+        return option_values_now(self, members, cells)
+
+    monkeypatch.setattr(Population, "primitive_q", spied_q)
+    monkeypatch.setattr(Population, "option_values_now", spied_options)
+    population.members[1].options.discover_all()
+    population.update_options()
+    cells = np.array([world.cell(1, 1), world.cell(1, 1)])
+    values_before = population.values.all_values().clone()
+    population.act(cells)
+    assert set(read_q) == {1} and set(read_options) <= {1}
+    after_decision = population.values.all_values()
+    assert torch.equal(after_decision[:n], values_before[:n])  # no backup of member 0's decision
+    population.plan(cells)
+    after_plan = population.values.all_values()
+    assert torch.equal(after_plan[:n], values_before[:n]) and not torch.equal(after_plan[n:], values_before[n:])
+    assert np.isnan(population.members[0].planning_residual) and np.isfinite(population.members[1].planning_residual)
+    walker, planner = population.members
+    walker._now, planner._now = {}, {}
+    q_n = walker.nearest_q(int(cells[0]))
+    assert q_n is not None and torch.equal(q_n, population.nearest_q(cells[:1])[0])
+    assert planner.nearest_q(int(cells[1])) is None

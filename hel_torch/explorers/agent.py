@@ -106,7 +106,8 @@ class ExplorationAgent:
         self.trips = TripSteps()
         self.planning_residual = float("nan")  # largest |TD error| of the last value-iteration sweep
         # What Population.act computed for this step's decision at ``cell``, for all deciding members at once:
-        # Q_int over primitives ("q"), of each available option ("options") and Q_f ("frontier", when stuck).
+        # Q_int over primitives ("q"), of each available option ("options") and Q_f ("frontier", when stuck), or
+        # Q_n ("nearest") alone for a member that walks by it.
         self._now: dict[str, object] = {}
         self.options = OptionSet.from_config(world, config.options, config.planning.gamma, config.model.features)
         # Per-cell sums and counts of the surprise of a replay sample, refreshed every K steps:
@@ -124,6 +125,14 @@ class ExplorationAgent:
     def this_step(self, what: str, cell: int):
         """What :meth:`Population.act` computed for this step's decision at ``cell`` (None if nothing)."""
         return self._now.get(what) if self._now.get("cell") == cell else None
+
+    def nearest_q(self, cell: int) -> torch.Tensor | None:
+        """Q_n(s, a) at one cell, ``[4]``, if the member decides by it (:meth:`Population.walks_nearest`), else None."""
+        if self._now.get("cell") == cell and ("nearest" in self._now or "q" in self._now):
+            return self._now.get("nearest")  # Population.act has found which it reads
+        if not self.population.walks_nearest([self.index])[0]:
+            return None
+        return self.population.nearest_q(np.array([self.index * self.world.n_cells + cell]))[0]
 
     def frontier_q(self, cell: int) -> torch.Tensor:
         """Q_f(s, a) of the frontier plan at one cell, ``[4]`` (:meth:`Population.frontier_q`)."""

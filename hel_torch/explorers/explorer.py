@@ -172,9 +172,8 @@ class GreedyExplorer(RandomExplorer):
         self.reward, self.uses_options = reward, uses_options
 
     def greedy(self, agent: ExplorationAgent, cell: int, options: list[Option]) -> int | Option:
-        # planning.covered_plan=nearest, once every pair is tried: the way to the pair best worth its distance (what
-        # Population.act computed for the members that decide; one whose option ended within its step plans by Q_int)
-        q_nearest = agent.this_step("nearest", cell)
+        # planning.covered_plan=nearest, once every pair is tried: the way to the pair best worth its distance.
+        q_nearest = agent.nearest_q(cell)
         if q_nearest is not None:
             return _walk(agent, q_nearest.numpy())
         if agent.config.planning.stall_frontier and agent.stalled:

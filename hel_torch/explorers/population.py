@@ -152,19 +152,30 @@ class Population:
         now (greedy ones with no option running) is computed for all of them at once."""
         deciding = [b for b, m in enumerate(self.members) if m.explorer.plans and not m.explorer.stack]
         if deciding:
-            self._prepare_decisions(deciding, cells)
-            if self.config.planning.decision_backup:
-                self._back_up_decision_cells(deciding, cells)
+            planning = self._prepare_decisions(deciding, cells)
+            if self.config.planning.decision_backup and planning:
+                self._back_up_decision_cells(planning, cells)
         actions = np.array([member.act(cell) for member, cell in zip(self.members, cells.tolist())], dtype=np.int64)
         for b in deciding:
             self.members[b]._now = {}
         return actions
 
-    def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> None:
+    def _prepare_decisions(self, deciding: list[int], cells: np.ndarray) -> list[int]:
         """What the deciding members' explorers read at their cells (:meth:`ExplorationAgent.this_step`),
         for all of them at once: Q_int over primitives and options, Q_f where the member is stuck
-        (planning.stall_frontier), and for the override the untried pairs of each cell (``options.area_measure``)."""
+        (planning.stall_frontier), and for the override the untried pairs of each cell (``options.area_measure``);
+        a member that walks by Q_n (:meth:`walks_nearest`) reads that alone. Returns the members that read Q_int."""
         n = self.world.n_cells
+        walking = self.walks_nearest(deciding)
+        if walking.any():
+            rows = np.flatnonzero(walking)
+            for row, q_n in zip(rows.tolist(), self.nearest_q(cells[deciding][rows] + np.array(deciding)[rows] * n)):
+                self.members[deciding[row]]._now = {"cell": int(cells[deciding[row]]), "nearest": q_n}
+                if self.config.options.area_measure == "untried":  # the override's areas: none has an untried pair
+                    self.members[deciding[row]]._now["untried_cells"] = np.zeros(n, dtype=np.int64)
+            deciding = [b for b, walks in zip(deciding, walking.tolist()) if not walks]
+            if not deciding:
+                return deciding
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
         q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
@@ -188,11 +199,15 @@ class Population:
             if walking:
                 for row, q_f in zip(walking, self.frontier_q(torch.from_numpy(at[walking]))):
                     members[row]._now["frontier"] = q_f
-        if self.config.planning.covered_plan == "nearest":
-            rows = np.flatnonzero(self.covered(deciding))
-            if len(rows):
-                for row, q_n in zip(rows.tolist(), self.nearest_q(at[rows])):
-                    members[row]._now["nearest"] = q_n
+        return deciding
+
+    def walks_nearest(self, members: list[int] | None = None) -> np.ndarray:
+        """Whether each of ``members`` (default: all) decides by Q_n alone (:meth:`nearest_q`): with
+        ``planning.covered_plan=nearest``, once it has tried every pair. Its Q_int is read no more, so neither
+        its decisions nor its plans compute it (nor the values of its options, nor its frontier plan)."""
+        if self.config.planning.covered_plan != "nearest":
+            return np.zeros(len(self.members) if members is None else len(members), dtype=bool)
+        return self.covered(members)
 
     def _back_up_decision_cells(self, deciding: list[int], cells: np.ndarray) -> None:
         """``planning.decision_backup`` (real-time DP between the plans): V(s) of each deciding member's
@@ -471,7 +486,15 @@ class Population:
         member's options as one linear map of the values (:meth:`_option_map`). ``cells``: where each
         member's robot is (the frontier plan's start, :meth:`plan_frontier`)."""
         p, n = self.config.planning, self.world.n_cells
-        per_member = [member.replay.states() for member in self.members]
+        walking = self.walks_nearest()  # no plan: they decide by Q_n alone
+        per_member = [
+            torch.zeros(0, dtype=torch.int64) if walks else member.replay.states()
+            for member, walks in zip(self.members, walking.tolist())
+        ]
+        for b in np.flatnonzero(walking).tolist():
+            self.members[b].planning_residual = math.nan
+        if walking.all():
+            return
         states = torch.cat([s + b * n for b, s in enumerate(per_member)])  # global cells
         member_of = torch.repeat_interleave(torch.arange(len(self.members)), torch.tensor([len(s) for s in per_member]))
         primitive = self.primitive_q(states, dense=False)
@@ -488,10 +511,12 @@ class Population:
 
         errors = self.values.sweep_errors(states, q_of_values, p.lr, p.iterations)
         largest = torch.zeros(len(self.members)).scatter_reduce(0, member_of, errors, "amax", include_self=False)
-        for member, residual in zip(self.members, largest.tolist()):
-            member.planning_residual = residual
+        for member, residual, walks in zip(self.members, largest.tolist(), walking.tolist()):
+            if not walks:
+                member.planning_residual = residual
         if p.stall_frontier:
-            self.plan_frontier([b for b, member in enumerate(self.members) if member.stalled], per_member, cells)
+            stalled = [b for b, (m, walks) in enumerate(zip(self.members, walking.tolist())) if m.stalled and not walks]
+            self.plan_frontier(stalled, per_member, cells)
 
     def frontier_q(self, cells: torch.Tensor, dense: bool = True):
         """Q_f(s, a) = 1 for a pair it walks to (:meth:`frontier_targets`), else γ Σ_s' Q̂(s'|s, a) V_f(s')
@@ -609,7 +634,9 @@ class Population:
 
         With ``planning.stall_unreachable``, a member whose robot can reach none of them by the moves it has
         seen (V_f = 0 at its cell of ``cells``: the one try of the way back slipped, say) walks instead to the
-        least-tried pairs of the cells that reach none, its robot's among them: the way out must be one of them."""
+        least-tried pairs of the cells that reach none, its robot's among them: the way out must be one of them.
+        With ``planning.stall_border`` (which reads the floor plan) only to the least-tried of the pairs there
+        aimed at a cell outside them, the moves that can lead out."""
         self.frontier_fallback[stalled] = False
         for b in stalled:
             self.members[b].frontier.theta.rows.zero_()
@@ -622,10 +649,19 @@ class Population:
         n = self.world.n_cells
         values = self.frontier.all_values().numpy().reshape(len(self.members), n)
         cut_off = [b for b in stalled if values[b, cells[b]] <= 0.0]
+        neighbours = self.world.neighbours
         for b in cut_off:
             region = (self.visits[b] > 0) & (values[b] <= 0.0)
-            fewest = self.tries[b][region].min()
-            self.frontier_fallback[b] = (self.tries[b] <= fewest) & region[:, None]
+            where = np.repeat(region[:, None], N_ACTIONS, 1)
+            if self.config.planning.stall_border:
+                # Only the moves aimed out of the region (at a grid neighbour outside it) can leave it: with the
+                # whole region's least-tried pairs DeadEnds seed 27 evened out the tries of 339 cells for 7,000
+                # steps before its one way out, tried 3 times and slipped each time, got a 4th.
+                leaving = where & (neighbours >= 0) & ~region[np.maximum(neighbours, 0)]
+                if leaving.any():  # (always, on a connected map whose targets the sweep reached)
+                    where = leaving
+            fewest = self.tries[b][where].min()
+            self.frontier_fallback[b] = (self.tries[b] <= fewest) & where
         self._sweep_frontier(cut_off, per_member)
 
     def _sweep_frontier(self, members: list[int], per_member: list[torch.Tensor]) -> None:
