@@ -189,8 +189,8 @@ class PlanningConfig:
         "has seen (the few tries of the way back all slipped: DeadEnds Surprise-HEL seed 15 stayed out of the room "
         "it started in for 9,500 steps), the plan walks to the least-tried pairs of the cells that reach none, the "
         "robot's among them (one of them is the way out) — with planning.stall_border only those aimed at a cell "
-        "outside them (since session 35: DeadEnds seed 27 evened out the tries of 339 cells for 7,000 steps before "
-        "its one way out got a 4th try); false: the greedy plan decides there (before session 17)",
+        "outside them (since session 35: DeadEnds seed 27 evened out the tries of 339 cells from step 5,524 to "
+        "12k-14k before its one way out got a 4th try); false: the greedy plan decides there (before session 17)",
     )
 
 

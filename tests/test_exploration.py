@@ -1001,7 +1001,8 @@ def test_a_cut_off_explorer_walks_to_the_least_tried_move_out_of_where_it_is(bor
     once; every other pair three times. The least-tried pair of the cells that reach nothing is the bump, which
     cannot lead anywhere; with the floor plan the fallback takes only the pairs aimed at a cell outside those cells,
     the two doorway moves (V_f γ^d to the nearer doorway, by hand, and the stuck robot walks there). Without
-    ``stall_border`` it walks to the bump (DeadEnds seed 27's trap: 7,000 steps of evening out 339 cells' tries)."""
+    ``stall_border`` it walks to the bump (DeadEnds seed 27's trap: from step 5,524 to 12k-14k it evened out the
+    tries of 339 cells)."""
     world = World.from_map("household_2x2", slip=0.0)
     config = TrainConfig(agent="surprise_hel")
     config.planning.stall_border = border

@@ -655,8 +655,8 @@ class Population:
             where = np.repeat(region[:, None], N_ACTIONS, 1)
             if self.config.planning.stall_border:
                 # Only the moves aimed out of the region (at a grid neighbour outside it) can leave it: with the
-                # whole region's least-tried pairs DeadEnds seed 27 evened out the tries of 339 cells for 7,000
-                # steps before its one way out, tried 3 times and slipped each time, got a 4th.
+                # whole region's least-tried pairs DeadEnds seed 27 evened out the tries of 339 cells from step 5,524 to
+                # 12k-14k before its one way out, tried 3 times and slipped each time, got a 4th.
                 leaving = where & (neighbours >= 0) & ~region[np.maximum(neighbours, 0)]
                 if leaving.any():  # (always, on a connected map whose targets the sweep reached)
                     where = leaving
