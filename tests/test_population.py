@@ -526,7 +526,7 @@ def test_a_member_that_walks_to_the_nearest_pair_is_planned_no_more(monkeypatch)
     two, here), and its plans sweep only their values: member 0's V stays as it was (its residual reads NaN: no plan),
     member 1's moves. A covered member whose option ended within its step (no decision prepared) walks by Q_n too."""
     trainers = batch_of_trainers([config("surprise_hel", seed) for seed in (0, 1)], [None, None])
-    take_steps_together(trainers, 60)
+    take_steps_together(trainers, 300)  # options learned (options.every = 150 here)
     population = trainers[0].agent.population
     world, n = population.world, population.world.n_cells
     population.visits[0], population.tries[0] = 1, 1  # member 0 has tried every pair (by hand)
@@ -534,8 +534,12 @@ def test_a_member_that_walks_to_the_nearest_pair_is_planned_no_more(monkeypatch)
     population.seen_cells[pairs], population.seen_counts[pairs] = -1, 0
     population.seen_cells[pairs, 0], population.seen_counts[pairs, 0] = world.move.reshape(-1), 1
     assert population.walks_nearest().tolist() == [True, False]
-    read_q, read_options = [], []
-    primitive_q, option_values_now = Population.primitive_q, Population.option_values_now
+    read_q, read_options, walked = [], [], []
+    primitive_q, option_values_now, nearest_q = (
+        Population.primitive_q,
+        Population.option_values_now,
+        Population.nearest_q,
+    )
 
     def spied_q(self, cells, dense=True):
         read_q.extend(np.unique(cells.numpy() // n).tolist())
@@ -545,19 +549,28 @@ def test_a_member_that_walks_to_the_nearest_pair_is_planned_no_more(monkeypatch)
         read_options.extend(members)
         return option_values_now(self, members, cells)
 
+    def spied_walk(self, cells):
+        walked.extend((np.asarray(cells) // n).tolist())
+        return nearest_q(self, cells)
+
     monkeypatch.setattr(Population, "primitive_q", spied_q)
     monkeypatch.setattr(Population, "option_values_now", spied_options)
+    monkeypatch.setattr(Population, "nearest_q", spied_walk)
     population.members[1].options.discover_all()
     population.update_options()
-    cells = np.array([world.cell(1, 1), world.cell(1, 1)])
+    cell = next(c for c in range(n) if population.members[1].available_options(c))  # member 1 weighs options there
+    cells = np.array([cell, cell])
     values_before = population.values.all_values().clone()
     population.act(cells)
-    assert set(read_q) == {1} and set(read_options) <= {1}
+    assert set(read_q) == {1} and read_options == [1] and walked == [0]
     after_decision = population.values.all_values()
     assert torch.equal(after_decision[:n], values_before[:n])  # no backup of member 0's decision
+    with torch.no_grad():
+        population.values.theta.rows.zero_()  # both members' V from 0: a plan moves the values it sweeps
+    zeroed = population.values.all_values().clone()
     population.plan(cells)
     after_plan = population.values.all_values()
-    assert torch.equal(after_plan[:n], values_before[:n]) and not torch.equal(after_plan[n:], values_before[n:])
+    assert torch.equal(after_plan[:n], zeroed[:n]) and not torch.equal(after_plan[n:], zeroed[n:])
     assert np.isnan(population.members[0].planning_residual) and np.isfinite(population.members[1].planning_residual)
     walker, planner = population.members
     walker._now, planner._now = {}, {}

@@ -128,8 +128,8 @@ class ExplorationAgent:
 
     def nearest_q(self, cell: int) -> torch.Tensor | None:
         """Q_n(s, a) at one cell, ``[4]``, if the member decides by it (:meth:`Population.walks_nearest`), else None."""
-        if self._now.get("cell") == cell and ("nearest" in self._now or "q" in self._now):
-            return self._now.get("nearest")  # Population.act has found which it reads
+        if self._now.get("cell") == cell:
+            return self._now.get("nearest")  # Population.act prepared this decision and found which it reads
         if not self.population.walks_nearest([self.index])[0]:
             return None
         return self.population.nearest_q(np.array([self.index * self.world.n_cells + cell]))[0]

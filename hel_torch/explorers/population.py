@@ -166,25 +166,24 @@ class Population:
         (planning.stall_frontier), and for the override the untried pairs of each cell (``options.area_measure``);
         a member that walks by Q_n (:meth:`walks_nearest`) reads that alone. Returns the members that read Q_int."""
         n = self.world.n_cells
-        walking = self.walks_nearest(deciding)
-        if walking.any():
-            rows = np.flatnonzero(walking)
-            for row, q_n in zip(rows.tolist(), self.nearest_q(cells[deciding][rows] + np.array(deciding)[rows] * n)):
-                self.members[deciding[row]]._now = {"cell": int(cells[deciding[row]]), "nearest": q_n}
-                if self.config.options.area_measure == "untried":  # the override's areas: none has an untried pair
-                    self.members[deciding[row]]._now["untried_cells"] = np.zeros(n, dtype=np.int64)
-            deciding = [b for b, walks in zip(deciding, walking.tolist()) if not walks]
+        for b in deciding:
+            self.members[b]._now = {"cell": int(cells[b])}
+        if self.members[deciding[0]].explorer.measures_areas and self.config.options.area_measure == "untried":
+            for b, untried in zip(deciding, self.untried_by_cell(deciding)):  # for the override's areas
+                self.members[b]._now["untried_cells"] = untried
+        walks = self.walks_nearest(deciding).tolist()
+        walkers = [b for b, walking in zip(deciding, walks) if walking]
+        if walkers:
+            for b, q_n in zip(walkers, self.nearest_q(cells[walkers] + np.array(walkers) * n)):
+                self.members[b]._now["nearest"] = q_n
+            deciding = [b for b, walking in zip(deciding, walks) if not walking]
             if not deciding:
                 return deciding
         members = [self.members[b] for b in deciding]
         at = cells[deciding] + np.array(deciding) * n
         q = self.primitive_q(torch.from_numpy(at))(self.values.all_values())
-        for row, (member, cell) in enumerate(zip(members, cells[deciding].tolist())):
-            member._now = {"cell": cell, "q": q[row]}
-        if members[0].explorer.measures_areas and self.config.options.area_measure == "untried":
-            untried = self.untried_by_cell(deciding)  # for the override's areas
-            for row, member in enumerate(members):
-                member._now["untried_cells"] = untried[row]
+        for member, q_here in zip(members, q):
+            member._now["q"] = q_here
         with_options = [b for b in deciding if self.members[b].weighs_options]
         for b, values in zip(with_options, self.option_values_now(with_options, cells[with_options])):
             self.members[b]._now["options"] = values
