@@ -1030,6 +1030,7 @@ def test_a_cut_off_explorer_walks_to_the_least_tried_move_out_of_where_it_is(bor
     outside = world.cell_room != room
     outside[[c for c, _ in cut]] = True  # the doorways reach nothing either
     population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([bump_cell]))
+    assert agent.cut_off_plans == 1  # explore/cut_off_plans: this plan found the robot shut in
     values = population.frontier.all_values().numpy()
     chosen = [tuple(pair) for pair in np.argwhere(population.frontier_fallback[0]).tolist()]
     targets = sorted({c for c, _ in cut}) if border else [bump_cell]
@@ -1056,6 +1057,7 @@ def test_a_stalled_explorer_walks_to_the_nearest_untried_pair(explorer):
     agent.tries[cells, actions] = 1
     agent.visits[:] = 1
     population.plan_frontier([0], [torch.arange(world.n_cells)], np.array([target]))
+    assert agent.cut_off_plans == 0  # the robot's cell reaches the target: no fallback
     distance = walking_distance(world, target)
     np.testing.assert_allclose(population.frontier.all_values().numpy(), gamma**distance, rtol=1e-4)
     start = int(np.argmax(distance))

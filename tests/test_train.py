@@ -136,6 +136,7 @@ def test_hparams_and_dashboard_layout_are_in_the_events(smoke_run):
     exploration = next(c for c in layout.category if c.title == "Exploration")
     charts = {chart.title: list(chart.multiline.tag) for chart in exploration.chart}
     assert charts["untried state-action pairs"] == ["^explore/untried_pairs$"]
+    assert charts["frontier plans that found the robot cut off"] == ["^explore/cut_off_plans$"]
     assert charts["steps in options stopped by the cap"] == ["^options/capped_steps$"]
     assert charts["executions re-planned as they overran"] == ["^options/replans$"]
     assert charts["steps in option executions (all, the override's)"] == ["^options/steps$", "^options/override_steps$"]
@@ -153,7 +154,7 @@ def test_surprise_hel_logs_options(tmp_path):
     assert counts == sorted(counts) and counts[-1] >= 1
     totals = {"options/count", "options/capped_steps", "options/replans", "options/steps", "options/first_tries"}
     totals |= {"options/override_steps", "options/override_first_tries"}
-    assert totals <= scalar_tags and "explore/untried_pairs" in scalar_tags
+    assert totals <= scalar_tags and {"explore/untried_pairs", "explore/cut_off_plans"} <= scalar_tags
     steps = [e.value for e in acc.Scalars("options/steps")]
     override = [e.value for e in acc.Scalars("options/override_steps")]
     assert steps == sorted(steps) and 0 < steps[-1] <= acc.Scalars("options/steps")[-1].step

@@ -200,6 +200,7 @@ DASHBOARD = {
         "mean intrinsic reward": ["Multiline", ["^intrinsic/reward_mean$"]],
         "options": ["Multiline", ["^options/count$"]],
         "untried state-action pairs": ["Multiline", ["^explore/untried_pairs$"]],
+        "frontier plans that found the robot cut off": ["Multiline", ["^explore/cut_off_plans$"]],
         "steps in options stopped by the cap": ["Multiline", ["^options/capped_steps$"]],
         "executions re-planned as they overran": ["Multiline", ["^options/replans$"]],
         "steps in option executions (all, the override's)": [
@@ -330,6 +331,8 @@ class Trainer:
         if r_int is not None:  # the exploration reward: r_int, or a baseline's bonus
             metrics["intrinsic/reward_mean"] = float(r_int.mean())
             metrics["intrinsic/reward_min"] = float(r_int.min())
+        if self.agent.explorer.plans and self.config.planning.stall_frontier:
+            metrics["explore/cut_off_plans"] = float(self.agent.cut_off_plans)
         if not math.isnan(self.agent.planning_residual):  # NaN until the first re-plan
             metrics["planning/residual"] = self.agent.planning_residual
         if self.agent.uses_options:

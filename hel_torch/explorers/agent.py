@@ -117,6 +117,17 @@ class ExplorationAgent:
         self.unknown_surprise = math.log(n)  # an area with no replayed transition: the untrained model's
 
     @property
+    def cut_off_plans(self) -> int:
+        """Frontier plans (planning.stall_frontier) that found the robot cut off from every pair they walk to, so
+        that planning.stall_unreachable's fallback chose where to go: how often the run was shut in a part of its
+        world by the moves it had seen."""
+        return int(self.population.cut_off_plans[self.index])
+
+    @cut_off_plans.setter
+    def cut_off_plans(self, value: int) -> None:
+        self.population.cut_off_plans[self.index] = value
+
+    @property
     def stalled(self) -> bool:
         """Stuck: ``options.stall_steps`` steps without a pair tried for the first time (0: never)."""
         stall = self.config.options.stall_steps
@@ -309,6 +320,7 @@ class ExplorationAgent:
             "steps": self.steps,
             "last_first_try": self.last_first_try,
             "capped_steps": self.capped_steps,
+            "cut_off_plans": self.cut_off_plans,
             "replans": self.replans,
             "trips": asdict(self.trips),
             "planning_residual": self.planning_residual,
@@ -337,6 +349,7 @@ class ExplorationAgent:
         self.steps = int(state["steps"])
         self.last_first_try = int(state.get("last_first_try", self.steps))  # older checkpoints: from now on
         self.capped_steps = int(state.get("capped_steps", 0))
+        self.cut_off_plans = int(state.get("cut_off_plans", 0))  # older checkpoints: counted from now on
         self.replans = int(state.get("replans", 0))
         self.trips = TripSteps(**state.get("trips", {}))  # older checkpoints: counted from now on
         self.planning_residual = float(state["planning_residual"])

@@ -58,6 +58,8 @@ class Population:
         # The pairs a stuck member's frontier plan walks to where it can reach none of its targets
         # (planning.stall_unreachable), set at its plans.
         self.frontier_fallback = np.zeros((b, n, N_ACTIONS), dtype=bool)
+        # How many of each member's frontier plans found its robot cut off from every target (the fallback's plans).
+        self.cut_off_plans = np.zeros(b, dtype=np.int64)
         # planning.covered_plan=nearest: γ^d(s, c), d the fewest moves each member's experience knows from s to c
         # (built when first needed, and again after the member saw a move it did not know; not checkpointed: the
         # seen next states it is built from are).
@@ -648,6 +650,7 @@ class Population:
         n = self.world.n_cells
         values = self.frontier.all_values().numpy().reshape(len(self.members), n)
         cut_off = [b for b in stalled if values[b, cells[b]] <= 0.0]
+        self.cut_off_plans[cut_off] += 1
         neighbours = self.world.neighbours
         for b in cut_off:
             region = (self.visits[b] > 0) & (values[b] <= 0.0)
