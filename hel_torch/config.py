@@ -138,6 +138,16 @@ class PlanningConfig:
         "session 35 its Q_int, option values, decision backup and plans are computed no more (planning/residual stops "
         "being logged). values: the plan of Alg. 2 (Q_int: a route's discounted sum of r_int), sessions 23-33",
     )
+    walk_gamma: float | None = field_range(
+        None,
+        gt=0.0,
+        lt=1.0,
+        help="the discount of the late walk's distances (planning.covered_plan=nearest; our addition): Q_n and V_n "
+        "weigh a pair d moves away by walk_gamma^d; null (default): planning.gamma. Surprise-HEL, household 10x10, 25 "
+        "seeds paired against null (0.99), KL: 0.9 +0.016 at 13k-14k (clear at 12k-17k), 0.97 +0.004 at 12k-13k "
+        "(clear) and level after, 0.995 and 0.999 +0.002-0.003 at 12k (clear) and level after: the walk's reach at "
+        "gamma is the best of these",
+    )
     decision_backup: bool = field_range(
         True,
         help="at each decision the value of the robot's cell is backed up, V(s) <- max over its choices of Q_int with "

@@ -451,15 +451,21 @@ def test_a_killed_batch_resumes_exactly_even_with_its_members_at_different_steps
     assert starts == {runs[0].name: 200, runs[1].name: 0, runs[2].name: 200}
 
 
-def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance():
+@pytest.mark.parametrize("walk_gamma", [None, 0.9])
+def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance(walk_gamma):
     """planning.covered_plan=nearest by hand: a member that has tried every pair of FourRooms, each seen to go only
     where the world's move goes, with r at the floor everywhere but one pair (0.5): its discounts are γ^d, d the
     fewest moves between cells (breadth-first on world.move), Q_n(s, a) is γ^(1 + d(s', target)) · 0.5 for the
     cell s' a move leads to, the greedy choice steps along a shortest way from every cell, and once the pair is
-    tried its pull is gone at once (Q_n reads r of now)."""
-    trainers = batch_of_trainers([config("surprise", 0, "planning.covered_plan=nearest")], [None])
+    tried its pull is gone at once (Q_n reads r of now). γ is planning.walk_gamma where set (0.9), else γ = 0.99."""
+    setting = "null" if walk_gamma is None else walk_gamma
+    trainers = batch_of_trainers(
+        [config("surprise", 0, "planning.covered_plan=nearest", f"planning.walk_gamma={setting}")], [None]
+    )
     population = trainers[0].agent.population
-    world, gamma, floor = population.world, population.config.planning.gamma, population.config.intrinsic.floor
+    world, floor = population.world, population.config.intrinsic.floor
+    gamma = 0.99 if walk_gamma is None else walk_gamma  # by hand: planning.gamma is 0.99
+    assert population.config.planning.gamma == 0.99
     n = world.n_cells
     population.visits[:], population.tries[:] = 1, 1
     population.seen_cells[:], population.seen_counts[:] = -1, 0

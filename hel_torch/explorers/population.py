@@ -553,8 +553,9 @@ class Population:
         """``planning.covered_plan=nearest`` at global cells, ``[B, 4]``: Q_n(s, a) = max(r(s, a), γ Σ_s' Q̂(s'|s, a)
         V_n(s')), V_n(x) = max_c γ^d(x, c) max_a r(c, a), Q̂ the frequencies of the member's experience and d the
         fewest moves its experience knows from x to c (:meth:`move_discounts`): try the pair here, or walk on to the
-        pair best worth its distance. Read with r of now, so a pair just tried loses its pull at once."""
-        n, gamma = self.world.n_cells, self.config.planning.gamma
+        pair best worth its distance. Read with r of now, so a pair just tried loses its pull at once. γ here is
+        :attr:`walk_gamma` (``planning.walk_gamma``, by default γ)."""
+        n, gamma = self.world.n_cells, self.walk_gamma
         at, weight = self._experience_successors(torch.from_numpy(cells))  # [B, 4, K]
         best = self.pair_rewards().amax(2).numpy()  # [members, n]: the best pair of each cell
         onward = np.zeros(at.shape, dtype=np.float32)
@@ -565,10 +566,16 @@ class Population:
         rewards = self.rewards_at(torch.from_numpy(cells)).float()
         return torch.maximum(rewards, gamma * (weight * torch.from_numpy(onward)).sum(-1))
 
+    @property
+    def walk_gamma(self) -> float:
+        """The discount of the late walk's distances (``planning.walk_gamma``, by default γ)."""
+        p = self.config.planning
+        return p.gamma if p.walk_gamma is None else p.walk_gamma
+
     def move_discounts(self, b: int) -> np.ndarray:
-        """γ^d(x, c) for member ``b``, ``[n, n]`` float32: d the fewest moves from x to c over the next states its
-        experience has shown (0 where it knows no way), built again only after a cell showed a move it had not
-        (:meth:`_forget_discounts`)."""
+        """γ_n^d(x, c) for member ``b`` (γ_n: :attr:`walk_gamma`), ``[n, n]`` float32: d the fewest moves from x to c
+        over the next states its experience has shown (0 where it knows no way), built again only after a cell showed
+        a move it had not (:meth:`_forget_discounts`)."""
         if self.discounts[b] is None:
             n = self.world.n_cells
             pairs = slice(b * n * N_ACTIONS, (b + 1) * n * N_ACTIONS)
@@ -577,7 +584,7 @@ class Population:
             edge = (nexts >= 0) & (nexts != start)
             graph = csr_matrix((np.ones(int(edge.sum())), (start[edge], nexts[edge])), shape=(n, n))
             steps = shortest_path(graph, directed=True, unweighted=True)
-            self.discounts[b] = np.where(np.isfinite(steps), self.config.planning.gamma**steps, 0.0).astype(np.float32)
+            self.discounts[b] = np.where(np.isfinite(steps), self.walk_gamma**steps, 0.0).astype(np.float32)
         return self.discounts[b]
 
     def _nowhere_to_walk(self, members: list[int]) -> list[bool]:
