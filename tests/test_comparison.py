@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hel_torch.experiments import comparison
-from hel_torch.experiments.analysis import ACCURACY, KL, VISITED, Run, Series
+from hel_torch.experiments.analysis import ACCURACY, KL, KL_UNSEEN, VISITED, Run, Series
 
 STEPS = np.array([0, 1000, 2000, 3000, 4000])
 CEILING = 0.6
@@ -91,6 +91,17 @@ def test_paired_differences_seed_by_seed(runs):
     text = comparison.paired_markdown(list(paired.values()))
     assert "| Surprise-HEL − count | 2 | 0 | -1.000 [-1.000, -1.000] (1,000) |" in text
     assert "| 1,000–2,000, 4,000 | — |" in text
+    assert KL_UNSEEN not in {metric for metric, _ in paired}  # these runs do not log it: no comparison
+
+
+def test_paired_differences_split_the_kl_where_runs_log_its_unseen_part(runs):
+    """model/kl_unseen (one-hot models) is paired too, by default, beside KL itself: where the KL sits."""
+    for r in runs:
+        r.scalars[KL_UNSEEN] = Series(STEPS, 0.9 * r.scalars[KL].values)
+    paired = {(d.metric, d.second[1]): d for d in comparison.paired_differences(runs, n_resamples=999)}
+    unseen = paired[KL_UNSEEN, "count"]
+    np.testing.assert_allclose(unseen.mean, 0.9 * paired[KL, "count"].mean)
+    assert "## KL(Q‖P) on next states never shown, FourRooms-v0" in comparison.paired_markdown([unseen])
 
 
 def test_paired_differences_of_an_explorers_settings(runs):

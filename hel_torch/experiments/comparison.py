@@ -9,7 +9,9 @@ run, and accuracy rewards over-confidence; what is read here instead:
 * :func:`paired_differences`: the same differences seed by seed, at every logged step: Surprise-HEL − each
   explorer over the seeds both ran, and each setting of an explorer against its others (runs of one world that
   differ in a setting are its variants, ``FourRooms-v0 [model.lr=0.5]``), with the bootstrap interval of the
-  mean difference (pairs resampled) and the steps at which it is clear of 0. Pairs share a seed, so they share the
+  mean difference (pairs resampled) and the steps at which it is clear of 0; in ``model/kl_unseen`` too where the runs
+  log it (one-hot models), so a KL gap reads as next states never shown or as the error on the ones shown. Pairs
+  share a seed, so they share the
   world's draws until their paths part; a variant's runs are often the base's to the bit for thousands of steps,
   and a pair's difference is then exactly 0 (counted: ``equal``), which the two-sample interval cannot see;
 * :func:`steps_to_limit`: for each explorer the first logged step at which its mean curve reaches
@@ -38,6 +40,7 @@ from hel_torch.experiments.analysis import (
     CONFIDENCE,
     HEL,
     KL,
+    KL_UNSEEN,
     METRIC_LABELS,
     RESAMPLES,
     VISITED,
@@ -59,6 +62,8 @@ from hel_torch.experiments.analysis.stats import random_stream  # the bands' ran
 ORACLE = "oracle"
 CEILING = "model/accuracy_ceiling"
 GAIN_METRICS = (ACCURACY, VISITED, KL)
+# Seed by seed also where the KL sits: on next states never shown (late in a run nearly all of it) or on the rest.
+PAIRED_METRICS = (*GAIN_METRICS, KL_UNSEEN)
 CEILING_SHARE = 0.95  # "95% of the ceiling accuracy"
 KL_LEVEL_AT = 0.25  # the KL level: the oracle's mean KL at this fraction of the run
 
@@ -314,7 +319,7 @@ def _paired(
 
 def paired_differences(
     runs: Sequence[Run],
-    metrics: Sequence[str] = GAIN_METRICS,
+    metrics: Sequence[str] = PAIRED_METRICS,
     *,
     confidence: float = CONFIDENCE,
     n_resamples: int = RESAMPLES,
@@ -325,6 +330,8 @@ def paired_differences(
     docstring); seeds with a run on one side only are left out, and a comparison without a shared seed too."""
     out = []
     for metric in metrics:
+        if metric == KL_UNSEEN and not any(KL_UNSEEN in run.scalars for run in runs):
+            continue  # only one-hot models log it
         groups = curve_groups(runs, metric, skip_missing=True)
         keys = sorted(groups, key=lambda key: (domain_sort_key(key[0]), explorer_sort_key(key[1])))
         pairs = [((d, HEL), (d, e)) for d, e in keys if e != HEL and (d, HEL) in groups]
@@ -396,7 +403,7 @@ def paired_markdown(
         mine = [d for d in differences if d.metric == metric]
         for world in sorted({base_domain(d.first[0]) for d in mine}, key=domain_sort_key):
             group = [d for d in mine if base_domain(d.first[0]) == world]
-            scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric == KL else 1)
+            scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric in (KL, KL_UNSEEN) else 1)
             lines += ["", f"## {METRIC_LABELS[metric]}, {domain_label(world)}", ""]
             lines += [
                 "| first − second | seeds | equal | at ¼ | at ½ | at the end | clearly better | clearly worse |",

@@ -21,7 +21,8 @@ map, are another domain: ``FourRooms-v0 [env.slip=0.1]``, never averaged togethe
   (see :mod:`hel_torch.experiments.comparison`);
 * ``paired_differences.md`` and ``.csv`` — the same differences seed by seed at every logged step: Surprise-HEL −
   each explorer, and each setting of an explorer against its others (the runs of a world that differ in a setting),
-  over the seeds both ran, with intervals and the steps at which the difference is clear of 0;
+  over the seeds both ran, with intervals and the steps at which the difference is clear of 0 (for one-hot runs
+  also in ``model/kl_unseen``, the part of KL on next states a pair never showed: where a KL gap sits);
 * ``where_the_steps_went.md`` — for explorers with options (runs that log ``options/steps``): the share of the steps
   their executions took, the override's part, and the pairs first tried per 1,000 steps inside them and outside.
 

@@ -37,12 +37,15 @@ LOSS, ACCURACY, KL, VISITED, OPTIONS = (
     "explore/visited_states",
     "options/count",
 )
+# The part of KL on next states a pair has never shown (one-hot models), where late in a run most of KL sits.
+KL_UNSEEN = "model/kl_unseen"
 FIGURE4_METRICS = (LOSS, ACCURACY, VISITED)  # the rows of Figure 4: (a, b) loss, (c, d) accuracy, (e, f) visits
 EXTRA_METRICS = (KL, OPTIONS)  # measured too (SPEC "What is measured"), not in the paper's figure
 METRIC_LABELS = {
     LOSS: "model loss",
     ACCURACY: "model accuracy",
     KL: "KL(Q‖P)",
+    KL_UNSEEN: "KL(Q‖P) on next states never shown",
     VISITED: "visited states",
     OPTIONS: "options discovered",
 }
