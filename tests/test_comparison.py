@@ -101,6 +101,7 @@ def test_paired_differences_split_the_kl_where_runs_log_its_unseen_part(runs):
     paired = {(d.metric, d.second[1]): d for d in comparison.paired_differences(runs, n_resamples=999)}
     unseen = paired[KL_UNSEEN, "count"]
     np.testing.assert_allclose(unseen.mean, 0.9 * paired[KL, "count"].mean)
+    assert unseen.clear_steps(better=True).tolist() == [1000, 2000, 3000, 4000]  # lower is better, as for KL
     assert "## KL(Q‖P) on next states never shown, FourRooms-v0" in comparison.paired_markdown([unseen])
 
 

@@ -291,7 +291,7 @@ class PairedDifference:
     def clear_steps(self, better: bool) -> np.ndarray:
         """The steps at which ``first`` is clearly better (``better``) or clearly worse than ``second``: the interval
         excludes 0 on that side (KL: lower is better)."""
-        lower_is_better = self.metric == KL
+        lower_is_better = self.metric in (KL, KL_UNSEEN)
         ahead = self.high < 0 if lower_is_better == better else self.low > 0
         return self.steps[ahead]
 
