@@ -11,9 +11,9 @@ run, and accuracy rewards over-confidence; what is read here instead:
   differ in a setting are its variants, ``FourRooms-v0 [model.lr=0.5]``), with the bootstrap interval of the
   mean difference (pairs resampled) and the steps at which it is clear of 0; in ``model/kl_unseen`` too where the runs
   log it (one-hot models), so a KL gap reads as next states never shown or as the error on the ones shown. Pairs
-  share a seed, so they share the
-  world's draws until their paths part; a variant's runs are often the base's to the bit for thousands of steps,
-  and a pair's difference is then exactly 0 (counted: ``equal``), which the two-sample interval cannot see;
+  share a seed, so they share the world's draws until their paths part; a variant's runs are often the base's to the
+  bit for thousands of steps, and a pair's difference is then exactly 0 (counted: ``equal``), which the two-sample
+  interval cannot see;
 * :func:`steps_to_limit`: for each explorer the first logged step at which its mean curve reaches
   95% of the ceiling accuracy (the true model's accuracy on the evaluation set,
   ``model/accuracy_ceiling``) and the step at which its mean KL falls to a level, each as a ratio to

@@ -331,7 +331,8 @@ class Trainer:
         if r_int is not None:  # the exploration reward: r_int, or a baseline's bonus
             metrics["intrinsic/reward_mean"] = float(r_int.mean())
             metrics["intrinsic/reward_min"] = float(r_int.min())
-        if self.agent.explorer.plans and self.config.planning.stall_frontier:
+        p = self.config.planning
+        if self.agent.explorer.plans and p.stall_frontier and p.stall_unreachable:  # where the fallback can act
             metrics["explore/cut_off_plans"] = float(self.agent.cut_off_plans)
         if not math.isnan(self.agent.planning_residual):  # NaN until the first re-plan
             metrics["planning/residual"] = self.agent.planning_residual
