@@ -380,6 +380,21 @@ def test_a_members_checkpoint_holds_its_own_rows_only(tmp_path):
     assert member < 1.2 * single
 
 
+def test_a_members_cut_off_plans_go_through_its_checkpoint_to_its_own_row():
+    """explore/cut_off_plans is a population array read per member: a member's checkpoint holds its own count and
+    loading it sets that member's row alone (and an older checkpoint without it reads 0)."""
+    source = batch_of_trainers([config("surprise", seed) for seed in (0, 1)], [None, None])
+    source[0].agent.population.cut_off_plans[:] = [2, 5]
+    state = source[1].agent.state_dict()
+    target = batch_of_trainers([config("surprise", seed) for seed in (0, 1)], [None, None])
+    target[0].agent.load_state_dict(state)
+    assert target[0].agent.population.cut_off_plans.tolist() == [5, 0]
+    del state["cut_off_plans"]
+    target[1].agent.population.cut_off_plans[1] = 7
+    target[1].agent.load_state_dict(state)
+    assert target[1].agent.cut_off_plans == 0 and target[0].agent.cut_off_plans == 5
+
+
 def test_a_population_refuses_runs_of_different_methods_in_one_line():
     with pytest.raises(ValueError, match=r"differ in model\.lr .*only seed and run\.\* may"):
         batch_of_trainers([config("surprise", 0), config("surprise", 1, "model.lr=0.5")], [None, None])

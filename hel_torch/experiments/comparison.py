@@ -64,6 +64,7 @@ CEILING = "model/accuracy_ceiling"
 GAIN_METRICS = (ACCURACY, VISITED, KL)
 # Seed by seed also where the KL sits: on next states never shown (late in a run nearly all of it) or on the rest.
 PAIRED_METRICS = (*GAIN_METRICS, KL_UNSEEN)
+NATS = (KL, KL_UNSEEN)  # the metrics in nats, where lower is better (3 decimals in the tables)
 CEILING_SHARE = 0.95  # "95% of the ceiling accuracy"
 KL_LEVEL_AT = 0.25  # the KL level: the oracle's mean KL at this fraction of the run
 
@@ -254,7 +255,7 @@ def gains_markdown(gains: Sequence[Gain], *, confidence: float = CONFIDENCE) -> 
             group = [g for g in gains if g.metric == metric and g.domain == domain]
             steps = sorted({g.step for g in group})
             scale = 100.0 if metric == ACCURACY else 1.0
-            digits = 3 if metric == KL else 1
+            digits = 3 if metric in NATS else 1
             lines += ["", f"## {METRIC_LABELS[metric]}, {domain_label(domain)}", ""]
             lines.append("| Surprise-HEL − | " + " | ".join(f"step {s:,}" for s in steps) + " |")
             lines.append("|---|" + "---|" * len(steps))
@@ -291,7 +292,7 @@ class PairedDifference:
     def clear_steps(self, better: bool) -> np.ndarray:
         """The steps at which ``first`` is clearly better (``better``) or clearly worse than ``second``: the interval
         excludes 0 on that side (KL: lower is better)."""
-        lower_is_better = self.metric in (KL, KL_UNSEEN)
+        lower_is_better = self.metric in NATS
         ahead = self.high < 0 if lower_is_better == better else self.low > 0
         return self.steps[ahead]
 
@@ -403,7 +404,7 @@ def paired_markdown(
         mine = [d for d in differences if d.metric == metric]
         for world in sorted({base_domain(d.first[0]) for d in mine}, key=domain_sort_key):
             group = [d for d in mine if base_domain(d.first[0]) == world]
-            scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric in (KL, KL_UNSEEN) else 1)
+            scale, digits = (100.0, 1) if metric == ACCURACY else (1.0, 3 if metric in NATS else 1)
             lines += ["", f"## {METRIC_LABELS[metric]}, {domain_label(world)}", ""]
             lines += [
                 "| first − second | seeds | equal | at ¼ | at ½ | at the end | clearly better | clearly worse |",
