@@ -14,9 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
+from hel_torch.envs.world import N_ACTIONS
 from hel_torch.experiments.sweep import SweepConfig, batches, execute, plan_runs
 from hel_torch.experiments.train import Trainer, batch_of_trainers, take_steps_together
 from hel_torch.explorers.agent import ExplorationAgent
@@ -511,9 +514,37 @@ def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance(walk_gamma):
     population.count_seen(0, np.array([far]), np.array([step]), np.array([far]))  # a bump: no new way either
     assert population.discounts[0] is not None
     population.count_seen(0, np.array([far]), np.array([step]), np.array([target]))  # a way it did not know
-    assert population.discounts[0] is None and population.move_discounts(0)[far, target] == pytest.approx(gamma)
+    assert population.new_moves[0] == [(far, target)] and population.move_discounts(0)[far, target] == pytest.approx(gamma)
     assert float(population.reward.every_pair()[target, action]) < 0.5
     assert float(population.nearest_q(np.array([after])).max()) < 0.5 * gamma**2 * 0.01
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.data())
+def test_the_walks_discounts_kept_up_move_by_move_are_those_of_a_new_search(data):
+    """Population.move_discounts brought up to date with each move a member shows after they were built equals, to
+    the bit, a breadth-first search over every move shown, for any moves in any order: a few known first (each cell's
+    own move out, a chain with ways unknown between its parts), then moves to any cell (slips, one-way shortcuts)."""
+    trainers = batch_of_trainers([config("surprise", 0, "planning.covered_plan=nearest")], [None])
+    population = trainers[0].agent.population
+    world, n = population.world, population.world.n_cells
+    population.seen_cells[:], population.seen_counts[:] = -1, 0
+    cell = st.integers(0, n - 1)
+    first = data.draw(st.lists(st.tuples(cell, st.integers(0, N_ACTIONS - 1)), min_size=1, max_size=60))
+    for s, a in first:
+        population.count_seen(0, np.array([s]), np.array([a]), np.array([world.move[s, a]]))
+    population.move_discounts(0)  # built by a search
+    move = st.tuples(cell, st.integers(0, N_ACTIONS - 1), cell).filter(lambda m: m[0] != m[2])
+    later = data.draw(st.lists(move, min_size=1, max_size=30))
+    for s, a, to in later:
+        population.count_seen(0, np.array([s]), np.array([a]), np.array([to]))
+        if data.draw(st.booleans()):  # read between moves, or after several
+            population.move_discounts(0)
+    kept_up, steps = population.move_discounts(0).copy(), population.move_steps[0].copy()
+    population.discounts[0] = None
+    np.testing.assert_array_equal(population.move_discounts(0), kept_up)
+    np.testing.assert_array_equal(population.move_steps[0], steps)
+    assert (kept_up > 0).sum() > n  # some ways are known
 
 
 def test_each_member_walks_to_its_own_nearest_pair(monkeypatch):

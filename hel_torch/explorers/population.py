@@ -61,9 +61,13 @@ class Population:
         # How many of each member's frontier plans found its robot cut off from every target (the fallback's plans).
         self.cut_off_plans = np.zeros(b, dtype=np.int64)
         # planning.covered_plan=nearest: γ^d(s, c), d the fewest moves each member's experience knows from s to c
-        # (built when first needed, and again after the member saw a move it did not know; not checkpointed: the
-        # seen next states it is built from are).
+        # (built when first needed from the seen next states, then kept up to date move by move: :meth:`move_discounts`;
+        # not checkpointed: the seen next states it is built from are), and d itself (n where it knows no way).
         self.discounts: list[np.ndarray | None] = [None] * b
+        self.move_steps: list[np.ndarray | None] = [None] * b
+        self.new_moves: list[list[tuple[int, int]]] = [[] for _ in range(b)]  # moves seen since, not yet in d
+        # γ_n^k for k = 0 .. n − 1 as float32 (computed in float64), and 0 at k = n (no way known).
+        self.gamma_powers = np.append(self.walk_gamma ** np.arange(n, dtype=np.float64), 0.0).astype(np.float32)
         self.visits = np.zeros((b, n), dtype=np.int64)
         self.tries = np.zeros((b, n, N_ACTIONS), dtype=np.int64)
         self.replay = ReplayTable(config.replay.capacity, [c.seed + 1 for c in configs])  # every member's replay
@@ -422,19 +426,19 @@ class Population:
             return self._see(pairs, next_cells)
         slot = np.where(known, match.argmax(1), (rows < 0).argmax(1))
         if self.config.planning.covered_plan == "nearest" and not known.all():
-            self._forget_discounts(pairs[~known], next_cells[~known])
+            self._note_new_moves(pairs[~known], next_cells[~known])
         self.seen_cells[pairs, slot] = next_cells
         self.seen_counts[pairs, slot] += 1
 
-    def _forget_discounts(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
-        """Before global ``pairs`` first show ``next_cells``: a member with :meth:`move_discounts` built forgets them
-        where that is a move its cell had not shown (a bump, or a cell another action of it reaches, is no new way)."""
+    def _note_new_moves(self, pairs: np.ndarray, next_cells: np.ndarray) -> None:
+        """Before global ``pairs`` first show ``next_cells``: a member with :meth:`move_discounts` built notes each
+        that is a move its cell had not shown (a bump, or a cell another action of it reaches, is no new way)."""
         n = self.world.n_cells
         for pair, next_cell in zip(pairs.tolist(), next_cells.tolist()):
             b, cell = pair // (n * N_ACTIONS), pair // N_ACTIONS
             if self.discounts[b] is not None and next_cell != cell % n:
                 if not (self.seen_cells[cell * N_ACTIONS : (cell + 1) * N_ACTIONS] == next_cell).any():
-                    self.discounts[b] = None
+                    self.new_moves[b].append((cell % n, next_cell))
 
     def _widen(self, width: int) -> None:
         extra = ((0, 0), (0, max(width - self.seen_cells.shape[1], 0)))
@@ -477,7 +481,8 @@ class Population:
             self.seen_cells[pair, : len(nexts)] = list(nexts)
             self.seen_counts[pair, : len(nexts)] = list(nexts.values())
         self.most_outcomes[index] = max(1, max(map(len, seen.values()), default=0))
-        self.discounts[index] = None
+        self.discounts[index] = self.move_steps[index] = None
+        self.new_moves[index] = []
 
     @torch.no_grad()
     def plan(self, cells: np.ndarray) -> None:
@@ -574,18 +579,30 @@ class Population:
 
     def move_discounts(self, b: int) -> np.ndarray:
         """γ_n^d(x, c) for member ``b`` (γ_n: :attr:`walk_gamma`), ``[n, n]`` float32: d the fewest moves from x to c
-        over the next states its experience has shown (0 where it knows no way), built again only after a cell showed
-        a move it had not (:meth:`_forget_discounts`)."""
+        over the next states its experience has shown (0 where it knows no way). Built by breadth-first search when
+        first asked, then brought up to date with each move x → y it has shown since (:meth:`_note_new_moves`):
+        a fewest-moves way that uses the new move uses it once, so d(s, c) becomes min(d(s, c), d(s, x) + 1 + d(y, c)),
+        exactly what a new search would find (integer steps, the same γ_n^d table), at a fraction of its cost
+        (household 10x10: ~3 ms a move against ~60 ms a search)."""
+        n = self.world.n_cells
         if self.discounts[b] is None:
-            n = self.world.n_cells
             pairs = slice(b * n * N_ACTIONS, (b + 1) * n * N_ACTIONS)
             nexts = self.seen_cells[pairs]
             start = np.repeat(np.arange(n), N_ACTIONS)[:, None].repeat(nexts.shape[1], 1)
             edge = (nexts >= 0) & (nexts != start)
             graph = csr_matrix((np.ones(int(edge.sum())), (start[edge], nexts[edge])), shape=(n, n))
             steps = shortest_path(graph, directed=True, unweighted=True)
-            self.discounts[b] = np.where(np.isfinite(steps), self.walk_gamma**steps, 0.0).astype(np.float32)
-        return self.discounts[b]
+            self.move_steps[b] = np.where(np.isfinite(steps), steps, n).astype(np.int32)  # n: no way known
+            self.discounts[b] = self.gamma_powers[self.move_steps[b]]
+            self.new_moves[b] = []
+        steps, discounts = self.move_steps[b], self.discounts[b]
+        for here, there in self.new_moves[b]:
+            through = steps[:, here, None] + (1 + steps[there])  # by the new move: at least n + 1 where no way
+            shorter = through < steps
+            steps[shorter] = through[shorter]
+            discounts[shorter] = self.gamma_powers[through[shorter]]
+        self.new_moves[b] = []
+        return discounts
 
     def _nowhere_to_walk(self, members: list[int]) -> list[bool]:
         """Whether each of ``members`` has no pair its frontier plan walks to and V_f = 0 everywhere, so that
