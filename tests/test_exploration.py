@@ -648,6 +648,30 @@ def test_override_takes_the_option_whose_goal_area_is_least_known(house):
     assert isinstance(explorer.decide(agent, cell), int)
 
 
+def test_once_every_pair_is_tried_a_decision_measures_no_area(house, monkeypatch):
+    """options.area_measure=untried: once every pair is tried every area reads 0, so no trip can be worth it (nor may
+    the stall rule send one): a decision as Population.act makes it (the untried pairs counted for the step) is the
+    greedy choice and measures no area, stuck or not. One untried pair, outside the robot's area: it measures again."""
+    agent = learned_agent(house, "surprise_hel")
+    assert agent.config.options.area_measure == "untried"
+    cell = house.cell(1, 2)
+    agent.tries[:] = 1
+    agent.steps, agent.last_first_try = 5_000, 1_000  # stuck as well
+    measured = []
+    area_surprise = agent.area_surprise
+    monkeypatch.setattr(agent, "area_surprise", lambda cells: measured.append(cells) or area_surprise(cells))
+    for _ in range(3):
+        agent.explorer.stack.clear()
+        agent.population.act(np.array([cell]))
+    assert measured == [] and agent.explorer.sent is None
+    g2 = house.subgoals["g2"]
+    assert g2 not in agent.population.area_set(cell)
+    agent.tries[g2, 0] = 0
+    agent.explorer.stack.clear()
+    agent.population.act(np.array([cell]))
+    assert measured and agent.explorer.sent == "g2"
+
+
 def test_the_per_step_rank_sends_the_robot_to_a_near_area_before_a_far_one_a_little_richer(house):
     """options.override_rank=per_step: the candidate whose goal area holds the most surprise per step of the trip
     (share of untried pairs x its cells / the steps V_o expects from here), by hand. g2's area a quarter untried,

@@ -514,7 +514,8 @@ def test_the_nearest_plan_walks_to_the_pair_best_worth_its_distance(walk_gamma):
     population.count_seen(0, np.array([far]), np.array([step]), np.array([far]))  # a bump: no new way either
     assert population.discounts[0] is not None
     population.count_seen(0, np.array([far]), np.array([step]), np.array([target]))  # a way it did not know
-    assert population.new_moves[0] == [(far, target)] and population.move_discounts(0)[far, target] == pytest.approx(gamma)
+    assert population.new_moves[0] == [(far, target)]
+    assert population.move_discounts(0)[far, target] == pytest.approx(gamma)
     assert float(population.reward.every_pair()[target, action]) < 0.5
     assert float(population.nearest_q(np.array([after])).max()) < 0.5 * gamma**2 * 0.01
 
