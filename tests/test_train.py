@@ -321,6 +321,27 @@ def test_a_run_that_cannot_fit_names_what_takes_the_memory_and_what_fits(overrid
     assert f"({key}=" in message and f"what fits: {fits}" in message and "\n" not in message
 
 
+def test_the_late_walks_distances_are_in_the_memory_estimate_at_their_real_size():
+    """planning.covered_plan=nearest: once every pair is tried a member holds γ^d and d between every two cells
+    (Population.move_discounts); the estimate counts what they really take, and nothing where no walk is made (an
+    explorer that does not plan, or a run with fewer steps than pairs)."""
+    world = World.from_map("fourrooms", slip=0.1)
+
+    def walk(*overrides: str) -> float:
+        config = load_config(TrainConfig, SMOKE, list(overrides))
+        parts = {part.what.split(" (")[0]: part.bytes for part in preflight.run_parts(config, world)}
+        return parts["late walk's distances"]
+
+    trainer = Trainer(load_config(TrainConfig, SMOKE, ["agent=surprise_hel", "env.slip=0.1"]))
+    population = trainer.agent.population
+    assert population.world.n_cells == world.n_cells
+    held = population.move_discounts(0).nbytes + population.move_steps[0].nbytes
+    assert walk("agent=surprise_hel") == held == walk("agent=count") == world.n_cells**2 * (4 + 2)
+    assert walk("agent=surprise_hel", "planning.covered_plan=values") == 0
+    assert walk("agent=random") == 0 == walk("agent=oracle")
+    assert walk("agent=surprise_hel", f"run.total_steps={world.n_cells * 4 - 1}") == 0  # fewer steps than pairs
+
+
 def test_a_map_too_large_for_memory_is_refused_before_allocating(tmp_path):
     """300x300 free cells: the one-hot transition model alone is 126 GB (it died allocating it, in a traceback)."""
     side = 300

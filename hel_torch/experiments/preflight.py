@@ -54,6 +54,7 @@ class Part:
 def run_parts(config: TrainConfig, world: World) -> list[Part]:
     """The large allocations of a run of ``config`` on ``world``, at their peak over the run."""
     from hel_torch.explorers.explorer import EXPLORERS
+    from hel_torch.explorers.population import move_steps_dtype
     from hel_torch.skills.options import initiation_set
 
     n = world.n_cells
@@ -74,8 +75,17 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
     def eval_pass_bytes(cells: float) -> float:
         return min(EVAL_CHUNK, cells) * N_ACTIONS * cells * EVAL_ENTRY_BYTES
 
+    walks = EXPLORERS[config.agent]().plans and config.planning.covered_plan == "nearest"
+
+    def walk_bytes(cells: float) -> float:
+        # The late walk's discounts γ^d (float32) and fewest moves d between every two cells, once every pair is tried
+        # (never within run.total_steps where there are more pairs than steps).
+        if not walks or cells * N_ACTIONS > config.run.total_steps:
+            return 0.0
+        return cells * cells * (FLOAT32 + np.dtype(move_steps_dtype(int(cells))).itemsize)
+
     def map_fits(budget: float) -> str:
-        quadratic = [model_bytes, planning_bytes, eval_pass_bytes]
+        quadratic = [model_bytes, planning_bytes, eval_pass_bytes, walk_bytes]
         cells = _largest(lambda m: sum(f(m) for f in quadratic) <= budget, n)
         return f"a map of at most {cells:,} cells" + ("" if onehot else " or fewer run.total_steps")
 
@@ -87,6 +97,7 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
             f"planning ({features}, run.total_steps={config.run.total_steps:,})", planning_bytes(n), map_fits, saved=0
         ),
         Part(f"evaluation pass ({n:,} cells)", eval_pass_bytes(n), map_fits, per_process=True, saved=0),
+        Part(f"late walk's distances ({n:,} cells, planning.covered_plan=nearest)", walk_bytes(n), map_fits, saved=0),
         Part(
             f"evaluation set (eval.samples_per_pair={config.eval.samples_per_pair:,})",
             config.eval.samples_per_pair * eval_per_unit,

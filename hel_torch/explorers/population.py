@@ -592,7 +592,7 @@ class Population:
             edge = (nexts >= 0) & (nexts != start)
             graph = csr_matrix((np.ones(int(edge.sum())), (start[edge], nexts[edge])), shape=(n, n))
             steps = shortest_path(graph, directed=True, unweighted=True)
-            self.move_steps[b] = np.where(np.isfinite(steps), steps, n).astype(np.int32)  # n: no way known
+            self.move_steps[b] = np.where(np.isfinite(steps), steps, n).astype(move_steps_dtype(n))  # n: no way known
             self.discounts[b] = self.gamma_powers[self.move_steps[b]]
             self.new_moves[b] = []
         steps, discounts = self.move_steps[b], self.discounts[b]
@@ -700,6 +700,12 @@ class Population:
         for _ in range(max(1, len(states) // 10)):
             if float(self.frontier.sweep_errors(states, q, 1.0, 10).max()) <= 1e-4:
                 break
+
+
+def move_steps_dtype(n_cells: int) -> type:
+    """The integer type of :meth:`Population.move_steps` on a map of ``n_cells``: int16 where a way through a new move,
+    at most 2 · n_cells + 1 steps (no way known: n_cells), fits it, else int32."""
+    return np.int16 if 2 * n_cells + 1 <= np.iinfo(np.int16).max else np.int32
 
 
 def _check_same_method(configs: list[TrainConfig]) -> None:
