@@ -583,7 +583,7 @@ class Population:
         first asked, then brought up to date with each move x → y it has shown since (:meth:`_note_new_moves`):
         a fewest-moves way that uses the new move uses it once, so d(s, c) becomes min(d(s, c), d(s, x) + 1 + d(y, c)),
         exactly what a new search would find (integer steps, the same γ_n^d table), at a fraction of its cost
-        (household 10x10: ~3 ms a move against ~60 ms a search)."""
+        (household 10x10, one core: about 2 ms a move against 60–110 ms a search)."""
         n = self.world.n_cells
         if self.discounts[b] is None:
             pairs = slice(b * n * N_ACTIONS, (b + 1) * n * N_ACTIONS)
