@@ -7,6 +7,8 @@ runs of a sweep (seeds 0..B-1, copies of their directories from their last check
 steps, with every option discovered, the replay full and option updates every T steps among them.
 The memory of a late run without one: ``--all-options --sizes 20x20 --agents surprise_hel --batches 20 30
 --warmup 0 --steps 1000`` (every member discovers every option first; step 1,000 updates them all).
+A whole run, every phase in its share: ``--agents surprise_hel count --batches 25 --warmup 0 --steps 20000`` (run it
+from two worktrees with ``--cpu 0`` and ``--cpu 1`` to compare two versions of the code side by side).
 Settings side by side: ``--variants "" "options.model_solver=lstd"`` measures each (world, explorer, B) once
 per variant (config overrides, space-separated; "" the defaults), one after the other.
 
