@@ -75,7 +75,8 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
     def eval_pass_bytes(cells: float) -> float:
         return min(EVAL_CHUNK, cells) * N_ACTIONS * cells * EVAL_ENTRY_BYTES
 
-    walks = EXPLORERS[config.agent]().plans and config.planning.covered_plan == "nearest"
+    explorer = EXPLORERS[config.agent]()
+    walks = explorer.plans and config.planning.covered_plan == "nearest"
 
     def walk_bytes(cells: float) -> float:
         # The late walk's discounts γ^d (float32) and fewest moves d between every two cells, once every pair is tried
@@ -117,7 +118,7 @@ def run_parts(config: TrainConfig, world: World) -> list[Part]:
             lambda budget: f"a map of at most {int(budget // (N_ACTIONS * PAIR_BOOKKEEPING_BYTES)):,} cells",
         ),
     ]
-    if EXPLORERS[config.agent]().uses_options:
+    if explorer.uses_options:
         # An option's models U and P are dense over its local cells: its initiation set and one step beyond.
         local = []
         for name in world.subgoals:

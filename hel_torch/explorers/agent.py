@@ -230,9 +230,8 @@ class ExplorationAgent:
             return np.add.reduceat(at_near, starts)
 
         if measure == "untried":  # counted at the areas' cells only, unless the decision's count is at hand
-            untried = self._now.get("untried_cells")  # Population.act's, for all deciding members at once
-            if untried is not None and not untried.any():  # every pair tried: every area's share is 0
-                return np.zeros(len(cells))
+            # (Population.act's, for all deciding members at once; once every pair is tried the decision measures none)
+            untried = self._now.get("untried_cells")
             at_near = (self.tries[near] == 0).sum(1) if untried is None else untried[near]
             return area_sums(at_near) / (N_ACTIONS * np.array([len(area) for area in areas]))
         if measure == "reward":

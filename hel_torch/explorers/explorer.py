@@ -233,14 +233,13 @@ class HierarchicalExplorer(GreedyExplorer):
         return self.sent is not None
 
     def decide(self, agent: ExplorationAgent, cell: int) -> int | Option:
-        options = agent.available_options(cell)
         choice = self.greedy(agent, cell, agent.greedy_options(cell))
         untried = agent.this_step("untried_cells", cell)  # options.area_measure=untried, counted by Population.act
         if untried is not None and not untried.any():  # every pair tried: every area reads 0, none is worth a trip
             return choice
         # An option whose goal lies in the robot's own area shows nothing new: not a candidate.
         here = agent.population.area_set(cell)
-        candidates = [o for o in options if o.goal not in here]
+        candidates = [o for o in agent.available_options(cell) if o.goal not in here]
         if not candidates:
             return choice
         current = cell if isinstance(choice, int) else choice.goal
