@@ -53,18 +53,30 @@ def greedy_pick(q: Sequence[float], draws: Sequence[float], config: OptionsConfi
     compare. ``exact``: the largest Q as computed. ``primitives``: the best option only where it is above the
     best primitive by more than ``greedy_tie_tolerance`` · |Q|; ``options``: the best option wherever it is no
     further below. Where every choice is at the optimistic bound, which of an option's and a primitive's values
-    rounds higher in float32 says nothing about either; within each group the largest Q as computed.
+    rounds higher in float32 says nothing about either; within each group the largest Q as computed, or with
+    ``options.greedy_near_ties`` the one of largest draw among those within the tolerance of the group's best
+    (two primitives one float32 step apart at the bound are as tied as two equal ones: which rounds higher
+    depends on the option models' last digits when the plan weighs options).
     In Python floats (float64, the first of equal maxima, as np.argmax): a decision weighs a handful of choices."""
     q, draws = list(map(float, q)), list(map(float, draws))
-    noisy = [value + TIE_BREAK_NOISE * draw for value, draw in zip(q, draws)]
+    tolerance = config.greedy_tie_tolerance if config.greedy_near_ties else 0.0
     if config.greedy_ties == "exact" or len(q) <= N_ACTIONS:
-        return max(range(len(noisy)), key=noisy.__getitem__)
-    primitive = max(range(N_ACTIONS), key=noisy.__getitem__)
-    option = max(range(N_ACTIONS, len(noisy)), key=noisy.__getitem__)
+        return _best_of(q, draws, range(len(q)), tolerance)
+    primitive = _best_of(q, draws, range(N_ACTIONS), tolerance)
+    option = _best_of(q, draws, range(N_ACTIONS, len(q)), tolerance)
     margin = config.greedy_tie_tolerance * abs(q[primitive])
     if config.greedy_ties == "primitives":
         return option if q[option] > q[primitive] + margin else primitive
     return option if q[option] >= q[primitive] - margin else primitive
+
+
+def _best_of(q: list[float], draws: list[float], among: range, tolerance: float) -> int:
+    """The largest of ``q`` over the indices ``among``, equal values broken by the largest draw (as a noise of
+    TIE_BREAK_NOISE · draw); with ``tolerance`` > 0 every value within ``tolerance`` · |best| of the best is tied."""
+    if tolerance == 0.0:
+        return max(among, key=lambda i: q[i] + TIE_BREAK_NOISE * draws[i])
+    top = max(q[i] for i in among)
+    return max((i for i in among if q[i] >= top - tolerance * abs(top)), key=draws.__getitem__)
 
 
 class RandomExplorer:
