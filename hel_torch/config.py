@@ -365,12 +365,13 @@ class OptionsConfig:
         "the float32 rounding of each sum then decides; primitives, the option only where it is better by more "
         "than greedy_tie_tolerance; options, the option wherever it is no worse by more than that",
     )
-    greedy_near_ties: bool = field_range(
-        False,
-        help="within each group of the greedy choice (the primitives; the options) every Q within "
-        "greedy_tie_tolerance of the group's best is tied and the tie-break draw decides (false: only equal floats "
-        "tie, so at the optimistic bound the float32 rounding of the plan's sums, which hold the option models' "
-        "last digits, decides)",
+    near_tie_share: float = field_range(
+        0.0,
+        ge=0.0,
+        help="within each group of the greedy choice (the primitives; the options; all with greedy_ties=exact) "
+        "a Q within this share of the group's best |Q| is tied with it and the tie-break draw decides (0: only equal "
+        "floats tie, so at the optimistic bound the float32 rounding of the plan's sums decides: they hold the option "
+        "models' last digits, which differ from one solver to another)",
     )
     greedy_tie_tolerance: float = field_range(
         1e-5,

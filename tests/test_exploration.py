@@ -531,7 +531,7 @@ def test_greedy_ties_by_hand():
 
 
 def test_greedy_near_ties_by_hand():
-    """options.greedy_near_ties: within the primitives, and within the options, a value one float32 step from the
+    """options.near_tie_share: within the primitives, and within the options, a value one float32 step from the
     group's best is tied with it (what count's plan gave two primitives at household 10x10 seed 4, step 1,120,
     99.9953995 against 99.9953918 with the swept option TD, both 99.9953918 with the exact one); one further
     than the tolerance (1e-5 of |Q|) is not."""
@@ -539,12 +539,14 @@ def test_greedy_near_ties_by_hand():
     from hel_torch.explorers.explorer import greedy_pick
 
     def picks(q, near, rule="primitives"):
-        config = OptionsConfig(greedy_ties=rule, greedy_near_ties=near)
+        config = OptionsConfig(greedy_ties=rule, near_tie_share=1e-5 if near else 0.0)
         return {greedy_pick(np.array(q), np.random.default_rng(i).random(len(q)), config) for i in range(200)}
 
     seed_4 = [99.6970139, 99.9953308, 99.9953995, 99.9953918]
     assert picks(seed_4, near=False) == {2}  # the float that rounded up, every time
     assert picks(seed_4, near=True) == {1, 2, 3}  # 99.9953308 is 6.9e-5 below: within 1e-5 x 99.995 = 1e-3
+    config = OptionsConfig(greedy_ties="primitives", near_tie_share=1e-7)  # about one float32 step: 1 and 3 tie, not 2
+    assert {greedy_pick(seed_4, np.random.default_rng(i).random(4), config) for i in range(200)} == {2, 3}
     assert picks([99.0, 99.99, 100.0, 98.0], near=True) == {2}  # 0.01 below the best: not tied
     assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=True) == {0, 1}  # options: never
     assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=True, rule="options") == {4, 5}

@@ -54,12 +54,12 @@ def greedy_pick(q: Sequence[float], draws: Sequence[float], config: OptionsConfi
     best primitive by more than ``greedy_tie_tolerance`` · |Q|; ``options``: the best option wherever it is no
     further below. Where every choice is at the optimistic bound, which of an option's and a primitive's values
     rounds higher in float32 says nothing about either; within each group the largest Q as computed, or with
-    ``options.greedy_near_ties`` the one of largest draw among those within the tolerance of the group's best
+    ``options.near_tie_share`` s > 0 the one of largest draw among those within s · |Q| of the group's best
     (two primitives one float32 step apart at the bound are as tied as two equal ones: which rounds higher
     depends on the option models' last digits when the plan weighs options).
     In Python floats (float64, the first of equal maxima, as np.argmax): a decision weighs a handful of choices."""
     q, draws = list(map(float, q)), list(map(float, draws))
-    tolerance = config.greedy_tie_tolerance if config.greedy_near_ties else 0.0
+    tolerance = config.near_tie_share
     if config.greedy_ties == "exact" or len(q) <= N_ACTIONS:
         return _best_of(q, draws, range(len(q)), tolerance)
     primitive = _best_of(q, draws, range(N_ACTIONS), tolerance)
