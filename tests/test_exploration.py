@@ -545,7 +545,7 @@ def test_greedy_near_ties_by_hand():
     seed_4 = [99.6970139, 99.9953308, 99.9953995, 99.9953918]
     assert picks(seed_4, near=False) == {2}  # the float that rounded up, every time
     assert picks(seed_4, near=True) == {1, 2, 3}  # 99.9953308 is 6.9e-5 below: within 1e-5 x 99.995 = 1e-3
-    config = OptionsConfig(greedy_ties="primitives", near_tie_share=1e-7)  # about one float32 step: 1 and 3 tie, not 2
+    config = OptionsConfig(greedy_ties="primitives", near_tie_share=1e-7)  # about one float32 step: 2 and 3 tie, not 1
     assert {greedy_pick(seed_4, np.random.default_rng(i).random(4), config) for i in range(200)} == {2, 3}
     assert picks([99.0, 99.99, 100.0, 98.0], near=True) == {2}  # 0.01 below the best: not tied
     assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=True) == {0, 1}  # options: never
