@@ -1,12 +1,12 @@
 """Where two settings' runs of the same seeds part: the first step whose transition differs, seed by seed.
 
 Run: ``python benchmarks/first_divergence.py --agent count --seeds 25 --steps 20000 --a "options.greedy_ties=primitives"
---b "options.greedy_ties=primitives options.model_solver=lstd"`` (household 10x10 at the paper's settings, as
-``configs/paper_10x10.yaml``). Each setting runs the seeds as one population for ``--steps`` steps; then each seed's
-replays (cell, action, next cell of every step, in order) are compared. "same" means every transition of the run is
-equal: a decision that differed would have shown in the action or, through the env's generator, in every step after.
-Session 38 used it to find where the option models' last digits reach count's choices (a setting that changes no
-decision gives "same" for every seed).
+--b "options.greedy_ties=primitives options.model_solver=lstd"`` (household 10x10, or ``--size 20x20``, at the
+paper's settings of ``bench_population.py``). Each setting runs the seeds as one population for ``--steps`` steps;
+then each seed's replays (cell, action, next cell of every step, in order) are compared. "same" means every
+transition of the run is equal: a decision that differed would have shown in the action or, through the env's
+generator, in every step after. Session 38 used it to find where the option models' last digits reach count's
+choices (a setting that changes no decision gives "same" for every seed).
 """
 
 from __future__ import annotations
@@ -16,11 +16,12 @@ import argparse
 import numpy as np
 import torch
 
+# The paper's settings and the worlds, as the population benchmark's (this folder is on the path of a script in it).
+from bench_population import ENV_IDS, SHARED
+
 from hel_torch.config import TrainConfig
 from hel_torch.configtools import load_config
 from hel_torch.experiments.train import batch_of_trainers, take_steps_together
-
-SHARED = ["env.slip=0.2", "planning.every=100", "options.every=1000", "eval.images=false", "run.progress=false"]
 
 
 def transitions(env_id: str, agent: str, seeds: range, steps: int, overrides: list[str]) -> list[np.ndarray]:
@@ -42,7 +43,7 @@ def transitions(env_id: str, agent: str, seeds: range, steps: int, overrides: li
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="hel_torch/HouseholdExplore-10x10-v0")
+    parser.add_argument("--size", default="10x10", choices=sorted(ENV_IDS), help="the household world")
     parser.add_argument("--agent", default="count")
     parser.add_argument("--seeds", type=int, default=25, help="seeds 0..N-1")
     parser.add_argument("--steps", type=int, default=20000)
@@ -51,7 +52,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     seeds = range(args.seeds)
-    first, second = (transitions(args.env, args.agent, seeds, args.steps, o.split()) for o in (args.a, args.b))
+    env_id = ENV_IDS[args.size]
+    first, second = (transitions(env_id, args.agent, seeds, args.steps, o.split()) for o in (args.a, args.b))
     same = 0
     for seed, x, y in zip(seeds, first, second):
         differ = np.flatnonzero((x != y).any(0))

@@ -73,6 +73,7 @@ def greedy_pick(q: Sequence[float], draws: Sequence[float], config: OptionsConfi
 def _best_of(q: list[float], draws: list[float], among: range, tolerance: float) -> int:
     """The largest of ``q`` over the indices ``among``, equal values broken by the largest draw (as a noise of
     TIE_BREAK_NOISE · draw); with ``tolerance`` > 0 every value within ``tolerance`` · |best| of the best is tied."""
+    # Not the branch below with 0: the noise also parts values closer than 1e-9, which it ties (the defaults' bits).
     if tolerance == 0.0:
         return max(among, key=lambda i: q[i] + TIE_BREAK_NOISE * draws[i])
     top = max(q[i] for i in among)
