@@ -534,24 +534,26 @@ def test_greedy_near_ties_by_hand():
     """options.near_tie_share: within the primitives, and within the options, a value one float32 step from the
     group's best is tied with it (what count's plan gave two primitives at household 10x10 seed 4, step 1,120,
     99.9953995 against 99.9953918 with the swept option TD, both 99.9953918 with the exact one); one further
-    than the tolerance (1e-5 of |Q|) is not."""
+    than the share of |Q| is not; with greedy_ties=exact every choice is one group."""
     from hel_torch.config import OptionsConfig
     from hel_torch.explorers.explorer import greedy_pick
 
-    def picks(q, near, rule="primitives"):
-        config = OptionsConfig(greedy_ties=rule, near_tie_share=1e-5 if near else 0.0)
+    def picks(q, share, rule="primitives"):
+        config = OptionsConfig(greedy_ties=rule, near_tie_share=share)
         return {greedy_pick(np.array(q), np.random.default_rng(i).random(len(q)), config) for i in range(200)}
 
     seed_4 = [99.6970139, 99.9953308, 99.9953995, 99.9953918]
-    assert picks(seed_4, near=False) == {2}  # the float that rounded up, every time
-    assert picks(seed_4, near=True) == {1, 2, 3}  # 99.9953308 is 6.9e-5 below: within 1e-5 x 99.995 = 1e-3
-    config = OptionsConfig(greedy_ties="primitives", near_tie_share=1e-7)  # about one float32 step: 2 and 3 tie, not 1
-    assert {greedy_pick(seed_4, np.random.default_rng(i).random(4), config) for i in range(200)} == {2, 3}
-    assert picks([99.0, 99.99, 100.0, 98.0], near=True) == {2}  # 0.01 below the best: not tied
-    assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=True) == {0, 1}  # options: never
-    assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=True, rule="options") == {4, 5}
-    assert picks([BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND], near=False, rule="options") == {4}
-    assert picks([50.0, 50.0 + 1e-4, 49.0, 10.0], near=True, rule="exact") == {0, 1}  # no option: the same rule
+    assert picks(seed_4, 0.0) == {2}  # the float that rounded up, every time
+    assert picks(seed_4, 1e-5) == {1, 2, 3}  # 99.9953308 is 6.9e-5 below: within 1e-5 x 99.995 = 1e-3
+    assert picks(seed_4, 1e-7) == {2, 3}  # about one float32 step: 2 and 3 tie, not 1
+    assert picks([99.0, 99.99, 100.0, 98.0], 1e-5) == {2}  # 0.01 below the best: not tied
+    bound_ties = [BOUND, ONE_ULP_DOWN, 99.0, 99.0, ONE_ULP_UP, BOUND]  # four primitives, then two options
+    assert picks(bound_ties, 1e-5) == {0, 1}  # options: never
+    assert picks(bound_ties, 1e-5, rule="options") == {4, 5}
+    assert picks(bound_ties, 0.0, rule="options") == {4}
+    # exact: one group; 1e-7 x 100 = 1e-5 reaches one float32 step below the best (7.6e-6), not two
+    assert picks(bound_ties, 1e-7, rule="exact") == {0, 4, 5}
+    assert picks([50.0, 50.0 + 1e-4, 49.0, 10.0], 1e-5, rule="exact") == {0, 1}  # no option: the same rule
 
 
 @pytest.mark.parametrize("ties", ["exact", "primitives", "options"])

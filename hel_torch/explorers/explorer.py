@@ -59,25 +59,25 @@ def greedy_pick(q: Sequence[float], draws: Sequence[float], config: OptionsConfi
     depends on the option models' last digits when the plan weighs options).
     In Python floats (float64, the first of equal maxima, as np.argmax): a decision weighs a handful of choices."""
     q, draws = list(map(float, q)), list(map(float, draws))
-    tolerance = config.near_tie_share
+    share = config.near_tie_share
     if config.greedy_ties == "exact" or len(q) <= N_ACTIONS:
-        return _best_of(q, draws, range(len(q)), tolerance)
-    primitive = _best_of(q, draws, range(N_ACTIONS), tolerance)
-    option = _best_of(q, draws, range(N_ACTIONS, len(q)), tolerance)
+        return _best_of(q, draws, range(len(q)), share)
+    primitive = _best_of(q, draws, range(N_ACTIONS), share)
+    option = _best_of(q, draws, range(N_ACTIONS, len(q)), share)
     margin = config.greedy_tie_tolerance * abs(q[primitive])
     if config.greedy_ties == "primitives":
         return option if q[option] > q[primitive] + margin else primitive
     return option if q[option] >= q[primitive] - margin else primitive
 
 
-def _best_of(q: list[float], draws: list[float], among: range, tolerance: float) -> int:
+def _best_of(q: list[float], draws: list[float], among: range, share: float) -> int:
     """The largest of ``q`` over the indices ``among``, equal values broken by the largest draw (as a noise of
-    TIE_BREAK_NOISE · draw); with ``tolerance`` > 0 every value within ``tolerance`` · |best| of the best is tied."""
+    TIE_BREAK_NOISE · draw); with ``share`` > 0 every value within ``share`` · |best| of the best is tied."""
     # Not the branch below with 0: the noise also parts values closer than 1e-9, which it ties (the defaults' bits).
-    if tolerance == 0.0:
+    if share == 0.0:
         return max(among, key=lambda i: q[i] + TIE_BREAK_NOISE * draws[i])
     top = max(q[i] for i in among)
-    return max((i for i in among if q[i] >= top - tolerance * abs(top)), key=draws.__getitem__)
+    return max((i for i in among if q[i] >= top - share * abs(top)), key=draws.__getitem__)
 
 
 class RandomExplorer:
